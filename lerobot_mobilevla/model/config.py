@@ -1,0 +1,199 @@
+"""`MobileVLAModelConfig`: a plain, JSON-serialisable description of the whole VLA network.
+
+Sub-configs are plain dicts (the `to_dict()` of the transformers configs), so the LeRobot policy config
+can embed `asdict(cfg)` and a checkpoint rebuilds offline with `MobileVLAModelConfig.from_dict(...)`.
+
+Two presets:
+- `tiny()`: a few million parameters, random init, built offline from configs (CPU tests, smoke runs);
+- `paper()`: the sizes of the paper and the hub ids of the real components (NaVILA's Llama-3-8B LLM and
+  SigLIP tower, Depth Anything V2 Small) that `MobileVLAModel.from_pretrained_components` loads (online).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+NAVILA_REPO = "a8cheng/navila-llama3-8b-8f"
+DEPTH_ANYTHING_V2_SMALL = "depth-anything/Depth-Anything-V2-Small-hf"
+
+LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+
+
+@dataclass
+class PointEncoderConfig:
+    """The PTv3-style point encoder (ours, `encoders.PointTransformerEncoder`).
+
+    voxel_size: metres per grid cell for serialisation; grid_bits: bits per axis of the z-order code
+    (grid of 2**grid_bits cells per axis); patch_size: points per attention patch; orders: serialisation
+    orders cycled over the blocks ("xyz", "yxz", ... = the axis interleaving order of the z-curve).
+    """
+
+    hidden_size: int = 64
+    num_layers: int = 2
+    num_heads: int = 4
+    mlp_ratio: float = 2.0
+    patch_size: int = 32
+    voxel_size: float = 0.05
+    grid_bits: int = 10
+    orders: tuple[str, ...] = ("xyz", "yxz", "zxy")
+    dropout: float = 0.0
+
+
+@dataclass
+class LoraSettings:
+    """LoRA on the LLM (peft). The paper: r=16, alpha=32, attention and MLP projections."""
+
+    enabled: bool = True
+    r: int = 16
+    alpha: int = 32
+    dropout: float = 0.05
+    target_modules: tuple[str, ...] = LORA_TARGETS
+
+
+@dataclass
+class MobileVLAModelConfig:
+    """Everything needed to build `MobileVLAModel` offline.
+
+    vision: `SiglipVisionConfig.to_dict()`; depth: `DepthAnythingConfig.to_dict()` (its `backbone_config`
+    is the Dinov2 backbone we use as the depth feature extractor); points: `PointEncoderConfig` fields;
+    llm: `LlamaConfig.to_dict()`. `tokens_per_image` is per RGB frame (a perfect square: adaptive 2D
+    pooling of the patch grid); a prompt holds `num_frames * tokens_per_image` `<image>` placeholders,
+    `tokens_per_depth` `<depth>` and `tokens_per_points` `<points>` (see `placeholder_counts`).
+    `image_size`/`depth_size`: the side (pixels) inputs are resized to before their tower.
+    `max_depth_m`: metric depth is clipped to [0, max_depth_m] and scaled to [0, 1].
+    `pretrained`: component name -> {"repo": hub id or local dir, "subfolder": str | None}; used only by
+    `MobileVLAModel.from_pretrained_components` (never by the plain constructor).
+    """
+
+    vision: dict[str, Any]
+    depth: dict[str, Any]
+    llm: dict[str, Any]
+    points: dict[str, Any] = field(default_factory=lambda: asdict(PointEncoderConfig()))
+    lora: dict[str, Any] = field(default_factory=lambda: asdict(LoraSettings()))
+    projector_type: str = "mlp2x_gelu"
+    tokens_per_image: int = 16
+    tokens_per_depth: int = 16
+    tokens_per_points: int = 16
+    num_frames: int = 8
+    image_size: int = 64
+    depth_size: int = 64
+    max_depth_m: float = 10.0
+    num_points: int = 512
+    image_token_id: int = 4
+    depth_token_id: int = 5
+    points_token_id: int = 6
+    pad_token_id: int = 0
+    bos_token_id: int = 1
+    eos_token_id: int = 2
+    freeze_vision_tower: bool = True
+    freeze_depth_tower: bool = True
+    freeze_point_encoder: bool = False
+    freeze_llm: bool = False
+    pretrained: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("tokens_per_image", "tokens_per_depth"):
+            value = getattr(self, name)
+            if value < 1 or math.isqrt(value) ** 2 != value:
+                raise ValueError(f"MobileVLAModelConfig.{name} must be a positive perfect square, got {value}")
+        patch = int(self.points.get("patch_size", PointEncoderConfig.patch_size))
+        if self.num_points % patch or self.num_points % self.tokens_per_points:
+            raise ValueError(
+                f"MobileVLAModelConfig.num_points={self.num_points} must be divisible by points.patch_size={patch} "
+                f"and by tokens_per_points={self.tokens_per_points}"
+            )
+        if self.projector_type != "mlp2x_gelu":
+            raise ValueError(f"MobileVLAModelConfig.projector_type: only 'mlp2x_gelu' exists, got {self.projector_type!r}")
+
+    def placeholder_counts(self, num_frames: int | None = None) -> dict[str, int]:
+        """Placeholder tokens a prompt must hold per modality: {"image": T * tokens_per_image, ...}."""
+        frames = self.num_frames if num_frames is None else num_frames
+        return {"image": frames * self.tokens_per_image, "depth": self.tokens_per_depth, "points": self.tokens_per_points}
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict (tuples become lists)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> MobileVLAModelConfig:
+        """Inverse of `to_dict`; unknown keys raise a ValueError naming them."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"MobileVLAModelConfig: unknown keys {unknown}; expected a subset of {sorted(known)}")
+        return cls(**data)
+
+
+def tiny() -> MobileVLAModelConfig:
+    """A few million parameters; random init; 64x64 RGB (patch 16), 64x64 depth (patch 8), 2-layer towers,
+    a 4-layer Llama with hidden 128 over the shipped tiny tokenizer."""
+    from transformers import DepthAnythingConfig, Dinov2Config, LlamaConfig, SiglipVisionConfig
+
+    from .tokenizer import load_tiny_tokenizer
+
+    tok = load_tiny_tokenizer()
+    vision = SiglipVisionConfig(
+        hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=2,
+        image_size=64, patch_size=16, num_channels=3,
+    )
+    backbone = Dinov2Config(
+        hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=2,
+        image_size=64, patch_size=8, out_features=["stage2"], reshape_hidden_states=False,
+    )
+    depth = DepthAnythingConfig(backbone_config=backbone, patch_size=8, neck_hidden_sizes=[16, 32, 64, 64],
+                                fusion_hidden_size=32, head_hidden_size=16, reassemble_hidden_size=64)
+    llm = LlamaConfig(
+        vocab_size=len(tok), hidden_size=128, intermediate_size=256, num_hidden_layers=4,
+        num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=1024, tie_word_embeddings=True,
+        pad_token_id=tok.pad_token_id, bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id,
+    )
+    return MobileVLAModelConfig(
+        vision=vision.to_dict(), depth=depth.to_dict(), llm=llm.to_dict(),
+        points=asdict(PointEncoderConfig(hidden_size=64, num_layers=2, num_heads=4, patch_size=32)),
+        tokens_per_image=4, tokens_per_depth=4, tokens_per_points=8, num_frames=4,
+        image_size=64, depth_size=64, num_points=256,
+        image_token_id=tok.convert_tokens_to_ids("<image>"), depth_token_id=tok.convert_tokens_to_ids("<depth>"),
+        points_token_id=tok.convert_tokens_to_ids("<points>"), pad_token_id=tok.pad_token_id,
+        bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id,
+    )
+
+
+def paper() -> MobileVLAModelConfig:
+    """The paper's sizes: NaVILA (8 frames, SigLIP so400m/14 at 384, Llama-3-8B) + Depth Anything V2 Small.
+
+    The dicts here document the architecture; `MobileVLAModel.from_pretrained_components(cfg)` loads the
+    real weights named in `pretrained` (safetensors only, no remote code) and replaces these dicts with the
+    loaded configs. The token ids are placeholders until the Llama-3 tokenizer is extended with
+    `<image> <depth> <points>` (the tiny tokenizer's ids are not the Llama-3 ones).
+    """
+    from transformers import DepthAnythingConfig, Dinov2Config, LlamaConfig, SiglipVisionConfig
+
+    vision = SiglipVisionConfig(
+        hidden_size=1152, intermediate_size=4304, num_hidden_layers=27, num_attention_heads=16,
+        image_size=384, patch_size=14,
+    )
+    backbone = Dinov2Config(
+        hidden_size=384, intermediate_size=1536, num_hidden_layers=12, num_attention_heads=6, image_size=518,
+        patch_size=14, out_features=["stage9", "stage10", "stage11", "stage12"], reshape_hidden_states=False,
+    )
+    depth = DepthAnythingConfig(backbone_config=backbone, depth_estimation_type="relative")
+    llm = LlamaConfig(
+        vocab_size=128256, hidden_size=4096, intermediate_size=14336, num_hidden_layers=32, num_attention_heads=32,
+        num_key_value_heads=8, max_position_embeddings=8192, rope_theta=500000.0, rms_norm_eps=1e-5,
+        bos_token_id=128000, eos_token_id=128009, tie_word_embeddings=False,
+    )
+    return MobileVLAModelConfig(
+        vision=vision.to_dict(), depth=depth.to_dict(), llm=llm.to_dict(),
+        points=asdict(PointEncoderConfig(hidden_size=256, num_layers=6, num_heads=8, patch_size=128, voxel_size=0.02)),
+        tokens_per_image=196, tokens_per_depth=64, tokens_per_points=64, num_frames=8,
+        image_size=384, depth_size=518, num_points=4096,
+        image_token_id=-200, depth_token_id=-201, points_token_id=-202, pad_token_id=128001,
+        bos_token_id=128000, eos_token_id=128009,
+        pretrained={
+            "llm": {"repo": NAVILA_REPO, "subfolder": "llm"},
+            "vision_tower": {"repo": NAVILA_REPO, "subfolder": "vision_tower"},
+            "depth_tower": {"repo": DEPTH_ANYTHING_V2_SMALL, "subfolder": None},
+        },
+    )

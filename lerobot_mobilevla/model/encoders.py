@@ -1,0 +1,227 @@
+"""The three modality encoders: RGB (SigLIP), depth (Depth Anything V2's Dinov2 backbone), points (PTv3-style).
+
+Each maps one modality to a fixed number of feature tokens `(B, K, C)` that a projector lifts into the
+LLM's embedding space. Shapes use B = batch, T = frames, K = output tokens, C = the encoder's width.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def pool_patch_tokens(tokens: torch.Tensor, out_tokens: int) -> torch.Tensor:
+    """Adaptive average pooling of a square patch grid: (B, n, C) with n = s*s -> (B, out_tokens, C).
+
+    `out_tokens` must be a perfect square (k*k); the grid is pooled to k x k, read row-major.
+    """
+    b, n, c = tokens.shape
+    side, k = math.isqrt(n), math.isqrt(out_tokens)
+    if side * side != n:
+        raise ValueError(f"patch tokens must form a square grid, got {n} tokens")
+    grid = tokens.transpose(1, 2).reshape(b, c, side, side)
+    return F.adaptive_avg_pool2d(grid, k).flatten(2).transpose(1, 2)
+
+
+def _resize(images: torch.Tensor, size: int) -> torch.Tensor:
+    """(N, C, H, W) -> (N, C, size, size), bilinear; a no-op when already that size."""
+    if images.shape[-2:] == (size, size):
+        return images
+    return F.interpolate(images, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+
+
+class RGBTower(nn.Module):
+    """SigLIP vision tower over T past frames.
+
+    forward: `pixel_values (B, T, 3, H, W)` floats in [0, 1] -> `(B, T * tokens_per_image, C_vision)`,
+    frames in the given order, each frame's patch grid average-pooled to `tokens_per_image` tokens.
+    Frames are resized to `image_size` and normalised with SigLIP's mean = std = 0.5 (i.e. to [-1, 1]).
+    Module layout `vision_tower.vision_model.*` = the transformers `SiglipVisionModel` keys.
+    """
+
+    def __init__(self, vision_config: dict, tokens_per_image: int, image_size: int, model: nn.Module | None = None):
+        """`model`: an already built (e.g. pretrained) `SiglipVisionModel` to use instead of a random one."""
+        super().__init__()
+        from transformers import SiglipVisionConfig, SiglipVisionModel
+
+        self.vision_tower = model if model is not None else SiglipVisionModel(SiglipVisionConfig.from_dict(vision_config))
+        self.tokens_per_image = tokens_per_image
+        self.image_size = image_size
+
+    @property
+    def hidden_size(self) -> int:
+        return self.vision_tower.config.hidden_size
+
+    def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        if pixel_values.ndim != 5 or pixel_values.shape[2] != 3:
+            raise ValueError(f"pixel_values must be (B, T, 3, H, W) floats in [0, 1], got shape {tuple(pixel_values.shape)}")
+        b, t = pixel_values.shape[:2]
+        frames = _resize(pixel_values.flatten(0, 1).float(), self.image_size)
+        frames = (frames - 0.5) / 0.5
+        dtype = self.vision_tower.dtype
+        hidden = self.vision_tower(pixel_values=frames.to(dtype)).last_hidden_state  # (B*T, n, C)
+        return pool_patch_tokens(hidden, self.tokens_per_image).reshape(b, t * self.tokens_per_image, -1)
+
+
+class DepthTower(nn.Module):
+    """Depth Anything V2's Dinov2 backbone as a feature extractor for a metric depth map.
+
+    forward: `depth_values (B, 1, H, W)` metres -> `(B, tokens_per_depth, C_depth)`.
+    Mapping to the backbone's RGB input: non-finite and negative depths become 0 (no return), depths are
+    clipped to [0, max_depth_m] and scaled to [0, 1] (near = dark, like a grey image), resized to
+    `depth_size`, the one channel is repeated to 3 channels, then normalised with the ImageNet mean/std
+    Depth Anything's processor uses for RGB. The last backbone stage's patch tokens (CLS dropped) are
+    average-pooled to `tokens_per_depth`. Module layout `backbone.*` = Depth Anything's `backbone.*` keys
+    (the neck and head of `DepthAnythingForDepthEstimation` are not used).
+    """
+
+    def __init__(
+        self, depth_config: dict, tokens_per_depth: int, depth_size: int, max_depth_m: float, backbone: nn.Module | None = None
+    ):
+        """`backbone`: an already built (e.g. pretrained) `Dinov2Backbone` to use instead of a random one."""
+        super().__init__()
+        from transformers import DepthAnythingConfig, Dinov2Backbone
+
+        if backbone is None:
+            backbone = Dinov2Backbone(DepthAnythingConfig.from_dict(depth_config).backbone_config)
+        self.backbone = backbone
+        self.tokens_per_depth = tokens_per_depth
+        self.depth_size = depth_size
+        self.max_depth_m = float(max_depth_m)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def hidden_size(self) -> int:
+        return self.backbone.config.hidden_size
+
+    def forward(self, depth_values: torch.Tensor) -> torch.Tensor:
+        if depth_values.ndim != 4 or depth_values.shape[1] != 1:
+            raise ValueError(f"depth_values must be (B, 1, H, W) metres, got shape {tuple(depth_values.shape)}")
+        depth = torch.nan_to_num(depth_values.float(), nan=0.0, posinf=0.0, neginf=0.0)
+        depth = depth.clamp(0.0, self.max_depth_m) / self.max_depth_m
+        images = (_resize(depth, self.depth_size).expand(-1, 3, -1, -1) - self.mean) / self.std
+        feature = self.backbone(pixel_values=images.to(self.backbone.dtype)).feature_maps[-1]
+        if feature.ndim == 4:  # reshape_hidden_states=True: (B, C, h, w)
+            feature = feature.flatten(2).transpose(1, 2)
+        else:  # (B, 1 + h*w, C) with the CLS token first
+            feature = feature[:, 1:]
+        return pool_patch_tokens(feature, self.tokens_per_depth)
+
+
+def zorder_codes(grid: torch.Tensor, bits: int, order: str = "xyz") -> torch.Tensor:
+    """Morton (z-order) code of integer voxel coordinates: (..., 3) int64 in [0, 2**bits) -> (...,) int64.
+
+    `order` names which axis gives the most significant bit of each 3-bit group ("xyz", "yxz", ...):
+    different orders are different space-filling curves over the same grid (PTv3's z / trans-z idea).
+    """
+    axes = ["xyz".index(a) for a in order]
+    code = torch.zeros(grid.shape[:-1], dtype=torch.int64, device=grid.device)
+    for bit in range(bits):
+        for rank, axis in enumerate(axes):
+            code |= ((grid[..., axis] >> bit) & 1) << (3 * bit + 2 - rank)
+    return code
+
+
+class PatchAttentionBlock(nn.Module):
+    """Pre-norm transformer block with attention restricted to fixed-size patches of a serialised cloud.
+
+    forward: `x (B, N, C)` features and `xyz (B, N, 3)` metres, both already sorted along a curve ->
+    `(B, N, C)`. Consecutive runs of `patch_size` points form the patches. A positional MLP of each point's
+    offset from its patch centroid is added first (a dense stand-in for PTv3's sparse-conv xCPE).
+    """
+
+    def __init__(self, dim: int, num_heads: int, patch_size: int, mlp_ratio: float, dropout: float):
+        super().__init__()
+        self.patch_size = patch_size
+        self.pos = nn.Sequential(nn.Linear(3, dim), nn.GELU(), nn.Linear(dim, dim))
+        self.norm1 = nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, num_heads, dropout=dropout, batch_first=True)
+        self.norm2 = nn.LayerNorm(dim)
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+
+    def forward(self, x: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+        b, n, c = x.shape
+        x = x.reshape(b * n // self.patch_size, self.patch_size, c)
+        local = xyz.reshape(b * n // self.patch_size, self.patch_size, 3)
+        x = x + self.pos(local - local.mean(dim=1, keepdim=True))
+        h = self.norm1(x)
+        x = x + self.attn(h, h, h, need_weights=False)[0]
+        x = x + self.mlp(self.norm2(x))
+        return x.reshape(b, n, c)
+
+
+class PointTransformerEncoder(nn.Module):
+    """Point-cloud encoder in the spirit of Point Transformer v3, in plain PyTorch.
+
+    forward: `point_values (B, N, 3)` metres (robot frame) -> `(B, tokens_per_points, hidden_size)`.
+    1. Serialise: voxelise each cloud (`voxel_size` metres, origin at its minimum corner, clipped to a
+       2**grid_bits grid) and compute z-order codes for each order in `orders`.
+    2. Embed xyz with an MLP; run `num_layers` blocks of patch attention, block i sorted along
+       `orders[i % len(orders)]` (order shuffling widens the receptive field across blocks).
+    3. Pool: sorted along the first order, the sequence is cut into `tokens_per_points` contiguous
+       spatial chunks, each max-pooled, then layer-normalised.
+    N must be divisible by `patch_size` and by `tokens_per_points`; non-finite points raise ValueError.
+    (PTv3's sparse-conv embedding and grid-pooling stages are left out: no custom kernels.)
+    """
+
+    def __init__(self, points_config: dict, tokens_per_points: int):
+        super().__init__()
+        from .config import PointEncoderConfig
+
+        cfg = PointEncoderConfig(**{**points_config, "orders": tuple(points_config.get("orders", PointEncoderConfig.orders))})
+        self.cfg = cfg
+        self.tokens_per_points = tokens_per_points
+        self.embed = nn.Sequential(nn.Linear(3, cfg.hidden_size), nn.GELU(), nn.Linear(cfg.hidden_size, cfg.hidden_size))
+        self.blocks = nn.ModuleList(
+            PatchAttentionBlock(cfg.hidden_size, cfg.num_heads, cfg.patch_size, cfg.mlp_ratio, cfg.dropout)
+            for _ in range(cfg.num_layers)
+        )
+        self.norm = nn.LayerNorm(cfg.hidden_size)
+
+    @property
+    def hidden_size(self) -> int:
+        return self.cfg.hidden_size
+
+    def serialisation_orders(self, xyz: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3) metres -> (len(orders), B, N) int64 permutations sorting each cloud along each curve."""
+        corner = xyz.amin(dim=1, keepdim=True)
+        grid = torch.floor((xyz - corner) / self.cfg.voxel_size).long().clamp_(0, 2**self.cfg.grid_bits - 1)
+        codes = torch.stack([zorder_codes(grid, self.cfg.grid_bits, order) for order in self.cfg.orders])
+        return codes.argsort(dim=-1, stable=True)
+
+    def forward(self, point_values: torch.Tensor) -> torch.Tensor:
+        if point_values.ndim != 3 or point_values.shape[-1] != 3:
+            raise ValueError(f"point_values must be (B, N, 3) metres, got shape {tuple(point_values.shape)}")
+        b, n, _ = point_values.shape
+        if n % self.cfg.patch_size or n % self.tokens_per_points:
+            raise ValueError(
+                f"point_values has N={n} points; N must be divisible by patch_size={self.cfg.patch_size} "
+                f"and tokens_per_points={self.tokens_per_points}"
+            )
+        xyz = point_values.float()
+        if not torch.isfinite(xyz).all():
+            raise ValueError("point_values contains NaN or inf; drop or replace invalid points before the model")
+        perms = self.serialisation_orders(xyz)
+        x = self.embed(xyz)
+        current = torch.arange(n, device=xyz.device).expand(b, n)  # x[:, j] is the point current[:, j]
+        for i, block in enumerate(self.blocks):
+            x, current = self._reorder(x, current, perms[i % len(perms)])
+            x = block(x, torch.gather(xyz, 1, current.unsqueeze(-1).expand(-1, -1, 3)))
+        x, _ = self._reorder(x, current, perms[0])
+        x = x.reshape(b, self.tokens_per_points, n // self.tokens_per_points, -1).amax(dim=2)
+        return self.norm(x)
+
+    @staticmethod
+    def _reorder(x: torch.Tensor, current: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Permute features `x (B, N, C)`, laid out as points `current (B, N)`, into the layout `target`."""
+        position_of = torch.empty_like(current).scatter_(1, current, torch.arange(current.shape[1], device=x.device).expand_as(current))
+        index = torch.gather(position_of, 1, target)
+        return torch.gather(x, 1, index.unsqueeze(-1).expand(-1, -1, x.shape[-1])), target

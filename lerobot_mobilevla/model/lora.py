@@ -1,0 +1,39 @@
+"""LoRA on the LLM of a `MobileVLAModel` through peft."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from .config import LoraSettings
+
+if TYPE_CHECKING:
+    from .vla import MobileVLAModel
+
+
+def apply_lora(model: MobileVLAModel, settings: dict[str, Any] | LoraSettings | None = None) -> MobileVLAModel:
+    """Wrap `model.llm` in a peft `PeftModel` with LoRA adapters (in place; returns `model`).
+
+    settings: `LoraSettings` fields (default: `model.config.lora`). Afterwards only the adapters are
+    trainable inside the LLM (its base weights are frozen); the encoders keep the freezing the model
+    config asked for, projectors and the point encoder stay trainable unless frozen there.
+    `model.disable_adapter()` then gives the base model (the GRPO reference). A no-op when
+    `settings.enabled` is false or when the LLM already has adapters.
+    """
+    from peft import LoraConfig, PeftModel, get_peft_model
+
+    if settings is None:
+        settings = model.config.lora
+    if isinstance(settings, dict):
+        settings = LoraSettings(**{**settings, "target_modules": tuple(settings.get("target_modules", LoraSettings.target_modules))})
+    if not settings.enabled or isinstance(model.llm, PeftModel):
+        return model
+    lora_config = LoraConfig(
+        r=settings.r,
+        lora_alpha=settings.alpha,
+        lora_dropout=settings.dropout,
+        target_modules=list(settings.target_modules),
+        bias="none",
+        task_type="CAUSAL_LM",
+    )
+    model.llm = get_peft_model(model.llm, lora_config)
+    return model

@@ -1,0 +1,390 @@
+"""`MobileVLAModel`: RGB/depth/point encoders + projectors + a Llama causal LM, LLaVA style.
+
+Module names follow the LLaVA / VILA (NaVILA) checkpoint layout so that NaVILA weights can be loaded by a
+key mapping later (no mapping code here). NaVILA key -> ours:
+
+- `llm.model.*`, `llm.lm_head.*` (LlamaForCausalLM) -> `llm.model.*`, `llm.lm_head.*` (same; after
+  `apply_lora`, peft nests them as `llm.base_model.model.model.*` with `...q_proj.base_layer.weight`);
+- `vision_tower.vision_tower.vision_model.*` (SigLIP) -> `vision_tower.vision_tower.vision_model.*` (same);
+- `mm_projector.*` -> `mm_projector.*` only for LLaVA's `mlp2x_gelu` (`0.*`, `2.*`). NaVILA's projector is
+  VILA's `mlp_downsample` (2x2 token merge, then LayerNorm/Linear/GELU/Linear at `layers.{1,2,4}`): its
+  input width is 4x ours, so it does not load into our `mlp2x_gelu` as is.
+- Depth Anything V2's `backbone.*` (Dinov2) -> `depth_tower.backbone.*`; its `neck.*`/`head.*` are unused.
+- ours only: `depth_projector.*`, `point_encoder.*`, `point_projector.*` (trained from scratch).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from .config import MobileVLAModelConfig
+from .encoders import DepthTower, PointTransformerEncoder, RGBTower
+from .projector import build_projector
+
+MODALITIES = ("image", "depth", "points")
+_ARGUMENT = {"image": "pixel_values", "depth": "depth_values", "points": "point_values"}
+CONFIG_NAME = "mobilevla_model.json"
+WEIGHTS_NAME = "model.safetensors"
+
+
+def positions_from_mask(attention_mask: torch.Tensor) -> torch.Tensor:
+    """Position ids (B, L) counting only attended tokens (left padding gets position 0)."""
+    return (attention_mask.long().cumsum(-1) - 1).clamp_(min=0)
+
+
+class MobileVLAModel(nn.Module):
+    """The VLA network, free of LeRobot, with the transformers causal-LM call signature.
+
+    Inputs (CONTRACTS.md section 5): `input_ids (B, L)` holding placeholder tokens, `attention_mask (B, L)`,
+    `pixel_values (B, T, 3, H, W)` in [0, 1], `depth_values (B, 1, H, W)` metres, `point_values (B, N, 3)`
+    metres. Each row must hold exactly as many `<image>` / `<depth>` / `<points>` placeholders as the
+    encoder gives tokens (T * tokens_per_image, tokens_per_depth, tokens_per_points), else ValueError.
+    """
+
+    def __init__(
+        self,
+        config: MobileVLAModelConfig,
+        *,
+        llm: nn.Module | None = None,
+        vision_model: nn.Module | None = None,
+        depth_backbone: nn.Module | None = None,
+    ):
+        """Build from `config` with random init (offline). The keyword modules replace the built ones
+        (used by `from_pretrained_components`; their configs must match `config`)."""
+        super().__init__()
+        from transformers import LlamaConfig, LlamaForCausalLM
+
+        self.config = config
+        self.llm = llm if llm is not None else LlamaForCausalLM(LlamaConfig.from_dict(config.llm))
+        self.vision_tower = RGBTower(config.vision, config.tokens_per_image, config.image_size, model=vision_model)
+        self.depth_tower = DepthTower(
+            config.depth, config.tokens_per_depth, config.depth_size, config.max_depth_m, backbone=depth_backbone
+        )
+        self.point_encoder = PointTransformerEncoder(config.points, config.tokens_per_points)
+        width = self.llm.config.hidden_size
+        self.mm_projector = build_projector(self.vision_tower.hidden_size, width, config.projector_type)
+        self.depth_projector = build_projector(self.depth_tower.hidden_size, width, config.projector_type)
+        self.point_projector = build_projector(self.point_encoder.hidden_size, width, config.projector_type)
+        self._frozen = {
+            "vision_tower": config.freeze_vision_tower,
+            "depth_tower": config.freeze_depth_tower,
+            "point_encoder": config.freeze_point_encoder,
+            "llm": config.freeze_llm,
+        }
+        for name, frozen in self._frozen.items():
+            if frozen:
+                getattr(self, name).requires_grad_(False)
+        self.train(False)
+
+    # ----------------------------------------------------------------------------------------- building
+    @classmethod
+    def from_pretrained_components(cls, config: MobileVLAModelConfig) -> MobileVLAModel:
+        """Load the components named in `config.pretrained` (hub ids or local dirs in the same layout):
+        `llm` (LlamaForCausalLM), `vision_tower` (SiglipVisionModel), `depth_tower`
+        (DepthAnythingForDepthEstimation, its backbone kept). Safetensors only, no remote code. The
+        returned model's config holds the loaded sub-configs, so `MobileVLAModel(model.config)` rebuilds
+        the same architecture offline (then load a state dict)."""
+        from transformers import DepthAnythingForDepthEstimation, LlamaForCausalLM, SiglipVisionModel
+
+        def load(kind: type, name: str) -> nn.Module | None:
+            spec = config.pretrained.get(name)
+            if not spec:
+                return None
+            if "repo" not in spec:
+                raise ValueError(f"config.pretrained[{name!r}] must be {{'repo': ..., 'subfolder': ...}}, got {spec}")
+            kwargs = {"subfolder": spec["subfolder"]} if spec.get("subfolder") else {}
+            return kind.from_pretrained(spec["repo"], use_safetensors=True, trust_remote_code=False, **kwargs)
+
+        llm = load(LlamaForCausalLM, "llm")
+        vision = load(SiglipVisionModel, "vision_tower")
+        depth = load(DepthAnythingForDepthEstimation, "depth_tower")
+        updates: dict[str, Any] = {}
+        if llm is not None:
+            updates["llm"] = llm.config.to_dict()
+        if vision is not None:
+            updates["vision"] = vision.config.to_dict()
+        if depth is not None:
+            updates["depth"] = depth.config.to_dict()
+        merged = MobileVLAModelConfig.from_dict({**config.to_dict(), **updates})
+        return cls(merged, llm=llm, vision_model=vision, depth_backbone=None if depth is None else depth.backbone)
+
+    def train(self, mode: bool = True) -> MobileVLAModel:
+        """Like `nn.Module.train`, but frozen parts stay in eval mode (no dropout / batch-stat updates)."""
+        super().train(mode)
+        for name, frozen in self._frozen.items():
+            if frozen:
+                getattr(self, name).train(False)
+        return self
+
+    # ------------------------------------------------------------------------------------ save / load
+    def save_pretrained(self, directory: str | Path) -> None:
+        """Write `mobilevla_model.json` (config + whether LoRA is applied) and `model.safetensors`."""
+        from peft import PeftModel
+        from safetensors.torch import save_model
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        meta = {"config": self.config.to_dict(), "lora_applied": isinstance(self.llm, PeftModel)}
+        (directory / CONFIG_NAME).write_text(json.dumps(meta, indent=2))
+        save_model(self, str(directory / WEIGHTS_NAME))
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> MobileVLAModel:
+        """Inverse of `save_pretrained` (offline; strict key match)."""
+        from safetensors.torch import load_model
+
+        from .lora import apply_lora
+
+        directory = Path(directory)
+        for name in (CONFIG_NAME, WEIGHTS_NAME):
+            if not (directory / name).is_file():
+                raise FileNotFoundError(f"{directory}: missing {name} (written by MobileVLAModel.save_pretrained)")
+        meta = json.loads((directory / CONFIG_NAME).read_text())
+        model = cls(MobileVLAModelConfig.from_dict(meta["config"]))
+        if meta.get("lora_applied"):
+            apply_lora(model)
+        load_model(model, str(directory / WEIGHTS_NAME), strict=True)
+        return model
+
+    # --------------------------------------------------------------------------------------- encoding
+    def _run(self, name: str, module: nn.Module, values: torch.Tensor) -> torch.Tensor:
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self._frozen.get(name, False)):
+            return module(values)
+
+    def encode_modality(self, modality: str, values: torch.Tensor) -> torch.Tensor:
+        """Encode and project one modality: -> (B, K, D_llm) with K its number of placeholders."""
+        if modality == "image":
+            return self.mm_projector(self._run("vision_tower", self.vision_tower, values))
+        if modality == "depth":
+            return self.depth_projector(self._run("depth_tower", self.depth_tower, values))
+        if modality == "points":
+            return self.point_projector(self._run("point_encoder", self.point_encoder, values))
+        raise ValueError(f"unknown modality {modality!r}; expected one of {MODALITIES}")
+
+    def _token_id(self, modality: str) -> int:
+        return {"image": self.config.image_token_id, "depth": self.config.depth_token_id,
+                "points": self.config.points_token_id}[modality]
+
+    def embed_inputs(
+        self,
+        input_ids: torch.Tensor,
+        pixel_values: torch.Tensor | None = None,
+        depth_values: torch.Tensor | None = None,
+        point_values: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Token embeddings (B, L, D) with each modality's features written at its placeholders (in order)."""
+        values = {"image": pixel_values, "depth": depth_values, "points": point_values}
+        masks = {m: input_ids == self._token_id(m) for m in MODALITIES}
+        any_placeholder = masks["image"] | masks["depth"] | masks["points"]
+        embeds = self.llm.get_input_embeddings()(input_ids.masked_fill(any_placeholder, self.config.pad_token_id))
+        for modality in MODALITIES:
+            mask, given = masks[modality], values[modality]
+            counts = mask.sum(dim=1)
+            if given is None:
+                if mask.any():
+                    raise ValueError(
+                        f"{modality}: input_ids hold <{modality}> placeholders (per row {counts.tolist()}) "
+                        f"but no {_ARGUMENT[modality]} was given"
+                    )
+                continue
+            if given.shape[0] != input_ids.shape[0]:
+                raise ValueError(
+                    f"{modality}: {_ARGUMENT[modality]} has batch {given.shape[0]}, input_ids has {input_ids.shape[0]}"
+                )
+            features = self.encode_modality(modality, given)
+            expected = features.shape[1]
+            if (counts != expected).any():
+                raise ValueError(
+                    f"{modality}: each row of input_ids must hold {expected} <{modality}> placeholders "
+                    f"(one per feature token of {_ARGUMENT[modality]} {tuple(given.shape)}), got per row {counts.tolist()}"
+                )
+            embeds = embeds.masked_scatter(mask.unsqueeze(-1), features.to(embeds.dtype))
+        return embeds
+
+    # ---------------------------------------------------------------------------------------- forward
+    def forward(
+        self,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor | None = None,
+        labels: torch.Tensor | None = None,
+        pixel_values: torch.Tensor | None = None,
+        depth_values: torch.Tensor | None = None,
+        point_values: torch.Tensor | None = None,
+        position_ids: torch.Tensor | None = None,
+        past_key_values: Any = None,
+        use_cache: bool | None = None,
+        logits_to_keep: int = 0,
+        **kwargs: Any,
+    ):
+        """-> transformers `CausalLMOutputWithPast` (`loss`, `logits (B, L, V)`, `past_key_values`).
+
+        `loss`: next-token cross-entropy averaged over positions whose label is not -100 (transformers'
+        shift: logits at t predict labels at t+1). Position ids count attended tokens only.
+        """
+        if labels is not None and labels.shape != input_ids.shape:
+            raise ValueError(f"labels shape {tuple(labels.shape)} must equal input_ids shape {tuple(input_ids.shape)}")
+        if attention_mask is None:
+            attention_mask = torch.ones_like(input_ids)
+        embeds = self.embed_inputs(input_ids, pixel_values, depth_values, point_values)
+        if position_ids is None:
+            position_ids = positions_from_mask(attention_mask)
+        return self.llm(
+            inputs_embeds=embeds,
+            attention_mask=attention_mask,
+            position_ids=position_ids,
+            labels=labels,
+            past_key_values=past_key_values,
+            use_cache=use_cache,
+            logits_to_keep=logits_to_keep,
+            **kwargs,
+        )
+
+    # ------------------------------------------------------------------------------------- generation
+    @torch.no_grad()
+    def generate(
+        self,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor | None = None,
+        pixel_values: torch.Tensor | None = None,
+        depth_values: torch.Tensor | None = None,
+        point_values: torch.Tensor | None = None,
+        max_new_tokens: int = 96,
+        do_sample: bool = False,
+        temperature: float = 1.0,
+        top_p: float = 1.0,
+        top_k: int = 0,
+        num_return_sequences: int = 1,
+        use_cache: bool = True,
+        eos_token_id: int | None = None,
+        pad_token_id: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Autoregressive decoding -> `(B * num_return_sequences, L + new)` ids: the prompt INCLUDED
+        (CONTRACTS.md section 5), row i*n + j = sample j of prompt i; the completion is `out[:, L:]`.
+
+        Prompts must be left-padded. Greedy unless `do_sample` (then `temperature`, `top_k`, `top_p` via
+        transformers' logits warpers; `generator` makes sampling reproducible). Each row stops after
+        `eos_token_id` (default `config.eos_token_id`, kept in the output); later positions are
+        `pad_token_id`. Decoding ends when all rows have stopped or after `max_new_tokens`.
+        `use_cache=False` recomputes the whole sequence each step (same tokens, slower).
+        """
+        from transformers.generation.logits_process import (
+            LogitsProcessorList,
+            TemperatureLogitsWarper,
+            TopKLogitsWarper,
+            TopPLogitsWarper,
+        )
+
+        if attention_mask is None:
+            attention_mask = torch.ones_like(input_ids)
+        if (attention_mask[:, -1] == 0).any():
+            raise ValueError("generate needs left-padded prompts: attention_mask[:, -1] must be 1 for every row")
+        if num_return_sequences < 1 or max_new_tokens < 1:
+            raise ValueError(f"num_return_sequences and max_new_tokens must be >= 1, got {num_return_sequences}, {max_new_tokens}")
+        eos = self.config.eos_token_id if eos_token_id is None else eos_token_id
+        pad = self.config.pad_token_id if pad_token_id is None else pad_token_id
+        warpers = LogitsProcessorList()
+        if do_sample:
+            if temperature <= 0:
+                raise ValueError(f"temperature must be > 0 when sampling, got {temperature}")
+            if temperature != 1.0:
+                warpers.append(TemperatureLogitsWarper(temperature))
+            if top_k > 0:
+                warpers.append(TopKLogitsWarper(top_k))
+            if top_p < 1.0:
+                warpers.append(TopPLogitsWarper(top_p))
+
+        embeds = self.embed_inputs(input_ids, pixel_values, depth_values, point_values)
+        n = num_return_sequences
+        ids, mask, embeds = (t.repeat_interleave(n, dim=0) for t in (input_ids, attention_mask, embeds))
+        positions = positions_from_mask(mask)
+        out = self.llm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions, use_cache=use_cache, logits_to_keep=1)
+        finished = torch.zeros(ids.shape[0], dtype=torch.bool, device=ids.device)
+        new_tokens: list[torch.Tensor] = []
+        embed_tokens = self.llm.get_input_embeddings()
+        for step in range(max_new_tokens):
+            logits = out.logits[:, -1].float()
+            if do_sample:
+                scores = warpers(torch.cat([ids, *[t[:, None] for t in new_tokens]], dim=1), logits)
+                token = torch.multinomial(scores.softmax(dim=-1), 1, generator=generator).squeeze(1)
+            else:
+                token = logits.argmax(dim=-1)
+            token = token.masked_fill(finished, pad)
+            new_tokens.append(token)
+            finished |= token == eos
+            if finished.all() or step == max_new_tokens - 1:
+                break
+            mask = torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1)
+            next_position = positions[:, -1:] + 1
+            if use_cache:
+                positions = next_position
+                out = self.llm(input_ids=token[:, None], attention_mask=mask, position_ids=positions,
+                               past_key_values=out.past_key_values, use_cache=True)
+            else:
+                positions = torch.cat([positions, next_position], dim=1)
+                embeds = torch.cat([embeds, embed_tokens(token[:, None])], dim=1)
+                out = self.llm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions, use_cache=False,
+                               logits_to_keep=1)
+        return torch.cat([ids, torch.stack(new_tokens, dim=1)], dim=1)
+
+    def completion_logprobs(
+        self,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor,
+        completion_ids: torch.Tensor,
+        completion_mask: torch.Tensor,
+        pixel_values: torch.Tensor | None = None,
+        depth_values: torch.Tensor | None = None,
+        point_values: torch.Tensor | None = None,
+        temperature: float = 1.0,
+    ) -> torch.Tensor:
+        """Per-token log-probabilities of completions given their prompts -> (B * n, Lc) float32.
+
+        Prompt inputs (B, L) are left-padded; `completion_ids (B * n, Lc)` right-padded with
+        `completion_mask (B * n, Lc)` (1 = real token). With n > 1 each prompt is used for its n consecutive
+        completions (the `generate(num_return_sequences=n)` order). Logits are divided by `temperature`
+        (as GRPO does for the sampling policy); masked positions are 0. Differentiable (no no_grad).
+        """
+        b, lc = input_ids.shape[0], completion_ids.shape[1]
+        if completion_ids.shape[0] % b or completion_mask.shape != completion_ids.shape:
+            raise ValueError(
+                f"completion_ids {tuple(completion_ids.shape)} must be (B * n, Lc) for B={b} prompts, "
+                f"with completion_mask of the same shape (got {tuple(completion_mask.shape)})"
+            )
+        n = completion_ids.shape[0] // b
+        prompt = self.embed_inputs(input_ids, pixel_values, depth_values, point_values).repeat_interleave(n, dim=0)
+        completion_mask = completion_mask.to(attention_mask.dtype)
+        tokens = completion_ids.masked_fill(completion_mask == 0, self.config.pad_token_id)
+        embeds = torch.cat([prompt, self.llm.get_input_embeddings()(tokens)], dim=1)
+        mask = torch.cat([attention_mask.repeat_interleave(n, dim=0), completion_mask], dim=1)
+        logits = self.llm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions_from_mask(mask),
+                          use_cache=False, logits_to_keep=lc + 1).logits[:, :-1]
+        logprobs = torch.log_softmax(logits.float() / temperature, dim=-1)
+        logprobs = logprobs.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+        return logprobs * completion_mask
+
+    # ------------------------------------------------------------------------------------------ LoRA
+    @contextmanager
+    def disable_adapter(self) -> Iterator[None]:
+        """Context manager: run the LLM without its LoRA adapters (the GRPO reference model).
+
+        Only the LLM's adapters are switched off; trainable projectors / point encoder are not reverted.
+        Raises RuntimeError when `apply_lora` was not applied.
+        """
+        from peft import PeftModel
+
+        if not isinstance(self.llm, PeftModel):
+            raise RuntimeError("disable_adapter: the LLM has no LoRA adapter; call apply_lora(model) first")
+        with self.llm.disable_adapter():
+            yield
+
+    def num_parameters(self, trainable_only: bool = False) -> int:
+        """Number of (trainable) parameters, tied weights counted once."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
