@@ -1,0 +1,605 @@
+"""GRPO, the second training stage of MobileVLA-R1 (paper section "Reinforcement Learning").
+
+The whole algorithm in one file, readable top to bottom (cleanrl / nanoGPT style), with TRL 1.16's names
+(`num_generations`, `beta`, `epsilon`, `max_completion_length`, `temperature`, `num_iterations`,
+`scale_rewards`, `loss_type`) and TRL's reward signature `f(prompts, completions, completion_ids, **columns)
+-> list[float | None]`. It works for any model with the transformers causal-LM call signature:
+`model(input_ids, attention_mask, **extras) -> .logits` and `model.generate(input_ids, attention_mask,
+**extras, ...)`, where `extras` are the multimodal tensors (`pixel_values`, `depth_values`, `point_values`,
+leading dim = batch) that TRL's `GRPOTrainer` cannot pass through (REFERENCE section 6).
+
+One step, for `samples_per_step` prompts (B) and `num_generations` responses each (N):
+
+1. `generate_groups`: the B prompts repeated N times, sampled as ONE batch with `temperature`.
+2. `score_completions`: every reward function on the B*N completions -> (B*N, K); weighted sum -> rewards.
+3. `group_advantages`: `advantages = (rewards - group mean) / (group std + 1e-4)` (TRL: unbiased std).
+4. `old_logps` (policy at generation time) and `ref_logps` (the frozen reference: with LoRA the same model
+   with the adapter disabled, no second copy; otherwise a deep-copied frozen model).
+5. `num_iterations` times: `ratio = exp(logps - old_logps)` per completion token, the clipped objective
+   `min(ratio * A, clip(ratio, 1 - epsilon, 1 + epsilon) * A)`, the k3 KL
+   `exp(ref - logps) - (ref - logps) - 1`, `per_token_loss = -(objective - beta * kl)`, reduced by
+   `loss_type`, backward, gradient clipping, one AdamW step.
+
+Loss reduction (`loss_type`, TRL's definitions, single process):
+- "dapo" (TRL's default, ours too): sum of `per_token_loss` over every completion token of the generation
+  batch divided by the number of those tokens (a token-level mean; every token weighs the same).
+- "grpo": the mean over completions of each completion's per-token mean (the original GRPO paper).
+
+Modes. Offline (the paper's): a `PromptSource` yields `PromptBatch`es (model inputs + prompt texts + ground
+truth columns for the rewards), e.g. `FramePromptSource` over a LeRobotDataset with the policy's
+`frames -> PromptBatch` function. Online (MuJoCo rollouts, not built yet): pass another `generate_fn` to
+`train_grpo` that returns `Groups` whose `reward_columns` carry what the episodes measured (success,
+progress, ...) per completion; the reward functions then read those columns. Nothing else changes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import inspect
+import json
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple, Protocol
+
+import torch
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+RewardFunc = Callable[..., list]
+
+LOSS_TYPES = ("dapo", "grpo")
+SCALE_REWARDS = ("group", "batch", "none")
+STD_EPS = 1e-4  # TRL's epsilon in the advantage denominator
+
+
+@dataclass
+class GRPOConfig:
+    """Hyper-parameters of the GRPO stage; defaults follow the paper (section "Implementation details")."""
+
+    # Sampling: "the model generates 8 responses per sample, and 5 samples are used for each optimization step"
+    num_generations: int = 8
+    samples_per_step: int = 5
+    max_steps: int = 1000  # "Training runs for 1K steps"
+    max_completion_length: int = 256  # new tokens per response
+    temperature: float = 1.0
+    top_p: float = 1.0
+    top_k: int = 0  # 0 = off (TRL's default)
+    generation_kwargs: dict[str, Any] = field(default_factory=dict)  # extra `generate` kwargs (TRL's name)
+
+    # Objective: "beta = 0.04, clip_param = 0.2"
+    beta: float = 0.04
+    epsilon: float = 0.2
+    loss_type: str = "dapo"  # see the module docstring
+    scale_rewards: str = "group"  # "group": divide by the group's std; "batch": by the batch std; "none"
+    num_iterations: int = 1  # optimiser steps per generation batch (TRL's mu)
+
+    # Rewards: weights (default 1 each) and switches (False = logged but left out of the total: the ablation)
+    reward_weights: Sequence[float] | None = None
+    reward_switches: Sequence[bool] | None = None
+
+    # Optimiser: "AdamW, learning rate 1e-6"
+    learning_rate: float = 1e-6
+    weight_decay: float = 0.0
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    max_grad_norm: float = 1.0
+    micro_batch_size: int | None = None  # sequences per forward/backward; None = the whole generation batch
+
+    # Bookkeeping
+    seed: int = 0
+    log_path: str | Path | None = None  # JSONL, one line per step
+    log_every: int = 1  # steps between lines printed to stdout
+    save_steps: int = 0  # call save_fn every this many steps (0 = only at the end)
+    progress: bool = True  # tqdm bar
+
+    def __post_init__(self) -> None:
+        if self.loss_type not in LOSS_TYPES:
+            raise ValueError(f"GRPOConfig.loss_type={self.loss_type!r}: expected one of {LOSS_TYPES}")
+        if self.scale_rewards not in SCALE_REWARDS:
+            raise ValueError(f"GRPOConfig.scale_rewards={self.scale_rewards!r}: expected one of {SCALE_REWARDS}")
+        for name in ("num_generations", "samples_per_step", "max_completion_length", "num_iterations"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"GRPOConfig.{name}={getattr(self, name)!r}: expected an integer >= 1")
+        if self.num_generations < 2:
+            raise ValueError(
+                f"GRPOConfig.num_generations={self.num_generations}: a group needs at least 2 responses "
+                "for a group-relative advantage"
+            )
+        if self.temperature <= 0:
+            raise ValueError(f"GRPOConfig.temperature={self.temperature!r}: expected > 0 (sampling)")
+        if not 0 <= self.epsilon < 1:
+            raise ValueError(f"GRPOConfig.epsilon={self.epsilon!r}: expected 0 <= epsilon < 1")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Data: what the loop reads (offline mode)
+# ----------------------------------------------------------------------------------------------------------
+
+
+class PromptBatch(NamedTuple):
+    """B prompts as model inputs, their texts, and the ground truth the rewards read.
+
+    model_inputs: `input_ids` (B, P) long, LEFT-padded; `attention_mask` (B, P); any extra tensors with a
+        leading batch dim B (`pixel_values` (B, T, 3, H, W), `depth_values` (B, 1, H, W) metres,
+        `point_values` (B, N, 3) metres) passed to `model(...)` and `model.generate(...)` as they are.
+    prompts: B prompt texts (for the reward functions' `prompts` argument).
+    reward_columns: column name -> list of B values (e.g. `velocity` [vx, vy, wz], `action` label).
+    """
+
+    model_inputs: dict[str, Tensor]
+    prompts: list[str]
+    reward_columns: dict[str, list]
+
+
+class PromptSource(Protocol):
+    """An endless iterable of `PromptBatch`es of `samples_per_step` prompts each."""
+
+    def __iter__(self) -> Iterator[PromptBatch]: ...
+
+
+class FramePromptSource:
+    """Endless shuffled batches from a map-style dataset (a LeRobotDataset, a list of dicts, ...).
+
+    `to_batch(items) -> PromptBatch` turns `samples_per_step` items into model inputs (for LeRobot frames:
+    the policy's preprocessing; for text rows: `text_prompt_batcher`). `indices` restricts sampling to a
+    subset (e.g. the frames that carry a step-level CoT row). Each epoch is a fresh permutation from `seed`.
+    """
+
+    def __init__(
+        self,
+        dataset: Any,
+        to_batch: Callable[[list], PromptBatch],
+        samples_per_step: int,
+        seed: int = 0,
+        indices: Sequence[int] | None = None,
+    ) -> None:
+        self.indices = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
+        if not self.indices:
+            raise ValueError("FramePromptSource: the dataset (or `indices`) is empty; nothing to sample prompts from")
+        if samples_per_step < 1:
+            raise ValueError(f"FramePromptSource: samples_per_step={samples_per_step}, expected >= 1")
+        self.dataset, self.to_batch, self.samples_per_step = dataset, to_batch, samples_per_step
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __iter__(self) -> Iterator[PromptBatch]:
+        order: list[int] = []
+        while True:
+            while len(order) < self.samples_per_step:
+                order += [self.indices[i] for i in torch.randperm(len(self.indices), generator=self.generator)]
+            picked, order = order[: self.samples_per_step], order[self.samples_per_step :]
+            yield self.to_batch([self.dataset[i] for i in picked])
+
+
+def text_prompt_batcher(tokenizer: Any, prompt_key: str = "prompt") -> Callable[[list[dict]], PromptBatch]:
+    """`to_batch` for text-only rows `{"prompt": str, <column>: value, ...}`: left-padded token ids.
+
+    Every other key of the rows becomes a reward column. The tokenizer must have a pad (or eos) token.
+    """
+
+    def to_batch(rows: list[dict]) -> PromptBatch:
+        for row in rows:
+            if not isinstance(row.get(prompt_key), str):
+                raise ValueError(f"text_prompt_batcher: row {row!r} has no string {prompt_key!r} field")
+        prompts = [row[prompt_key] for row in rows]
+        encoded = tokenizer(prompts, padding=True, padding_side="left", return_tensors="pt")
+        columns = {key: [row.get(key) for row in rows] for key in rows[0] if key != prompt_key}
+        inputs = {"input_ids": encoded["input_ids"], "attention_mask": encoded["attention_mask"]}
+        return PromptBatch(inputs, prompts, columns)
+
+    return to_batch
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The math: pure functions on tensors (tested against hand-computed values)
+# ----------------------------------------------------------------------------------------------------------
+
+
+def group_advantages(
+    rewards: Tensor, num_generations: int, scale_rewards: str = "group", eps: float = STD_EPS
+) -> tuple[Tensor, Tensor]:
+    """Group-relative advantages, as TRL computes them.
+
+    rewards: (B*N,) float, the N responses of a prompt contiguous; NaN = unscorable (advantage 0, left out
+    of the group's mean and std). Returns `(advantages (B*N,), std (B*N,))` where
+    `advantages = (r - group mean) / (std + eps)` and std is the unbiased std of the group
+    ("group"), of the whole batch ("batch"), or not applied ("none"; std still returned for logging).
+    """
+    if rewards.dim() != 1 or rewards.numel() % num_generations:
+        raise ValueError(
+            f"group_advantages: rewards of shape {tuple(rewards.shape)} is not (B * num_generations,) "
+            f"with num_generations={num_generations}"
+        )
+    grouped = rewards.view(-1, num_generations)
+    mean = torch.nanmean(grouped, dim=1, keepdim=True)
+    group_std = _nanstd(grouped, dim=1).expand_as(grouped).reshape(-1)
+    advantages = (grouped - mean).reshape(-1)
+    std = _nanstd(rewards, dim=0).expand_as(rewards) if scale_rewards == "batch" else group_std
+    if scale_rewards != "none":
+        advantages = advantages / (std + eps)
+    return torch.nan_to_num(advantages, nan=0.0), std
+
+
+def _nanstd(x: Tensor, dim: int) -> Tensor:
+    """Unbiased standard deviation along `dim` ignoring NaNs (keepdim); 0 where fewer than 2 values."""
+    count = (~torch.isnan(x)).sum(dim=dim, keepdim=True)
+    mean = torch.nanmean(x, dim=dim, keepdim=True)
+    sq = torch.nansum((x - mean) ** 2, dim=dim, keepdim=True)
+    return torch.where(count > 1, (sq / (count - 1).clamp(min=1)).sqrt(), torch.zeros_like(sq))
+
+
+def per_token_kl(logps: Tensor, ref_logps: Tensor) -> Tensor:
+    """k3 estimator of KL(pi_theta || pi_ref) per token: `exp(ref - logp) - (ref - logp) - 1` (>= 0)."""
+    delta = ref_logps - logps
+    return torch.exp(delta) - delta - 1
+
+
+def clipped_objective(logps: Tensor, old_logps: Tensor, advantages: Tensor, epsilon: float) -> tuple[Tensor, Tensor]:
+    """PPO/GRPO clipped surrogate per token: `min(ratio * A, clip(ratio, 1-eps, 1+eps) * A)`.
+
+    logps, old_logps: (B, C) log-probs of the completion tokens; advantages: (B,) one per completion.
+    Returns `(objective (B, C), ratio (B, C))`.
+    """
+    ratio = torch.exp(logps - old_logps)
+    adv = advantages.unsqueeze(1)
+    objective = torch.min(ratio * adv, torch.clamp(ratio, 1 - epsilon, 1 + epsilon) * adv)
+    return objective, ratio
+
+
+def grpo_loss(
+    logps: Tensor,
+    old_logps: Tensor,
+    ref_logps: Tensor | None,
+    advantages: Tensor,
+    mask: Tensor,
+    epsilon: float,
+    beta: float,
+    loss_type: str = "dapo",
+    normalizer: float | None = None,
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """The GRPO loss of (a micro-batch of) completions and its per-token statistics.
+
+    logps, old_logps, ref_logps: (B, C); advantages: (B,); mask: (B, C), 1 on completion tokens up to and
+    including the first EOS. `per_token_loss = -(clipped objective - beta * kl)`, reduced by `loss_type`:
+    "dapo" sums the masked tokens and divides by `normalizer` (default: this batch's token count);
+    "grpo" sums each completion's token mean and divides by `normalizer` (default: this batch's size).
+    With micro-batches, pass the whole generation batch's count as `normalizer` so gradients add up to it.
+    Returns `(loss, stats)`; stats are detached masked sums: "kl", "clipped", "tokens".
+    """
+    mask = mask.to(logps.dtype)
+    objective, ratio = clipped_objective(logps, old_logps, advantages, epsilon)
+    per_token_loss = -objective
+    kl = per_token_kl(logps, ref_logps) if ref_logps is not None and beta != 0.0 else torch.zeros_like(logps)
+    per_token_loss = per_token_loss + beta * kl
+    if loss_type == "dapo":
+        loss = (per_token_loss * mask).sum() / (normalizer if normalizer is not None else mask.sum().clamp(min=1.0))
+    elif loss_type == "grpo":
+        per_sequence = (per_token_loss * mask).sum(-1) / mask.sum(-1).clamp(min=1.0)
+        loss = per_sequence.sum() / (normalizer if normalizer is not None else logps.shape[0])
+    else:
+        raise ValueError(f"grpo_loss: loss_type={loss_type!r}, expected one of {LOSS_TYPES}")
+    adv = advantages.unsqueeze(1)
+    clipped = ((ratio < 1 - epsilon) & (adv < 0)) | ((ratio > 1 + epsilon) & (adv > 0))  # TRL's region clip
+    stats = {
+        "kl": (kl * mask).sum().detach(),
+        "clipped": (clipped.to(mask.dtype) * mask).sum().detach(),
+        "tokens": mask.sum().detach(),
+    }
+    return loss, stats
+
+
+def completion_mask(completion_ids: Tensor, eos_token_ids: Sequence[int]) -> Tensor:
+    """(B, C) long: 1 up to and including each row's first EOS token, 0 after it (all 1 if no EOS)."""
+    is_eos = torch.isin(completion_ids, torch.tensor(list(eos_token_ids), device=completion_ids.device))
+    first_eos = torch.where(is_eos.any(dim=1), is_eos.int().argmax(dim=1), completion_ids.shape[1])
+    positions = torch.arange(completion_ids.shape[1], device=completion_ids.device)
+    return (positions.unsqueeze(0) <= first_eos.unsqueeze(1)).long()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The model side: log-probs, the reference, generation, rewards
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _accepts_logits_to_keep(model: nn.Module) -> bool:
+    """Whether the (base) model's forward takes `logits_to_keep` (transformers causal LMs do)."""
+    base = model.get_base_model() if hasattr(model, "get_base_model") else model
+    return "logits_to_keep" in inspect.signature(base.forward).parameters
+
+
+def token_logps(
+    model: nn.Module,
+    input_ids: Tensor,
+    attention_mask: Tensor,
+    extras: dict[str, Tensor],
+    num_completion_tokens: int,
+    temperature: float,
+    logits_to_keep: bool = False,
+) -> Tensor:
+    """Log-probs (B, C) of the last C tokens of `input_ids` (B, P + C) under `model`, logits / temperature.
+
+    Matches the sampling distribution (TRL divides by the temperature too). `logits_to_keep` asks the model
+    for the last C + 1 positions only (saves the LM head over the prompt).
+    """
+    kwargs = {"logits_to_keep": num_completion_tokens + 1} if logits_to_keep else {}
+    logits = model(input_ids=input_ids, attention_mask=attention_mask, **extras, **kwargs).logits
+    logits = logits[:, -(num_completion_tokens + 1) : -1].float() / temperature
+    targets = input_ids[:, -num_completion_tokens:]
+    return torch.gather(logits, -1, targets.unsqueeze(-1)).squeeze(-1) - torch.logsumexp(logits, dim=-1)
+
+
+class Reference:
+    """The frozen reference policy pi_ref (the SFT model).
+
+    A peft model: the same weights with the adapter disabled (`disable_adapter()`), no second copy.
+    Any other model: a deep copy, frozen, made at construction (before any update).
+    """
+
+    def __init__(self, model: nn.Module) -> None:
+        self.uses_adapter = hasattr(model, "disable_adapter")
+        self.frozen = None if self.uses_adapter else copy.deepcopy(model).requires_grad_(False)
+
+    def context(self, model: nn.Module) -> tuple[nn.Module, contextlib.AbstractContextManager]:
+        """`(module to call, context to call it in)` that computes the reference's outputs."""
+        if self.uses_adapter:
+            return model, model.disable_adapter()
+        self.frozen.train(model.training)
+        return self.frozen, contextlib.nullcontext()
+
+
+class Groups(NamedTuple):
+    """B prompts x N responses, flattened to B*N rows, the N responses of a prompt contiguous.
+
+    prompt_ids, prompt_mask: (B*N, P); completion_ids, completion_mask: (B*N, C); extras: the prompt
+    batch's extra tensors repeated to B*N rows; prompts, completions: B*N texts; reward_columns: name ->
+    B*N values.
+    """
+
+    prompt_ids: Tensor
+    prompt_mask: Tensor
+    completion_ids: Tensor
+    completion_mask: Tensor
+    extras: dict[str, Tensor]
+    prompts: list[str]
+    completions: list[str]
+    reward_columns: dict[str, list]
+
+
+def eos_token_ids(tokenizer: Any) -> list[int]:
+    """The token ids that end a completion: the tokenizer's EOS (error if it has none)."""
+    if tokenizer.eos_token_id is None:
+        raise ValueError(f"{type(tokenizer).__name__} has no eos_token; GRPO needs one to end completions")
+    return [int(tokenizer.eos_token_id)]
+
+
+@torch.no_grad()
+def generate_groups(model: nn.Module, tokenizer: Any, batch: PromptBatch, cfg: GRPOConfig) -> Groups:
+    """Sample `num_generations` responses for each prompt of `batch`, all B*N in ONE `generate` call."""
+    n = cfg.num_generations
+    inputs = {key: value.repeat_interleave(n, dim=0) for key, value in batch.model_inputs.items()}
+    prompt_ids, prompt_mask = inputs.pop("input_ids"), inputs.pop("attention_mask")
+    if prompt_mask.shape[1] and bool((prompt_mask[:, -1] == 0).any()):
+        raise ValueError("PromptBatch.model_inputs['input_ids'] must be LEFT-padded (attention_mask[:, -1] has 0)")
+    eos = eos_token_ids(tokenizer)
+    pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else eos[0]
+    was_training = model.training
+    model.eval()
+    output = model.generate(
+        input_ids=prompt_ids,
+        attention_mask=prompt_mask,
+        **inputs,
+        do_sample=True,
+        temperature=cfg.temperature,
+        top_p=cfg.top_p,
+        top_k=cfg.top_k,
+        max_new_tokens=cfg.max_completion_length,
+        pad_token_id=pad,
+        eos_token_id=eos,
+        **cfg.generation_kwargs,
+    )
+    model.train(was_training)
+    completion_ids = output[:, prompt_ids.shape[1] :]
+    mask = completion_mask(completion_ids, eos)
+    completions = tokenizer.batch_decode(completion_ids * mask + pad * (1 - mask), skip_special_tokens=True)
+    columns = {key: [v for v in values for _ in range(n)] for key, values in batch.reward_columns.items()}
+    prompts = [p for p in batch.prompts for _ in range(n)]
+    return Groups(prompt_ids, prompt_mask, completion_ids, mask, inputs, prompts, completions, columns)
+
+
+def score_completions(reward_funcs: Sequence[RewardFunc], groups: Groups) -> Tensor:
+    """(B*N, K) float rewards, one column per function; `None` -> NaN. Rejects malformed outputs."""
+    n_rows = len(groups.completions)
+    ids = [row[mask.bool()].tolist() for row, mask in zip(groups.completion_ids, groups.completion_mask)]
+    columns = []
+    for func in reward_funcs:
+        values = func(prompts=groups.prompts, completions=groups.completions, completion_ids=ids, **groups.reward_columns)
+        if not isinstance(values, (list, tuple)) or len(values) != n_rows:
+            got = f"{type(values).__name__} of length {len(values)}" if hasattr(values, "__len__") else repr(values)
+            raise ValueError(f"reward function {_name(func)} returned {got}; expected a list of {n_rows} floats")
+        try:
+            column = [math.nan if v is None else float(v) for v in values]
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"reward function {_name(func)} returned a non-number: {exc}") from exc
+        if any(math.isinf(v) for v in column):
+            raise ValueError(f"reward function {_name(func)} returned an infinite reward")
+        columns.append(column)
+    return torch.tensor(columns, dtype=torch.float32).T.reshape(n_rows, len(reward_funcs))
+
+
+def _name(func: Callable) -> str:
+    return getattr(func, "__name__", type(func).__name__)
+
+
+def effective_reward_weights(cfg: GRPOConfig, n_funcs: int) -> Tensor:
+    """(K,) weight per reward function: `reward_weights` (default 1) times `reward_switches` (default on)."""
+    weights = [1.0] * n_funcs if cfg.reward_weights is None else [float(w) for w in cfg.reward_weights]
+    switches = [True] * n_funcs if cfg.reward_switches is None else [bool(s) for s in cfg.reward_switches]
+    if len(weights) != n_funcs or len(switches) != n_funcs:
+        raise ValueError(
+            f"GRPOConfig: {n_funcs} reward functions but {len(weights)} reward_weights and "
+            f"{len(switches)} reward_switches"
+        )
+    return torch.tensor([w if s else 0.0 for w, s in zip(weights, switches)], dtype=torch.float32)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The loop
+# ----------------------------------------------------------------------------------------------------------
+
+
+def train_grpo(
+    model: nn.Module,
+    tokenizer: Any,
+    prompt_source: PromptSource,
+    reward_funcs: Sequence[RewardFunc],
+    cfg: GRPOConfig,
+    save_fn: Callable[[int], None] | None = None,
+    generate_fn: Callable[[nn.Module, Any, PromptBatch, GRPOConfig], Groups] = generate_groups,
+) -> list[dict[str, float]]:
+    """Run `cfg.max_steps` GRPO steps on `model` in place; returns the per-step logs (also JSONL / stdout).
+
+    model: trainable parameters = those with `requires_grad` (the LoRA adapter for a peft model).
+    save_fn(step): called every `cfg.save_steps` steps and after the last one (the policy wrapper saves a
+    LeRobot `pretrained_model` directory). generate_fn: the group sampler (the hook for online rollouts).
+    """
+    if not reward_funcs:
+        raise ValueError("train_grpo: reward_funcs is empty; GRPO needs at least one reward function")
+    torch.manual_seed(cfg.seed)
+    weights = effective_reward_weights(cfg, len(reward_funcs))
+    reward_names = [_name(f) for f in reward_funcs]
+    params = [p for p in model.parameters() if p.requires_grad]
+    if not params:
+        raise ValueError("train_grpo: the model has no parameter with requires_grad=True")
+    optimizer = torch.optim.AdamW(
+        params, lr=cfg.learning_rate, betas=cfg.adam_betas, weight_decay=cfg.weight_decay
+    )
+    reference = Reference(model) if cfg.beta != 0.0 else None
+    keep_logits = _accepts_logits_to_keep(model)
+    log_file = _open_log(cfg.log_path)
+    batches = iter(prompt_source)
+    history: list[dict[str, float]] = []
+    model.train()
+
+    for step in (bar := tqdm(range(1, cfg.max_steps + 1), desc="GRPO", disable=not cfg.progress)):
+        t0 = time.perf_counter()
+
+        # 1-2. N responses per prompt in one batch, then every reward function on every response
+        groups = generate_fn(model, tokenizer, next(batches), cfg)
+        rewards_per_func = score_completions(reward_funcs, groups)  # (B*N, K)
+        rewards = (rewards_per_func * weights).nansum(dim=1)
+        rewards[torch.isnan(rewards_per_func).all(dim=1)] = math.nan  # unscorable: advantage 0
+
+        # 3. group-relative advantages
+        advantages, reward_std = group_advantages(rewards, cfg.num_generations, cfg.scale_rewards)
+
+        # 4. old (generation-time) and reference log-probs, no gradient
+        input_ids = torch.cat([groups.prompt_ids, groups.completion_ids], dim=1)
+        attention_mask = torch.cat([groups.prompt_mask, groups.completion_mask], dim=1)
+        mask = groups.completion_mask
+        n_tokens = groups.completion_ids.shape[1]
+        chunks = _chunks(input_ids.shape[0], cfg.micro_batch_size)
+
+        def logps_of(module: nn.Module, rows: slice) -> Tensor:
+            extras = {key: value[rows] for key, value in groups.extras.items()}
+            return token_logps(
+                module, input_ids[rows], attention_mask[rows], extras, n_tokens, cfg.temperature, keep_logits
+            )
+
+        with torch.no_grad():
+            old_logps = torch.cat([logps_of(model, r) for r in chunks]) if cfg.num_iterations > 1 else None
+            ref_logps = None
+            if reference is not None:
+                ref_module, ref_context = reference.context(model)
+                with ref_context:
+                    ref_logps = torch.cat([logps_of(ref_module, r) for r in chunks])
+
+        # 5. num_iterations clipped-objective updates on this generation batch
+        normalizer = float(mask.sum().clamp(min=1)) if cfg.loss_type == "dapo" else float(mask.shape[0])
+        totals = {"loss": 0.0, "kl": 0.0, "clipped": 0.0, "grad_norm": 0.0}
+        for _ in range(cfg.num_iterations):
+            optimizer.zero_grad(set_to_none=True)
+            sums = {"kl": 0.0, "clipped": 0.0, "tokens": 0.0}
+            for rows in chunks:
+                logps = logps_of(model, rows)
+                old = logps.detach() if old_logps is None else old_logps[rows]
+                ref = None if ref_logps is None else ref_logps[rows]
+                loss, stats = grpo_loss(
+                    logps, old, ref, advantages[rows], mask[rows], cfg.epsilon, cfg.beta, cfg.loss_type, normalizer
+                )
+                loss.backward()
+                totals["loss"] += loss.item() / cfg.num_iterations
+                for key in sums:
+                    sums[key] += stats[key].item()
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            optimizer.step()
+            totals["kl"] += sums["kl"] / max(sums["tokens"], 1.0) / cfg.num_iterations
+            totals["clipped"] += sums["clipped"] / max(sums["tokens"], 1.0) / cfg.num_iterations
+            totals["grad_norm"] += float(grad_norm) / cfg.num_iterations
+
+        # logs
+        record = {"step": step}
+        for k, name in enumerate(reward_names):
+            record[f"rewards/{name}"] = _nanmean(rewards_per_func[:, k])
+        record.update(
+            reward=_nanmean(rewards),
+            reward_std=_nanmean(reward_std),
+            frac_reward_zero_std=_zero_std_share(rewards, cfg.num_generations),
+            kl=totals["kl"],
+            clip_ratio=totals["clipped"],
+            completion_length=float(mask.sum(dim=1).float().mean()),
+            loss=totals["loss"],
+            grad_norm=totals["grad_norm"],
+            step_time_s=time.perf_counter() - t0,
+        )
+        history.append(record)
+        _write_log(log_file, record, bar, step, cfg.log_every)
+        if save_fn is not None and ((cfg.save_steps and step % cfg.save_steps == 0) or step == cfg.max_steps):
+            save_fn(step)
+
+    if log_file is not None:
+        log_file.close()
+    return history
+
+
+def _chunks(n_rows: int, size: int | None) -> list[slice]:
+    size = n_rows if not size else size
+    return [slice(start, min(start + size, n_rows)) for start in range(0, n_rows, size)]
+
+
+def _nanmean(x: Tensor) -> float:
+    value = torch.nanmean(x.float()).item()
+    return 0.0 if math.isnan(value) else value
+
+
+def _zero_std_share(rewards: Tensor, num_generations: int) -> float:
+    """Share of groups whose rewards are all equal (no learning signal), as TRL's `frac_reward_zero_std`."""
+    group_std = _nanstd(rewards.view(-1, num_generations), dim=1)
+    return float(torch.isclose(group_std, torch.zeros_like(group_std)).float().mean())
+
+
+def _open_log(path: str | Path | None):
+    if path is None:
+        return None
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path.open("a", encoding="utf-8")
+
+
+def _write_log(log_file, record: dict, bar, step: int, log_every: int) -> None:
+    if log_file is not None:
+        log_file.write(json.dumps(record) + "\n")
+        log_file.flush()
+    bar.set_postfix(reward=f"{record['reward']:.3f}", kl=f"{record['kl']:.4f}")
+    if log_every and step % log_every == 0:
+        tqdm.write(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()))
+
+
+def config_to_dict(cfg: GRPOConfig) -> dict[str, Any]:
+    """The config as a JSON-able dict (for checkpoints and model cards)."""
+    out = asdict(cfg)
+    out["log_path"] = None if cfg.log_path is None else str(cfg.log_path)
+    for key in ("reward_weights", "reward_switches", "adam_betas"):
+        out[key] = None if out[key] is None else list(out[key])
+    return out

@@ -1,0 +1,38 @@
+"""Shared pieces for the GRPO tests: the project's tiny tokenizer and a tiny random-init Llama."""
+
+import pytest
+import torch
+from peft import LoraConfig, get_peft_model
+from transformers import LlamaConfig, LlamaForCausalLM
+
+from lerobot_mobilevla.model.tokenizer import load_tiny_tokenizer
+
+LORA_TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+
+
+@pytest.fixture(scope="session")
+def tokenizer():
+    return load_tiny_tokenizer()
+
+
+def tiny_llama(tokenizer, seed: int = 0, initializer_range: float = 0.2) -> LlamaForCausalLM:
+    """A 2-layer, 32-wide Llama over the tiny vocabulary (random init; a wide init so LoRA can steer it)."""
+    torch.manual_seed(seed)
+    config = LlamaConfig(
+        vocab_size=len(tokenizer),
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=2,
+        max_position_embeddings=256,
+        initializer_range=initializer_range,
+        pad_token_id=tokenizer.pad_token_id,
+        bos_token_id=tokenizer.bos_token_id,
+        eos_token_id=tokenizer.eos_token_id,
+    )
+    return LlamaForCausalLM(config)
+
+
+def with_lora(model, r: int = 8):
+    return get_peft_model(model, LoraConfig(r=r, lora_alpha=2 * r, target_modules=LORA_TARGETS, task_type="CAUSAL_LM"))
