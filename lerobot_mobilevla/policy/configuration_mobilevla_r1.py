@@ -1,0 +1,219 @@
+"""`MobileVLAR1Config`, registered as `--policy.type=mobilevla_r1`.
+
+The defaults are the `tiny` preset (random init, a few million parameters, the shipped tokenizer), so
+`lerobot-train --policy.type=mobilevla_r1` trains offline on a CPU with no other policy flag.
+`--policy.preset=paper` names the real components of the paper (NaVILA's Llama-3-8B + SigLIP, Depth
+Anything V2, LoRA r=16) for users who are online. The resolved network is cached in the config
+(`model`), so a saved checkpoint rebuilds offline (as LeRobot's `eo1` does with its VLM config).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
+from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
+
+from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits
+
+PRESETS = ("tiny", "paper")
+ACTION_DIM = 4  # [vx, vy, wz, action_id]: docs/CONTRACTS.md section 2
+
+
+@PreTrainedConfig.register_subclass("mobilevla_r1")
+@dataclass
+class MobileVLAR1Config(PreTrainedConfig):
+    # --- Network (paper section 3.1) -------------------------------------------------------------
+    # "tiny": offline random init for CPU runs and tests; "paper": NaVILA-8B + Depth Anything V2 (online).
+    preset: str = "tiny"
+    # Resolved `MobileVLAModelConfig.to_dict()`; filled from `preset` when empty. Cached so that a
+    # checkpoint rebuilds without the network.
+    model: dict | None = None
+    # Tokenizer: None = the shipped tiny tokenizer (tiny preset) or the preset's hub id; a checkpoint
+    # directory's own tokenizer files always win when loading with `from_pretrained`.
+    tokenizer_name_or_path: str | None = None
+    # Past RGB frames given to the model (NaVILA uses 8; the tiny preset 1). Frames are 1/fps apart.
+    num_frames: int = 1
+    # Load the real pretrained components named by the preset when training from scratch (needs network).
+    init_from_pretrained_components: bool = False
+
+    # --- Inputs (docs/CONTRACTS.md section 3) ---------------------------------------------------
+    # Which visual features are RGB and depth: None = found from the features (3 channels = RGB,
+    # 1 channel = depth, LeRobot's depth convention).
+    rgb_key: str | None = None
+    depth_key: str | None = None
+    points_key: str = "observation.points"
+    # Unit of the depth map as it reaches the policy: LeRobot decodes depth videos in "mm" by default
+    # (`--dataset.depth_output_unit`); "m" for metres. Non-finite depth is treated as "no return" (0).
+    depth_unit: str = "mm"
+    # Pinhole intrinsics of the depth camera at the depth map's size {fx, fy, cx, cy}; taken from the
+    # dataset's depth feature info (camera.fx ...) when training; else from `camera_fovy_deg`.
+    camera_intrinsics: dict | None = None
+    camera_fovy_deg: float = 90.0
+    # Optical centre of the depth camera in the robot frame (x forward, y left, z up; metres), looking
+    # along +x; from the dataset's depth feature info (camera.x, camera.y, camera.z) when present.
+    camera_in_robot_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    # Depth -> point cloud (Open3D): voxel down-sampling, then farthest point sampling to the model's N.
+    voxel_size_m: float = 0.05
+    max_depth_m: float = 10.0
+
+    # --- CoT contract (paper section 3.2; lerobot_mobilevla/cot.py) ----------------------------
+    actions: list[str] = field(default_factory=lambda: list(DEFAULT_ACTIONS))
+    max_vx: float = VelocityLimits.vx
+    max_vy: float = VelocityLimits.vy
+    max_wz: float = VelocityLimits.wz
+    # Recipe rendering the dataset's CoT language rows into the training target: a name of
+    # policy_configs/recipes/<name>.yaml or a path. Frames without CoT rows train on the canonical
+    # answer built from their `action` with an empty think.
+    recipe: str = "mobilevla_cot"
+    max_target_tokens: int = 160
+
+    # --- Decoding and control ---------------------------------------------------------------------
+    max_new_tokens: int = 160
+    do_sample: bool = False  # greedy by default
+    temperature: float = 1.0
+    top_p: float = 1.0
+    use_cache: bool = True
+    # A decision is held for `n_action_steps` control steps, or for the duration a NaVILA primitive
+    # carries (duration_s * control_fps steps).
+    n_action_steps: int = 1
+    control_fps: float = 10.0
+
+    # --- Fine-tuning (paper section 4.1: LoRA r=16, alpha=32 on attention and MLP projections) -------
+    # None = the preset's choice: tiny trains its random LLM fully, paper uses LoRA.
+    use_lora: bool | None = None
+    lora_r: int = 16
+    lora_alpha: int = 32
+    lora_dropout: float = 0.05
+    lora_target_modules: list[str] = field(
+        default_factory=lambda: ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+    )
+    freeze_vision_tower: bool = True
+    freeze_depth_tower: bool = True
+
+    # --- Optimisation (paper section 4.1: AdamW, lr 2e-4, cosine) -----------------------------------
+    optimizer_lr: float = 2e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 0.0
+    optimizer_grad_clip_norm: float = 1.0
+    scheduler_warmup_steps: int = 20
+    scheduler_decay_steps: int = 20_000
+    scheduler_decay_lr: float = 2e-5
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            # The command is written as text: it must stay in its own units.
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.preset not in PRESETS:
+            raise ValueError(f"--policy.preset={self.preset!r}: expected one of {list(PRESETS)}")
+        if self.depth_unit not in ("mm", "m"):
+            raise ValueError(f"--policy.depth_unit={self.depth_unit!r}: expected 'mm' or 'm'")
+        if self.num_frames < 1:
+            raise ValueError(f"--policy.num_frames={self.num_frames}: expected at least 1")
+        if self.n_action_steps < 1:
+            raise ValueError(f"--policy.n_action_steps={self.n_action_steps}: expected at least 1")
+        if "stop" not in self.actions:
+            raise ValueError(f"--policy.actions={self.actions}: the vocabulary must contain 'stop' (the safe command)")
+        if self.model is None:
+            from lerobot_mobilevla.model.config import paper, tiny
+
+            preset = {"tiny": tiny, "paper": paper}[self.preset]()
+            self.model = preset.to_dict()
+        if self.use_lora is None:
+            self.use_lora = self.preset == "paper"
+
+    # --- LeRobot interface -------------------------------------------------------------------------
+    @property
+    def limits(self) -> VelocityLimits:
+        return VelocityLimits(self.max_vx, self.max_vy, self.max_wz)
+
+    @property
+    def observation_delta_indices(self) -> list[int] | None:
+        # Past RGB frames: t-(T-1) ... t (LeRobot applies the same offsets to every observation key).
+        return list(range(1 - self.num_frames, 1)) if self.num_frames > 1 else None
+
+    @property
+    def action_delta_indices(self) -> None:
+        return None
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+        )
+
+    def _visual_keys(self) -> dict[str, PolicyFeature]:
+        return {k: f for k, f in (self.input_features or {}).items() if f.type == FeatureType.VISUAL}
+
+    @property
+    def resolved_rgb_key(self) -> str | None:
+        if self.rgb_key is not None:
+            return self.rgb_key
+        return next((k for k, f in self._visual_keys().items() if f.shape[0] == 3), None)
+
+    @property
+    def resolved_depth_key(self) -> str | None:
+        if self.depth_key is not None:
+            return self.depth_key
+        return next((k for k, f in self._visual_keys().items() if f.shape[0] == 1), None)
+
+    @property
+    def has_points_input(self) -> bool:
+        return self.points_key in (self.input_features or {})
+
+    def validate_features(self) -> None:
+        """Check the features a dataset or env gives; errors name the key and the expected form."""
+        visual = self._visual_keys()
+        found = {k: tuple(f.shape) for k, f in (self.input_features or {}).items()}
+        rgb = self.resolved_rgb_key
+        if rgb is None or rgb not in visual:
+            raise ValueError(
+                "mobilevla_r1 needs an RGB camera: a visual feature 'observation.images.<cam>' of shape "
+                f"(3, H, W) (or name it with --policy.rgb_key). Input features: {found}"
+            )
+        if tuple(visual[rgb].shape)[0] != 3 or len(visual[rgb].shape) != 3:
+            raise ValueError(f"'{rgb}' must have shape (3, H, W) (RGB), got {tuple(visual[rgb].shape)}")
+        depth = self.resolved_depth_key
+        if depth is not None:
+            if depth not in visual:
+                raise ValueError(f"--policy.depth_key={depth!r} is not a visual input feature; have {sorted(visual)}")
+            if tuple(visual[depth].shape)[0] != 1 or len(visual[depth].shape) != 3:
+                raise ValueError(
+                    f"'{depth}' must be a depth map of shape (1, H, W) (LeRobot's depth convention), "
+                    f"got {tuple(visual[depth].shape)}"
+                )
+        if self.has_points_input:
+            shape = tuple(self.input_features[self.points_key].shape)
+            if len(shape) != 2 or shape[1] != 3:
+                raise ValueError(f"'{self.points_key}' must have shape (N, 3) (metres, robot frame), got {shape}")
+        if not self.output_features:
+            self.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
+        action = self.output_features.get("action")
+        if action is None or tuple(action.shape) != (ACTION_DIM,):
+            raise ValueError(
+                "mobilevla_r1 outputs 'action' = [vx (m/s), vy (m/s), wz (rad/s), action_id] of shape (4,); "
+                f"the dataset's action is {None if action is None else tuple(action.shape)}"
+            )

@@ -1,0 +1,278 @@
+"""`MobileVLAR1Policy`: the LeRobot face of the MobileVLA-R1 network.
+
+Training (`forward`): next-token cross-entropy on the assistant's `<think>...</think><answer>...</answer>`
+only (prompt tokens masked). Inference (`select_action`): build the prompt, generate (greedy, KV cache),
+parse with the CoT contract, return `(B, 4)` `[vx, vy, wz, action_id]`; a decision is held for
+`n_action_steps` control steps or the duration a NaVILA primitive carries. The last reasoning texts are
+kept in `last_reasoning` for logging.
+"""
+
+from __future__ import annotations
+
+import builtins
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from lerobot.configs import PreTrainedConfig
+from lerobot.policies.pretrained import PreTrainedPolicy
+from torch import Tensor
+
+from lerobot_mobilevla import cot
+from lerobot_mobilevla.data.cot_targets import CoTTargets
+from lerobot_mobilevla.model.config import MobileVLAModelConfig
+from lerobot_mobilevla.model.lora import apply_lora
+from lerobot_mobilevla.model.vla import MobileVLAModel
+
+from .configuration_mobilevla_r1 import MobileVLAR1Config
+
+IGNORE_INDEX = -100
+TOKENIZER_FILE = "tokenizer.json"
+
+
+def _intrinsics_from_meta(dataset_meta: Any, depth_key: str | None) -> tuple[dict | None, list[float] | None]:
+    """Camera intrinsics / pose stored in the dataset's depth feature info (`camera.fx`, `camera.x`, ...)."""
+    if dataset_meta is None or depth_key is None:
+        return None, None
+    info = (dataset_meta.features.get(depth_key) or {}).get("info") or {}
+    intrinsics = None
+    if all(f"camera.{k}" in info for k in ("fx", "fy", "cx", "cy")):
+        shape = dataset_meta.features[depth_key]["shape"]
+        intrinsics = {k: float(info[f"camera.{k}"]) for k in ("fx", "fy", "cx", "cy")}
+        intrinsics.update(height=float(shape[0]), width=float(shape[1]))
+    pose = [float(info[f"camera.{k}"]) for k in ("x", "y", "z")] if all(f"camera.{k}" in info for k in "xyz") else None
+    return intrinsics, pose
+
+
+class MobileVLAR1Policy(PreTrainedPolicy):
+    config_class = MobileVLAR1Config
+    name = "mobilevla_r1"
+
+    def __init__(self, config: MobileVLAR1Config, dataset_stats: dict | None = None, dataset_meta: Any = None, **kwargs: Any):
+        super().__init__(config)
+        config.validate_features()
+        intrinsics, pose = _intrinsics_from_meta(dataset_meta, config.resolved_depth_key)
+        if intrinsics is not None:
+            config.camera_intrinsics = intrinsics
+        if pose is not None:
+            config.camera_in_robot_m = pose
+        model_config = MobileVLAModelConfig.from_dict(
+            {**config.model, "freeze_vision_tower": config.freeze_vision_tower, "freeze_depth_tower": config.freeze_depth_tower}
+        )
+        if config.init_from_pretrained_components and config.pretrained_path is None:
+            self.model = MobileVLAModel.from_pretrained_components(model_config)
+            config.model = self.model.config.to_dict()
+        else:
+            self.model = MobileVLAModel(model_config)
+        if config.use_lora:
+            apply_lora(self.model, {"enabled": True, "r": config.lora_r, "alpha": config.lora_alpha,
+                                    "dropout": config.lora_dropout, "target_modules": tuple(config.lora_target_modules)})
+        self.tokenizer = self._load_tokenizer(config.tokenizer_name_or_path)
+        self.use_depth = config.resolved_depth_key is not None
+        self.use_points = config.has_points_input or self.use_depth
+        # CoT targets of the training dataset, looked up by frame index (None outside training).
+        self.cot_targets = CoTTargets.from_dataset_meta(dataset_meta, config.recipe) if dataset_meta is not None else None
+        self.last_reasoning: list[str] = []
+        self.last_decisions: list[cot.ParsedCommand] = []
+        self.reset()
+
+    # ------------------------------------------------------------------------------------ save / load
+    @staticmethod
+    def _load_tokenizer(name_or_path: str | None):
+        from transformers import AutoTokenizer
+
+        from lerobot_mobilevla.model.tokenizer import load_tiny_tokenizer
+
+        if name_or_path is None:
+            return load_tiny_tokenizer()
+        return AutoTokenizer.from_pretrained(name_or_path, trust_remote_code=False)
+
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        super()._save_pretrained(save_directory, state_dict=state_dict)
+        # The tokenizer travels with the weights; its chat template inside tokenizer_config.json because
+        # LeRobot's push uploads only *.safetensors, *.json, *.yaml and *.md.
+        self.tokenizer.save_pretrained(str(save_directory), save_jinja_files=False)
+
+    @classmethod
+    def from_pretrained(cls: builtins.type[MobileVLAR1Policy], pretrained_name_or_path: str | Path, *, config: PreTrainedConfig | None = None, **kwargs: Any) -> MobileVLAR1Policy:
+        """LeRobot's loading, with the checkpoint's own tokenizer (local directory or Hub repo)."""
+        hub_kwargs = {k: kwargs[k] for k in ("force_download", "token", "cache_dir", "local_files_only", "revision") if k in kwargs}
+        if config is None:
+            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
+        source = str(pretrained_name_or_path)
+        if not os.path.isdir(source) or os.path.isfile(os.path.join(source, TOKENIZER_FILE)):
+            config.tokenizer_name_or_path = source
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+
+    # --------------------------------------------------------------------------------------- LeRobot
+    def get_optim_params(self) -> list[torch.nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def reset(self) -> None:
+        """Forget held commands (call at every episode start)."""
+        self._held: Tensor | None = None
+        self._remaining: Tensor | None = None
+
+    # ---------------------------------------------------------------------------------------- inputs
+    def _tasks(self, batch: dict[str, Any], batch_size: int) -> list[str]:
+        tasks = batch.get("task")
+        if isinstance(tasks, str):
+            tasks = [tasks] * batch_size
+        if tasks is None or len(tasks) != batch_size:
+            raise ValueError(f"batch['task']: expected {batch_size} instruction strings, got {tasks!r}")
+        for i, task in enumerate(tasks):
+            if not isinstance(task, str) or not task.strip():
+                raise ValueError(f"batch['task'][{i}]: expected a non-empty instruction string, got {task!r}")
+        return list(tasks)
+
+    def _visual(self, batch: dict[str, Any], key: str, channels: int, size: int, frames: int | None) -> Tensor:
+        """(B, C, H, W) or (B, T, C, H, W) -> resized (B, T, C, size, size) (frames) or (B, C, size, size)."""
+        if key not in batch:
+            raise KeyError(f"batch has no '{key}'; it has {sorted(k for k in batch if k.startswith('observation'))}")
+        x = batch[key]
+        if not isinstance(x, Tensor) or x.dim() not in (4, 5) or x.shape[-3] != channels:
+            shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+            raise ValueError(f"'{key}': expected (B, {channels}, H, W) or (B, T, {channels}, H, W), got {shape}")
+        x = x.float()
+        if x.dim() == 4:
+            x = x.unsqueeze(1)
+        b, t = x.shape[:2]
+        x = F.interpolate(x.flatten(0, 1), size=(size, size), mode="bilinear", align_corners=False).view(b, t, channels, size, size)
+        if frames is None:
+            return x[:, -1]
+        if t < frames:  # repeat the oldest frame (the episode start)
+            x = torch.cat([x[:, :1].expand(b, frames - t, *x.shape[2:]), x], dim=1)
+        return x[:, -frames:]
+
+    def _model_inputs(self, batch: dict[str, Any]) -> dict[str, Tensor]:
+        mc = self.model.config
+        inputs = {"pixel_values": self._visual(batch, self.config.resolved_rgb_key, 3, mc.image_size, self.config.num_frames)}
+        if self.use_depth:
+            inputs["depth_values"] = self._visual(batch, self.config.resolved_depth_key, 1, mc.depth_size, None)
+        if self.use_points:
+            points = batch.get(self.config.points_key)
+            if not isinstance(points, Tensor) or points.dim() != 3 or points.shape[-1] != 3:
+                raise ValueError(f"'{self.config.points_key}': expected (B, N, 3) metres, got {None if points is None else tuple(points.shape)}")
+            points = torch.nan_to_num(points.float(), nan=0.0, posinf=0.0, neginf=0.0)
+            if points.shape[1] != mc.num_points:  # evenly spaced subset / repetition to the model's N
+                idx = torch.linspace(0, points.shape[1] - 1, mc.num_points, device=points.device).round().long()
+                points = points[:, idx]
+            inputs["point_values"] = points
+        return inputs
+
+    def prompt_text(self, task: str) -> str:
+        """The chat-formatted prompt: modality placeholders, then the CoT contract's user prompt."""
+        counts = self.model.config.placeholder_counts(self.config.num_frames)
+        placeholders = "<image>" * counts["image"]
+        if self.use_depth:
+            placeholders += "<depth>" * counts["depth"]
+        if self.use_points:
+            placeholders += "<points>" * counts["points"]
+        user = placeholders + "\n" + cot.build_user_prompt(task, self.config.actions)
+        return self.tokenizer.apply_chat_template([{"role": "user", "content": user}], tokenize=False, add_generation_prompt=True)
+
+    def _encode(self, texts: list[str]) -> list[list[int]]:
+        return [self.tokenizer(t, add_special_tokens=False)["input_ids"] for t in texts]
+
+    def targets_for(self, batch: dict[str, Any], tasks: list[str]) -> list[str]:
+        """CoT target per sample: the recipe-rendered language rows, else the canonical answer of `action`."""
+        actions = batch.get("action")
+        if not isinstance(actions, Tensor) or actions.dim() != 2 or actions.shape[1] != 4:
+            raise ValueError(f"batch['action']: expected (B, 4) [vx, vy, wz, action_id], got {None if actions is None else tuple(actions.shape)}")
+        indices = batch.get("index")
+        targets = []
+        for i, task in enumerate(tasks):
+            text = None
+            if self.cot_targets is not None and indices is not None:
+                text = self.cot_targets.target_for(int(indices[i]), task)
+            if text is None:
+                text = cot.completion_for_action_vector(actions[i].tolist(), actions=self.config.actions)
+            targets.append(text)
+        return targets
+
+    def _pad_left(self, sequences: list[list[int]], device: torch.device) -> tuple[Tensor, Tensor]:
+        length = max(len(s) for s in sequences)
+        pad = self.tokenizer.pad_token_id
+        ids = torch.full((len(sequences), length), pad, dtype=torch.long)
+        mask = torch.zeros((len(sequences), length), dtype=torch.long)
+        for i, s in enumerate(sequences):
+            ids[i, length - len(s):] = torch.tensor(s)
+            mask[i, length - len(s):] = 1
+        return ids.to(device), mask.to(device)
+
+    # -------------------------------------------------------------------------------------- training
+    def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
+        """Masked next-token CE on the target completion. -> (loss, logs)."""
+        inputs = self._model_inputs(batch)
+        b = inputs["pixel_values"].shape[0]
+        tasks = self._tasks(batch, b)
+        prompts = self._encode([self.prompt_text(t) for t in tasks])
+        targets = self._encode(self.targets_for(batch, tasks))
+        eos = self.tokenizer.eos_token_id
+        rows = [(p, t[: self.config.max_target_tokens - 1] + [eos]) for p, t in zip(prompts, targets, strict=True)]
+        length = max(len(p) + len(t) for p, t in rows)
+        device = inputs["pixel_values"].device
+        ids = torch.full((b, length), self.tokenizer.pad_token_id, dtype=torch.long)
+        labels = torch.full((b, length), IGNORE_INDEX, dtype=torch.long)
+        mask = torch.zeros((b, length), dtype=torch.long)
+        for i, (p, t) in enumerate(rows):  # right padding; the prompt is masked out of the loss
+            ids[i, : len(p) + len(t)] = torch.tensor(p + t)
+            labels[i, len(p) : len(p) + len(t)] = torch.tensor(t)
+            mask[i, : len(p) + len(t)] = 1
+        out = self.model(input_ids=ids.to(device), attention_mask=mask.to(device), labels=labels.to(device), **inputs)
+        return out.loss, {"loss": float(out.loss.detach()), "target_tokens": float((labels != IGNORE_INDEX).sum()) / b}
+
+    # ------------------------------------------------------------------------------------- inference
+    @torch.no_grad()
+    def generate_completions(self, batch: dict[str, Any], **overrides: Any) -> list[str]:
+        """Generate one completion text per sample (decoding settings from the config, or `overrides`)."""
+        inputs = self._model_inputs(batch)
+        tasks = self._tasks(batch, inputs["pixel_values"].shape[0])
+        ids, mask = self._pad_left(self._encode([self.prompt_text(t) for t in tasks]), inputs["pixel_values"].device)
+        settings = {"max_new_tokens": self.config.max_new_tokens, "do_sample": self.config.do_sample,
+                    "temperature": self.config.temperature, "top_p": self.config.top_p, "use_cache": self.config.use_cache}
+        settings.update(overrides)
+        out = self.model.generate(input_ids=ids, attention_mask=mask, eos_token_id=self.tokenizer.eos_token_id,
+                                  pad_token_id=self.tokenizer.pad_token_id, **inputs, **settings)
+        return self.decode(out[:, ids.shape[1]:])
+
+    def decode(self, completion_ids: Tensor) -> list[str]:
+        """Token ids -> text, keeping the CoT tags (special tokens) and dropping pad/eos/bos."""
+        drop = {self.tokenizer.pad_token_id, self.tokenizer.eos_token_id, self.tokenizer.bos_token_id}
+        return [self.tokenizer.decode([t for t in row.tolist() if t not in drop], skip_special_tokens=False) for row in completion_ids]
+
+    def _decide(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
+        texts = self.generate_completions(batch)
+        parsed = [cot.parse_completion(t, self.config.actions, self.config.limits) for t in texts]
+        self.last_reasoning, self.last_decisions = texts, parsed
+        commands = torch.stack([torch.from_numpy(p.as_vector()) for p in parsed])
+        holds = torch.tensor(
+            [max(1, round(p.duration_s * self.config.control_fps)) if p.duration_s else self.config.n_action_steps for p in parsed]
+        )
+        return commands, holds
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
+        """One fresh decision per sample -> (B, 1, 4)."""
+        self.eval()
+        commands, _ = self._decide(batch)
+        return commands.unsqueeze(1).to(batch[self.config.resolved_rgb_key].device)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
+        """The command to run now -> (B, 4); a new decision only where the held one has run out."""
+        self.eval()
+        device = batch[self.config.resolved_rgb_key].device
+        b = batch[self.config.resolved_rgb_key].shape[0]
+        if self._held is None or self._held.shape[0] != b:
+            self._held = torch.zeros(b, 4)
+            self._remaining = torch.zeros(b, dtype=torch.long)
+        due = self._remaining <= 0
+        if due.any():
+            commands, holds = self._decide(batch)
+            self._held[due] = commands[due]
+            self._remaining[due] = holds[due]
+        self._remaining -= 1
+        return self._held.clone().to(device)
