@@ -11,6 +11,7 @@ Two presets:
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
@@ -113,8 +114,8 @@ class MobileVLAModelConfig:
         return {"image": frames * self.tokens_per_image, "depth": self.tokens_per_depth, "points": self.tokens_per_points}
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable dict (tuples become lists)."""
-        return asdict(self)
+        """JSON-normalised dict (tuples become lists, int dict keys strings): equal to its JSON round trip."""
+        return json.loads(json.dumps(asdict(self)))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> MobileVLAModelConfig:

@@ -36,4 +36,5 @@ def apply_lora(model: MobileVLAModel, settings: dict[str, Any] | LoraSettings | 
         task_type="CAUSAL_LM",
     )
     model.llm = get_peft_model(model.llm, lora_config)
+    model.train(model.training)  # new adapter modules are created in train mode (active dropout)
     return model

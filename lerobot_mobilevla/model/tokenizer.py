@@ -21,12 +21,13 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import random
 from collections.abc import Iterator
 from pathlib import Path
 
 from transformers import PreTrainedTokenizerFast
+
+from ..cot import DEFAULT_ACTIONS, build_user_prompt, format_completion
 
 TINY_TOKENIZER_DIR = Path(__file__).with_name("tiny_tokenizer")
 
@@ -49,7 +50,6 @@ CHAT_TEMPLATE = (
     "{% if add_generation_prompt %}{{ '<|assistant|>\n' }}{% endif %}"
 )
 
-_ACTIONS = ("move", "stop", "crawl", "unload", "hello", "stretch", "jump", "dance")
 _COLOURS = ("red", "green", "blue", "yellow", "white", "black", "orange", "purple")
 _OBJECTS = (
     "cube", "ball", "sofa", "chair", "table", "door", "box", "cone", "traybox", "plant", "bed", "couch",
@@ -100,11 +100,11 @@ def _r2r_instructions(rng: random.Random) -> Iterator[str]:
 
 
 def _completion(rng: random.Random, instruction: str) -> str:
-    """A canonical completion `<think>...</think><answer>{json}</answer>` for `instruction`."""
+    """A canonical completion (`cot.format_completion`) with a random command for `instruction`."""
     vx = round(rng.uniform(-1.0, 1.0), 2)
     vy = round(rng.uniform(-0.5, 0.5), 2)
     wz = round(rng.uniform(-1.5, 1.5), 2)
-    action = rng.choice(_ACTIONS)
+    action = rng.choice(DEFAULT_ACTIONS)
     think = rng.choice(
         (
             f"The instruction is to {instruction.lower().rstrip('.')}. The target is ahead, so I move forward.",
@@ -117,28 +117,18 @@ def _completion(rng: random.Random, instruction: str) -> str:
             "",
         )
     )
-    answer = json.dumps({"velocity": [vx, vy, wz], "action": action})
-    return f"<think>{think}</think><answer>{answer}</answer>"
-
-
-def _user_prompt(instruction: str) -> str:
-    """A user turn in the spirit of `cot.build_user_prompt` (instruction, format, action space)."""
-    return (
-        f"Instruction: {instruction}\n"
-        "Think step by step inside <think></think>, then give the command inside <answer></answer> as JSON "
-        '{"velocity": [vx, vy, wz], "action": "<label>"} with vx, vy in m/s and wz in rad/s.\n'
-        f"Actions: {', '.join(_ACTIONS)}."
-    )
+    return format_completion(think, vx, vy, wz, action)
 
 
 def training_corpus(n_samples: int = 6000, seed: int = 0) -> list[str]:
-    """Template text for BPE training: QUARD and R2R instructions, user prompts and CoT completions."""
+    """Template text for BPE training: user prompts (`cot.build_user_prompt`) over QUARD and R2R
+    instructions, and canonical CoT completions."""
     rng = random.Random(seed)
     quard, r2r = _quard_instructions(rng), _r2r_instructions(rng)
     texts: list[str] = []
     for source in itertools.islice(itertools.cycle((quard, r2r)), n_samples):
         instruction = next(source)
-        texts.append(_user_prompt(instruction))
+        texts.append(build_user_prompt(instruction, DEFAULT_ACTIONS))
         texts.append(_completion(rng, instruction))
     return texts
 

@@ -274,6 +274,8 @@ class MobileVLAModel(nn.Module):
         `eos_token_id` (default `config.eos_token_id`, kept in the output); later positions are
         `pad_token_id`. Decoding ends when all rows have stopped or after `max_new_tokens`.
         `use_cache=False` recomputes the whole sequence each step (same tokens, slower).
+        The placeholder, `<pad>` and `<s>` ids are never generated (their logits are set to -inf), so a
+        completion can be appended to a prompt without adding placeholders.
         """
         from transformers.generation.logits_process import (
             LogitsProcessorList,
@@ -301,6 +303,8 @@ class MobileVLAModel(nn.Module):
             if top_p < 1.0:
                 warpers.append(TopPLogitsWarper(top_p))
 
+        banned = [t for t in (self.config.image_token_id, self.config.depth_token_id, self.config.points_token_id,
+                              self.config.pad_token_id, self.config.bos_token_id) if 0 <= t < self.llm.config.vocab_size]
         embeds = self.embed_inputs(input_ids, pixel_values, depth_values, point_values)
         n = num_return_sequences
         ids, mask, embeds = (t.repeat_interleave(n, dim=0) for t in (input_ids, attention_mask, embeds))
@@ -311,6 +315,7 @@ class MobileVLAModel(nn.Module):
         embed_tokens = self.llm.get_input_embeddings()
         for step in range(max_new_tokens):
             logits = out.logits[:, -1].float()
+            logits[:, banned] = float("-inf")
             if do_sample:
                 scores = warpers(torch.cat([ids, *[t[:, None] for t in new_tokens]], dim=1), logits)
                 token = torch.multinomial(scores.softmax(dim=-1), 1, generator=generator).squeeze(1)

@@ -1,0 +1,231 @@
+"""MobileVLAModel: placeholders, loss masking, generation, log-probs, LoRA, save/load."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from lerobot_mobilevla.model import MobileVLAModel, MobileVLAModelConfig, apply_lora
+from lerobot_mobilevla.model.vla import positions_from_mask
+
+from model_test_inputs import encode_prompts, modality_inputs
+
+INSTRUCTIONS = ["go to the red cube", "crawl under the bar quickly and then stop next to the sofa"]
+
+
+def _inputs(tokenizer, cfg, instructions=INSTRUCTIONS, seed=0):
+    return {**encode_prompts(tokenizer, cfg, instructions), **modality_inputs(cfg, len(instructions), seed)}
+
+
+def _perturb_lora(model, seed=1):
+    """LoRA B matrices start at zero; give them values so the adapter changes the output."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if "lora_B" in name:
+                p.copy_(torch.randn(p.shape, generator=g) * 0.5)
+
+
+def test_config_json_round_trip(cfg):
+    data = json.loads(json.dumps(cfg.to_dict()))
+    assert data == cfg.to_dict() and MobileVLAModelConfig.from_dict(data).to_dict() == data
+    with pytest.raises(ValueError, match="unknown keys"):
+        MobileVLAModelConfig.from_dict({**data, "bogus": 1})
+    with pytest.raises(ValueError, match="tokens_per_image must be a positive perfect square"):
+        MobileVLAModelConfig.from_dict({**data, "tokens_per_image": 5})
+
+
+def test_tiny_parameter_budget(model):
+    assert 0.5e6 < model.num_parameters() < 5e6
+
+
+@pytest.mark.parametrize("modality", ["image", "depth", "points"])
+def test_placeholder_count_mismatch_names_the_modality(model, tokenizer, cfg, modality):
+    inputs = _inputs(tokenizer, cfg)
+    token_id = {"image": cfg.image_token_id, "depth": cfg.depth_token_id, "points": cfg.points_token_id}[modality]
+    ids = inputs["input_ids"].clone()
+    first = (ids[1] == token_id).nonzero()[0, 0]
+    ids[1, first] = tokenizer.convert_tokens_to_ids("Ġthe")  # one placeholder fewer in row 1
+    with pytest.raises(ValueError, match=rf"^{modality}: each row of input_ids must hold \d+ <{modality}> placeholders"):
+        model(**{**inputs, "input_ids": ids})
+
+
+def test_missing_modality_tensor_is_an_error(model, tokenizer, cfg):
+    inputs = _inputs(tokenizer, cfg)
+    inputs["depth_values"] = None
+    with pytest.raises(ValueError, match="depth: input_ids hold <depth> placeholders .* no depth_values"):
+        model(**inputs)
+
+
+def test_features_land_on_placeholders(model, tokenizer, cfg):
+    """Changing the depth map changes the outputs; the text-only prefix before the placeholders does not."""
+    inputs = _inputs(tokenizer, cfg)
+    base = model(**inputs).logits
+    other = model(**{**inputs, "depth_values": inputs["depth_values"] + 1.0}).logits
+    first_depth = (inputs["input_ids"][0] == cfg.depth_token_id).nonzero()[0, 0]
+    torch.testing.assert_close(base[0, :first_depth], other[0, :first_depth])
+    assert not torch.allclose(base[0, first_depth:], other[0, first_depth:])
+
+
+def test_loss_is_cross_entropy_on_label_positions_only(model, tokenizer, cfg):
+    inputs = _inputs(tokenizer, cfg)
+    ids = inputs["input_ids"]
+    labels = torch.full_like(ids, -100)
+    labels[:, -5:] = ids[:, -5:]
+    out = model(**inputs, labels=labels)
+    logits = out.logits[:, :-1].reshape(-1, out.logits.shape[-1])
+    manual = torch.nn.functional.cross_entropy(logits, labels[:, 1:].reshape(-1), ignore_index=-100)
+    torch.testing.assert_close(out.loss, manual)
+    # tokens outside the labels do not enter the loss directly: changing a masked label changes nothing
+    labels_elsewhere = labels.clone()
+    labels_elsewhere[:, 3] = -100
+    torch.testing.assert_close(model(**inputs, labels=labels_elsewhere).loss, out.loss)
+    with pytest.raises(ValueError, match="labels shape"):
+        model(**inputs, labels=labels[:, 1:])
+
+
+def test_generate_with_and_without_cache_agree(model, tokenizer, cfg):
+    inputs = _inputs(tokenizer, cfg)
+    cached = model.generate(**inputs, max_new_tokens=24, use_cache=True)
+    uncached = model.generate(**inputs, max_new_tokens=24, use_cache=False)
+    assert torch.equal(cached, uncached)
+    prompt_len = inputs["input_ids"].shape[1]
+    assert torch.equal(cached[:, :prompt_len], inputs["input_ids"])  # the prompt is included
+    assert cached.shape[1] <= prompt_len + 24
+
+
+def test_left_padding_does_not_change_greedy_tokens(model, tokenizer, cfg):
+    inputs = _inputs(tokenizer, cfg)
+    batch = model.generate(**inputs, max_new_tokens=16)
+    single = _inputs(tokenizer, cfg, INSTRUCTIONS[:1])
+    single = {k: v[:1] if k.endswith("values") else v for k, v in single.items()}
+    alone = model.generate(**single, max_new_tokens=16)
+    pl_batch, pl_alone = inputs["input_ids"].shape[1], single["input_ids"].shape[1]
+    n = min(batch.shape[1] - pl_batch, alone.shape[1] - pl_alone)
+    assert torch.equal(batch[0, pl_batch : pl_batch + n], alone[0, pl_alone : pl_alone + n])
+    right_padded = {**inputs, "attention_mask": inputs["attention_mask"].flip(1)}
+    with pytest.raises(ValueError, match="left-padded"):
+        model.generate(**right_padded, max_new_tokens=2)
+
+
+def test_sampling_groups_shape_and_reproducibility(model, tokenizer, cfg):
+    inputs = _inputs(tokenizer, cfg)
+    kwargs = dict(max_new_tokens=12, do_sample=True, temperature=0.9, top_p=0.95, top_k=50, num_return_sequences=3)
+    a = model.generate(**inputs, generator=torch.Generator().manual_seed(3), **kwargs)
+    b = model.generate(**inputs, generator=torch.Generator().manual_seed(3), **kwargs)
+    assert a.shape[0] == 2 * 3 and torch.equal(a, b)
+    prompt_len = inputs["input_ids"].shape[1]
+    assert torch.equal(a[:3, :prompt_len], inputs["input_ids"][:1].expand(3, -1))
+    assert len({tuple(row) for row in a[:3, prompt_len:].tolist()}) > 1  # random init: samples differ
+
+
+def test_generate_stops_at_eos_and_pads(model, tokenizer, cfg):
+    inputs = _inputs(tokenizer, cfg)
+    first = model.generate(**inputs, max_new_tokens=1)[:, -1]
+    out = model.generate(**inputs, max_new_tokens=8, eos_token_id=int(first[0]))
+    prompt_len = inputs["input_ids"].shape[1]
+    assert out[0, prompt_len] == first[0]
+    assert (out[0, prompt_len + 1 :] == cfg.pad_token_id).all()
+
+
+def test_completion_logprobs_match_manual_gather(model, tokenizer, cfg):
+    inputs = _inputs(tokenizer, cfg)
+    n = 2
+    gen = model.generate(**inputs, max_new_tokens=6, do_sample=True, num_return_sequences=n,
+                         generator=torch.Generator().manual_seed(0))
+    prompt_len = inputs["input_ids"].shape[1]
+    completion = gen[:, prompt_len:]
+    mask = torch.ones_like(completion)
+    mask[1, 4:] = 0  # a shorter completion, right-padded
+    logprobs = model.completion_logprobs(inputs["input_ids"], inputs["attention_mask"], completion, mask,
+                                         **modality_inputs(cfg, 2), temperature=0.7)
+    assert logprobs.shape == completion.shape
+    for row in range(completion.shape[0]):
+        p = row // n
+        length = int(mask[row].sum())
+        full_ids = torch.cat([inputs["input_ids"][p], completion[row, :length]])[None]
+        full_mask = torch.cat([inputs["attention_mask"][p], mask[row, :length]])[None]
+        single = {k: v[p : p + 1] for k, v in modality_inputs(cfg, 2).items()}
+        logits = model(input_ids=full_ids, attention_mask=full_mask, **single).logits[0]
+        manual = torch.log_softmax(logits[prompt_len - 1 : prompt_len - 1 + length] / 0.7, dim=-1)
+        manual = manual.gather(-1, completion[row, :length, None]).squeeze(-1)
+        torch.testing.assert_close(logprobs[row, :length], manual, atol=1e-4, rtol=1e-4)
+        assert (logprobs[row, length:] == 0).all()
+
+
+def test_lora_trains_only_adapters_in_the_llm(model):
+    apply_lora(model)
+    trainable = {name for name, p in model.named_parameters() if p.requires_grad}
+    llm_trainable = {n for n in trainable if n.startswith("llm.")}
+    assert llm_trainable and all("lora_" in n for n in llm_trainable)
+    targets = {"q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"}
+    assert {n.split(".lora_")[0].split(".")[-1] for n in llm_trainable} == targets
+    assert not any(n.startswith(("vision_tower.", "depth_tower.")) for n in trainable)
+    assert {n.split(".")[0] for n in trainable} == {"llm", "mm_projector", "depth_projector", "point_projector", "point_encoder"}
+    r = model.llm.peft_config["default"].r
+    assert r == 16 and model.llm.peft_config["default"].lora_alpha == 32
+    model.train()
+    assert not model.vision_tower.training and not model.depth_tower.training and model.point_encoder.training
+
+
+def test_disable_adapter_gives_base_logits(model, tokenizer, cfg):
+    inputs = _inputs(tokenizer, cfg)
+    with pytest.raises(RuntimeError, match="apply_lora"):
+        with model.disable_adapter():
+            pass
+    base = model(**inputs).logits
+    apply_lora(model)
+    _perturb_lora(model)
+    adapted = model(**inputs).logits
+    assert not torch.allclose(adapted, base)
+    with model.disable_adapter():
+        torch.testing.assert_close(model(**inputs).logits, base)
+    torch.testing.assert_close(model(**inputs).logits, adapted)
+
+
+def test_save_load_round_trip(model, tokenizer, cfg, tmp_path):
+    apply_lora(model)
+    _perturb_lora(model)
+    inputs = _inputs(tokenizer, cfg)
+    model.save_pretrained(tmp_path)
+    assert (tmp_path / "model.safetensors").is_file()
+    reloaded = MobileVLAModel.from_pretrained(tmp_path)
+    torch.testing.assert_close(reloaded(**inputs).logits, model(**inputs).logits)
+    (tmp_path / "model.safetensors").unlink()
+    with pytest.raises(FileNotFoundError, match="missing model.safetensors"):
+        MobileVLAModel.from_pretrained(tmp_path)
+
+
+def test_from_pretrained_components_loads_local_directories(cfg, tokenizer, tmp_path):
+    """The `paper()` loading path, on local directories with NaVILA's layout (llm/, vision_tower/)."""
+    from transformers import (DepthAnythingConfig, DepthAnythingForDepthEstimation, LlamaConfig, LlamaForCausalLM,
+                              SiglipVisionConfig, SiglipVisionModel)
+
+    torch.manual_seed(5)
+    LlamaForCausalLM(LlamaConfig.from_dict(cfg.llm)).save_pretrained(tmp_path / "navila" / "llm")
+    SiglipVisionModel(SiglipVisionConfig.from_dict(cfg.vision)).save_pretrained(tmp_path / "navila" / "vision_tower")
+    depth = DepthAnythingForDepthEstimation(DepthAnythingConfig.from_dict(cfg.depth))
+    depth.save_pretrained(tmp_path / "depth_anything")
+    cfg.pretrained = {
+        "llm": {"repo": str(tmp_path / "navila"), "subfolder": "llm"},
+        "vision_tower": {"repo": str(tmp_path / "navila"), "subfolder": "vision_tower"},
+        "depth_tower": {"repo": str(tmp_path / "depth_anything"), "subfolder": None},
+    }
+    model = MobileVLAModel.from_pretrained_components(cfg)
+    saved_llm = LlamaForCausalLM.from_pretrained(tmp_path / "navila" / "llm")
+    torch.testing.assert_close(model.llm.model.layers[0].self_attn.q_proj.weight, saved_llm.model.layers[0].self_attn.q_proj.weight)
+    torch.testing.assert_close(model.depth_tower.backbone.embeddings.patch_embeddings.projection.weight,
+                               depth.backbone.embeddings.patch_embeddings.projection.weight)
+    assert not any(p.requires_grad for p in model.vision_tower.parameters())
+    # the merged config rebuilds the same architecture offline
+    rebuilt = MobileVLAModel(MobileVLAModelConfig.from_dict(json.loads(json.dumps(model.config.to_dict()))))
+    rebuilt.load_state_dict(model.state_dict())
+    inputs = _inputs(tokenizer, cfg)
+    torch.testing.assert_close(rebuilt(**inputs).logits, model(**inputs).logits)
+
+
+def test_positions_from_mask():
+    mask = torch.tensor([[0, 0, 1, 1, 1], [1, 1, 1, 1, 1]])
+    assert positions_from_mask(mask).tolist() == [[0, 0, 0, 1, 2], [0, 1, 2, 3, 4]]
