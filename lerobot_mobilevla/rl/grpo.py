@@ -330,15 +330,47 @@ def token_logps(
     return torch.gather(logits, -1, targets.unsqueeze(-1)).squeeze(-1) - torch.logsumexp(logits, dim=-1)
 
 
+ADAPTER_PARAM_MARKERS = ("lora_", "modules_to_save")  # peft parameters that `disable_adapter()` switches off
+
+
+def freeze_all_but_adapters(model: nn.Module) -> list[str]:
+    """Make only the peft adapter parameters trainable (so that adapter-disabled = the frozen SFT model).
+
+    Returns the names of the parameters it froze.
+    """
+    frozen = []
+    for name, param in model.named_parameters():
+        if param.requires_grad and not any(marker in name for marker in ADAPTER_PARAM_MARKERS):
+            param.requires_grad_(False)
+            frozen.append(name)
+    return frozen
+
+
 class Reference:
     """The frozen reference policy pi_ref (the SFT model).
 
-    A peft model: the same weights with the adapter disabled (`disable_adapter()`), no second copy.
+    A model with `disable_adapter()` (peft, or `MobileVLAModel` with LoRA): the same weights with the
+    adapter disabled, no second copy; then every trainable parameter must belong to the adapter
+    (otherwise updates would leak into the reference: see `freeze_all_but_adapters`).
     Any other model: a deep copy, frozen, made at construction (before any update).
     """
 
     def __init__(self, model: nn.Module) -> None:
-        self.uses_adapter = hasattr(model, "disable_adapter")
+        names = [name for name, _ in model.named_parameters()]
+        has_adapter = any(marker in name for name in names for marker in ADAPTER_PARAM_MARKERS)
+        self.uses_adapter = hasattr(model, "disable_adapter") and has_adapter
+        if self.uses_adapter:
+            leaking = [
+                name
+                for name, param in model.named_parameters()
+                if param.requires_grad and not any(marker in name for marker in ADAPTER_PARAM_MARKERS)
+            ]
+            if leaking:
+                raise ValueError(
+                    f"GRPO reference = the model with its adapter disabled, but {len(leaking)} trainable "
+                    f"parameters are outside the adapter (e.g. {leaking[:3]}); their updates would change the "
+                    "reference too. Freeze them (grpo.freeze_all_but_adapters(model)) or train without LoRA."
+                )
         self.frozen = None if self.uses_adapter else copy.deepcopy(model).requires_grad_(False)
 
     def context(self, model: nn.Module) -> tuple[nn.Module, contextlib.AbstractContextManager]:
@@ -367,45 +399,54 @@ class Groups(NamedTuple):
     reward_columns: dict[str, list]
 
 
-def eos_token_ids(tokenizer: Any) -> list[int]:
-    """The token ids that end a completion: the tokenizer's EOS (error if it has none)."""
+def eos_token_id(tokenizer: Any) -> int:
+    """The token id that ends a completion: the tokenizer's EOS (error if it has none)."""
     if tokenizer.eos_token_id is None:
         raise ValueError(f"{type(tokenizer).__name__} has no eos_token; GRPO needs one to end completions")
-    return [int(tokenizer.eos_token_id)]
+    return int(tokenizer.eos_token_id)
 
 
 @torch.no_grad()
 def generate_groups(model: nn.Module, tokenizer: Any, batch: PromptBatch, cfg: GRPOConfig) -> Groups:
-    """Sample `num_generations` responses for each prompt of `batch`, all B*N in ONE `generate` call."""
+    """Sample `num_generations` responses for each prompt of `batch`, all B*N in ONE `generate` call.
+
+    `num_return_sequences=N` lets the model encode each prompt's images once; rows come out as
+    prompt i, sample j -> row i*N + j (transformers' and `MobileVLAModel`'s order).
+    """
     n = cfg.num_generations
-    inputs = {key: value.repeat_interleave(n, dim=0) for key, value in batch.model_inputs.items()}
-    prompt_ids, prompt_mask = inputs.pop("input_ids"), inputs.pop("attention_mask")
+    extras = dict(batch.model_inputs)
+    prompt_ids, prompt_mask = extras.pop("input_ids"), extras.pop("attention_mask")
     if prompt_mask.shape[1] and bool((prompt_mask[:, -1] == 0).any()):
         raise ValueError("PromptBatch.model_inputs['input_ids'] must be LEFT-padded (attention_mask[:, -1] has 0)")
-    eos = eos_token_ids(tokenizer)
-    pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else eos[0]
+    eos = eos_token_id(tokenizer)
+    pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else eos
     was_training = model.training
     model.eval()
     output = model.generate(
         input_ids=prompt_ids,
         attention_mask=prompt_mask,
-        **inputs,
+        **extras,
         do_sample=True,
         temperature=cfg.temperature,
         top_p=cfg.top_p,
         top_k=cfg.top_k,
         max_new_tokens=cfg.max_completion_length,
+        num_return_sequences=n,
         pad_token_id=pad,
         eos_token_id=eos,
         **cfg.generation_kwargs,
     )
     model.train(was_training)
     completion_ids = output[:, prompt_ids.shape[1] :]
-    mask = completion_mask(completion_ids, eos)
+    mask = completion_mask(completion_ids, [eos])
     completions = tokenizer.batch_decode(completion_ids * mask + pad * (1 - mask), skip_special_tokens=True)
     columns = {key: [v for v in values for _ in range(n)] for key, values in batch.reward_columns.items()}
     prompts = [p for p in batch.prompts for _ in range(n)]
-    return Groups(prompt_ids, prompt_mask, completion_ids, mask, inputs, prompts, completions, columns)
+    repeat = {key: value.repeat_interleave(n, dim=0) for key, value in extras.items()}
+    return Groups(
+        prompt_ids.repeat_interleave(n, dim=0), prompt_mask.repeat_interleave(n, dim=0), completion_ids, mask,
+        repeat, prompts, completions, columns,
+    )
 
 
 def score_completions(reward_funcs: Sequence[RewardFunc], groups: Groups) -> Tensor:

@@ -15,7 +15,7 @@ def tokenizer():
     return load_tiny_tokenizer()
 
 
-def tiny_llama(tokenizer, seed: int = 0, initializer_range: float = 0.2) -> LlamaForCausalLM:
+def _tiny_llama(tokenizer, seed: int = 0, initializer_range: float = 0.2) -> LlamaForCausalLM:
     """A 2-layer, 32-wide Llama over the tiny vocabulary (random init; a wide init so LoRA can steer it)."""
     torch.manual_seed(seed)
     config = LlamaConfig(
@@ -34,5 +34,17 @@ def tiny_llama(tokenizer, seed: int = 0, initializer_range: float = 0.2) -> Llam
     return LlamaForCausalLM(config)
 
 
-def with_lora(model, r: int = 8):
+def _with_lora(model, r: int = 8):
     return get_peft_model(model, LoraConfig(r=r, lora_alpha=2 * r, target_modules=LORA_TARGETS, task_type="CAUSAL_LM"))
+
+
+@pytest.fixture
+def tiny_llama(tokenizer):
+    """`tiny_llama(seed=0, initializer_range=0.2)` -> a fresh tiny Llama over the tiny tokenizer."""
+    return lambda seed=0, initializer_range=0.2: _tiny_llama(tokenizer, seed, initializer_range)
+
+
+@pytest.fixture
+def with_lora():
+    """`with_lora(model, r=8)` -> the model wrapped by peft with LoRA on every projection."""
+    return _with_lora
