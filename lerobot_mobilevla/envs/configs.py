@@ -1,0 +1,142 @@
+"""LeRobot `EnvConfig`s (`--env.type=mobilevla_quard --env.task=go_to`, `--env.type=mobilevla_vln`) and the
+env processor that puts depth where a dataset of this world has it.
+
+Observation keys reaching a policy (the same keys and units as our datasets, CONTRACTS.md section 3):
+`observation.images.rgb` (3, H, W) float in [0, 1]; `observation.images.depth` (1, H, W) float32 in
+`depth_unit` (LeRobot decodes dataset depth in mm by default, `--dataset.depth_output_unit`);
+`observation.points` (N, 3) metres; `observation.state` (5,); `task` (the instruction).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.processor import ObservationProcessorStep, PolicyProcessorPipeline, ProcessorStepRegistry
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE, OBS_STR
+
+from .quard import QUARD_TASKS, check_task
+from .world import STATE_NAMES
+
+DEPTH_UNITS = {"m": 1.0, "mm": 1000.0}
+QUARD_GYM_ID = "MobileVLA/Quard-v0"
+VLN_GYM_ID = "MobileVLA/VLN-v0"
+
+
+@dataclass
+@ProcessorStepRegistry.register(name="mobilevla_depth_processor")
+class MobileVLADepthProcessorStep(ObservationProcessorStep):
+    """`observation.depth` (B, H, W, 1) metres -> `observation.images.depth` (B, 1, H, W) in `unit`."""
+
+    unit: str = "mm"
+
+    def __post_init__(self) -> None:
+        if self.unit not in DEPTH_UNITS:
+            raise ValueError(f"depth unit {self.unit!r} is not one of {sorted(DEPTH_UNITS)}")
+
+    def observation(self, observation):
+        obs = dict(observation)
+        key = f"{OBS_STR}.depth"
+        if key in obs:
+            depth = torch.as_tensor(obs.pop(key), dtype=torch.float32)
+            if depth.ndim == 3:
+                depth = depth.unsqueeze(0)
+            obs[f"{OBS_IMAGES}.depth"] = depth.permute(0, 3, 1, 2).contiguous() * DEPTH_UNITS[self.unit]
+        return obs
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+    def get_config(self) -> dict:
+        return {"unit": self.unit}
+
+
+@dataclass
+class _MobileVLAEnvBase(EnvConfig):
+    """Shared fields of the two suites (sizes in pixels, angles in degrees)."""
+
+    fps: int = 10
+    episode_length: int | None = None  # None: the task's time limit x fps
+    image_size: int = 128
+    fovy_deg: float = 90.0
+    num_points: int = 256
+    use_depth: bool = True
+    use_points: bool = True
+    depth_unit: str = "mm"
+    backend: str = "kinematic"  # "go2": the legged Go2 backend (not implemented yet)
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.depth_unit not in DEPTH_UNITS:
+            raise ValueError(f"--env.depth_unit={self.depth_unit!r} is not one of {sorted(DEPTH_UNITS)}")
+        s = self.image_size
+        self.features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,))}
+        self.features["pixels/rgb"] = PolicyFeature(type=FeatureType.VISUAL, shape=(s, s, 3))
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(len(STATE_NAMES),))
+        self.features_map = {ACTION: ACTION, "pixels/rgb": f"{OBS_IMAGES}.rgb", "agent_pos": OBS_STATE}
+        if self.use_depth:
+            self.features["depth"] = PolicyFeature(type=FeatureType.VISUAL, shape=(s, s, 1))
+            self.features_map["depth"] = f"{OBS_IMAGES}.depth"
+        if self.use_points:
+            self.features["points"] = PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3))
+            self.features_map["points"] = f"{OBS_STR}.points"
+
+    @property
+    def package_name(self) -> str:
+        return "lerobot_mobilevla.envs"
+
+    def _common_kwargs(self) -> dict:
+        return {
+            "image_size": self.image_size, "fovy_deg": self.fovy_deg, "num_points": self.num_points,
+            "fps": self.fps, "max_episode_steps": self.episode_length, "backend": self.backend,
+        }
+
+    def get_env_processors(self):
+        return PolicyProcessorPipeline(steps=[MobileVLADepthProcessorStep(unit=self.depth_unit)]), PolicyProcessorPipeline(steps=[])
+
+
+@EnvConfig.register_subclass("mobilevla_quard")
+@dataclass
+class MobileVLAQuardEnvConfig(_MobileVLAEnvBase):
+    """One of the six QUARD tasks of our MuJoCo world: `--env.task` in QUARD_TASKS."""
+
+    task: str = "go_to"
+
+    def __post_init__(self) -> None:
+        check_task(self.task)
+        super().__post_init__()
+
+    @property
+    def gym_id(self) -> str:
+        return QUARD_GYM_ID
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {"suite": "quard", "task": self.task, **self._common_kwargs()}
+
+
+@EnvConfig.register_subclass("mobilevla_vln")
+@dataclass
+class MobileVLAVLNEnvConfig(_MobileVLAEnvBase):
+    """Procedural apartments with R2R-style instructions; success as VLN-CE (stop within 3 m)."""
+
+    task: str = "vln"
+
+    def __post_init__(self) -> None:
+        if self.task != "vln":
+            raise ValueError(f"mobilevla_vln has one task, 'vln'; got {self.task!r} (QUARD tasks: {', '.join(QUARD_TASKS)})")
+        super().__post_init__()
+
+    @property
+    def gym_id(self) -> str:
+        return VLN_GYM_ID
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {"suite": "vln", **self._common_kwargs()}
