@@ -173,10 +173,13 @@ class FramePromptSource:
             yield self.to_batch([self.dataset[i] for i in picked])
 
 
-def text_prompt_batcher(tokenizer: Any, prompt_key: str = "prompt") -> Callable[[list[dict]], PromptBatch]:
+def text_prompt_batcher(
+    tokenizer: Any, prompt_key: str = "prompt", add_special_tokens: bool = False
+) -> Callable[[list[dict]], PromptBatch]:
     """`to_batch` for text-only rows `{"prompt": str, <column>: value, ...}`: left-padded token ids.
 
-    Every other key of the rows becomes a reward column. The tokenizer must have a pad (or eos) token.
+    Prompts are complete texts (chat template already applied, hence no special tokens added by default,
+    as TRL does). Every other key of the rows becomes a reward column.
     """
 
     def to_batch(rows: list[dict]) -> PromptBatch:
@@ -184,7 +187,9 @@ def text_prompt_batcher(tokenizer: Any, prompt_key: str = "prompt") -> Callable[
             if not isinstance(row.get(prompt_key), str):
                 raise ValueError(f"text_prompt_batcher: row {row!r} has no string {prompt_key!r} field")
         prompts = [row[prompt_key] for row in rows]
-        encoded = tokenizer(prompts, padding=True, padding_side="left", return_tensors="pt")
+        encoded = tokenizer(
+            prompts, padding=True, padding_side="left", return_tensors="pt", add_special_tokens=add_special_tokens
+        )
         columns = {key: [row.get(key) for row in rows] for key in rows[0] if key != prompt_key}
         inputs = {"input_ids": encoded["input_ids"], "attention_mask": encoded["attention_mask"]}
         return PromptBatch(inputs, prompts, columns)
