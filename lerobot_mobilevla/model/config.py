@@ -128,8 +128,8 @@ class MobileVLAModelConfig:
 
 
 def tiny() -> MobileVLAModelConfig:
-    """A few million parameters; random init; 64x64 RGB (patch 16), 64x64 depth (patch 8), 2-layer towers,
-    a 4-layer Llama with hidden 128 over the shipped tiny tokenizer."""
+    """About a million parameters; random init; 64x64 RGB (patch 16), 64x64 depth (patch 8), 2-layer towers,
+    a 4-layer Llama with hidden 128 over the shipped tiny tokenizer. LoRA off (the LLM trains fully)."""
     from transformers import DepthAnythingConfig, Dinov2Config, LlamaConfig, SiglipVisionConfig
 
     from .tokenizer import load_tiny_tokenizer
@@ -153,6 +153,8 @@ def tiny() -> MobileVLAModelConfig:
     return MobileVLAModelConfig(
         vision=vision.to_dict(), depth=depth.to_dict(), llm=llm.to_dict(),
         points=asdict(PointEncoderConfig(hidden_size=64, num_layers=2, num_heads=4, patch_size=32)),
+        # LoRA on a random-init LLM barely learns (frozen random embeddings / head): train it fully.
+        lora=asdict(LoraSettings(enabled=False)),
         tokens_per_image=4, tokens_per_depth=4, tokens_per_points=8, num_frames=4,
         image_size=64, depth_size=64, num_points=256,
         image_token_id=tok.convert_tokens_to_ids("<image>"), depth_token_id=tok.convert_tokens_to_ids("<depth>"),

@@ -125,13 +125,18 @@ class MobileVLAModel(nn.Module):
 
     # ------------------------------------------------------------------------------------ save / load
     def save_pretrained(self, directory: str | Path) -> None:
-        """Write `mobilevla_model.json` (config + whether LoRA is applied) and `model.safetensors`."""
+        """Write `mobilevla_model.json` (config + the applied LoRA settings or null) and `model.safetensors`."""
         from peft import PeftModel
         from safetensors.torch import save_model
 
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        meta = {"config": self.config.to_dict(), "lora_applied": isinstance(self.llm, PeftModel)}
+        lora = None
+        if isinstance(self.llm, PeftModel):
+            pc = self.llm.peft_config["default"]
+            lora = {"enabled": True, "r": pc.r, "alpha": pc.lora_alpha, "dropout": pc.lora_dropout,
+                    "target_modules": sorted(pc.target_modules)}
+        meta = {"config": self.config.to_dict(), "lora_applied": lora}
         (directory / CONFIG_NAME).write_text(json.dumps(meta, indent=2))
         save_model(self, str(directory / WEIGHTS_NAME))
 
@@ -149,7 +154,7 @@ class MobileVLAModel(nn.Module):
         meta = json.loads((directory / CONFIG_NAME).read_text())
         model = cls(MobileVLAModelConfig.from_dict(meta["config"]))
         if meta.get("lora_applied"):
-            apply_lora(model)
+            apply_lora(model, meta["lora_applied"])
         load_model(model, str(directory / WEIGHTS_NAME), strict=True)
         return model
 

@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-from lerobot_mobilevla.model import MobileVLAModel, MobileVLAModelConfig, apply_lora
+from lerobot_mobilevla.model import LoraSettings, MobileVLAModel, MobileVLAModelConfig, apply_lora, paper
 from lerobot_mobilevla.model.vla import positions_from_mask
 
 from model_test_inputs import encode_prompts, modality_inputs
@@ -37,8 +37,16 @@ def test_config_json_round_trip(cfg):
         MobileVLAModelConfig.from_dict({**data, "tokens_per_image": 5})
 
 
-def test_tiny_parameter_budget(model):
+def test_presets(model, cfg, tokenizer):
     assert 0.5e6 < model.num_parameters() < 5e6
+    assert cfg.llm["vocab_size"] == len(tokenizer) and not cfg.lora["enabled"]
+    assert (cfg.image_token_id, cfg.depth_token_id, cfg.points_token_id) == tuple(
+        tokenizer.convert_tokens_to_ids(t) for t in ("<image>", "<depth>", "<points>"))
+    big = paper()
+    assert big.to_dict()["lora"] == {"enabled": True, "r": 16, "alpha": 32, "dropout": 0.05,
+                        "target_modules": ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]}
+    assert big.pretrained["llm"] == {"repo": "a8cheng/navila-llama3-8b-8f", "subfolder": "llm"}
+    assert big.num_frames == 8 and big.llm["hidden_size"] == 4096
 
 
 @pytest.mark.parametrize("modality", ["image", "depth", "points"])
@@ -156,7 +164,7 @@ def test_completion_logprobs_match_manual_gather(model, tokenizer, cfg):
 
 
 def test_lora_trains_only_adapters_in_the_llm(model):
-    apply_lora(model)
+    apply_lora(model, LoraSettings())
     trainable = {name for name, p in model.named_parameters() if p.requires_grad}
     llm_trainable = {n for n in trainable if n.startswith("llm.")}
     assert llm_trainable and all("lora_" in n for n in llm_trainable)
@@ -176,7 +184,7 @@ def test_disable_adapter_gives_base_logits(model, tokenizer, cfg):
         with model.disable_adapter():
             pass
     base = model(**inputs).logits
-    apply_lora(model)
+    apply_lora(model, LoraSettings())
     _perturb_lora(model)
     adapted = model(**inputs).logits
     assert not torch.allclose(adapted, base)
@@ -186,7 +194,7 @@ def test_disable_adapter_gives_base_logits(model, tokenizer, cfg):
 
 
 def test_save_load_round_trip(model, tokenizer, cfg, tmp_path):
-    apply_lora(model)
+    apply_lora(model, LoraSettings())
     _perturb_lora(model)
     inputs = _inputs(tokenizer, cfg)
     model.save_pretrained(tmp_path)
