@@ -1,0 +1,29 @@
+# One entry point. `make demo`: the main job on the embedded tiny CPU configuration; `make test`: the tests.
+# Both create .venv (Python 3.12) and install the pinned project first.
+VENV := .venv
+PY := $(VENV)/bin/python
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: install test demo bench clean
+
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml constraints.txt
+	bash scripts/install_system_deps.sh
+	test -x $(PY) || "$$(bash scripts/find_python312.sh)" -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c constraints.txt -e ".[test]"
+	touch $@
+
+test: install
+	$(PY) -m pytest -q -p no:cacheprovider tests
+
+demo: install
+	$(PY) train.py --config policy_configs/tiny.json
+
+bench: install
+	for script in benchmarks/bench_*.py; do $(PY) $$script || exit 1; done
+
+clean:
+	rm -rf $(VENV) outputs

@@ -1,0 +1,94 @@
+"""`lerobot-train --policy.type=mobilevla_r1` for real, in a subprocess, on tiny LeRobotDatasets; then the
+checkpoint reloads offline (weights, tokenizer, processors) and drives `select_action`."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lerobot_mobilevla.cot import DEFAULT_LIMITS
+
+BIN = Path(sys.executable).parent
+
+
+def run_cli(args: list[str], tmp_path: Path, timeout: int = 420) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(tmp_path / "hf_lerobot"), "OMP_NUM_THREADS": "2"}
+    return subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def train(dataset: Path, out: Path, tmp_path: Path, steps: int, extra: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+    return run_cli(
+        [str(BIN / "lerobot-train"), "--policy.type=mobilevla_r1", "--policy.device=cpu", "--policy.push_to_hub=false",
+         f"--dataset.repo_id=local/tiny", f"--dataset.root={dataset}", f"--output_dir={out}", f"--steps={steps}",
+         "--batch_size=4", "--log_freq=5", f"--save_freq={steps}", "--num_workers=0", "--wandb.enable=false",
+         "--policy.optimizer_lr=1e-3", "--policy.scheduler_warmup_steps=2", *extra],
+        tmp_path,
+    )
+
+
+def logged_losses(log: str) -> list[float]:
+    return [float(x) for x in re.findall(r"step:\d+ .*?loss:([0-9.]+)", log)]
+
+
+def test_lerobot_train_help_lists_policy_and_options(tmp_path):
+    done = run_cli([str(BIN / "lerobot-train"), "--policy.type=mobilevla_r1", "--help"], tmp_path, timeout=180)
+    assert done.returncode == 0, done.stderr[-3000:]
+    for option in ("--policy.preset", "--policy.recipe", "--policy.n_action_steps", "--policy.lora_r", "--policy.depth_unit"):
+        assert option in done.stdout, option
+    assert "mobilevla_r1" in done.stdout
+
+
+def _reload_and_act(checkpoint: Path, dataset: Path) -> tuple[torch.Tensor, list[str]]:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+
+    policy = MobileVLAR1Policy.from_pretrained(checkpoint)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    sample = LeRobotDataset("local/tiny", root=dataset)[3]
+    obs = {k: v for k, v in sample.items() if k.startswith("observation.")}
+    obs["task"] = sample["task"]
+    policy.reset()
+    action = post(policy.select_action(pre(obs)))
+    return action, policy.last_reasoning
+
+
+def test_train_with_cot_rows_loss_falls_checkpoint_reloads(cot_dataset, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    done = train(cot_dataset, out, tmp_path, steps=30)
+    assert done.returncode == 0, (done.stdout[-2000:], done.stderr[-4000:])
+    losses = logged_losses(done.stdout + done.stderr)
+    assert len(losses) >= 5 and losses[-1] < 0.7 * losses[0], losses
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    for name in ("config.json", "model.safetensors", "tokenizer.json", "tokenizer_config.json",
+                 "policy_preprocessor.json", "policy_postprocessor.json"):
+        assert (checkpoint / name).is_file(), name
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    action, reasoning = _reload_and_act(checkpoint, cot_dataset)
+    assert action.shape == (1, 4) and torch.isfinite(action).all()
+    limits = torch.tensor(DEFAULT_LIMITS.as_array(), dtype=torch.float32)
+    assert (action[0, :3].abs() <= limits + 1e-6).all()
+    assert len(reasoning) == 1 and isinstance(reasoning[0], str)
+
+
+def test_train_without_cot_rows_uses_canonical_answers(plain_dataset, tmp_path):
+    out = tmp_path / "run"
+    done = train(plain_dataset, out, tmp_path, steps=10)
+    assert done.returncode == 0, done.stderr[-4000:]
+    assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+    assert logged_losses(done.stdout + done.stderr)
+
+
+def test_dataset_without_rgb_camera_is_refused_with_the_expected_form(tmp_path, make_dataset):
+    dataset = make_dataset(tmp_path / "norgb", with_cot=False, episodes=1, rgb=False)
+    done = train(dataset, tmp_path / "run", tmp_path, steps=2)
+    assert done.returncode != 0
+    assert "mobilevla_r1 needs an RGB camera" in done.stderr and "(3, H, W)" in done.stderr
