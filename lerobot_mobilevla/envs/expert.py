@@ -20,6 +20,7 @@ from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 
 from .episode import Episode
 from .planning import OccupancyGrid, simplify_path
+from .vln import room_name
 from .scene import occupancy_grid
 from .world import MobileVLAWorld
 
@@ -200,5 +201,7 @@ class ScriptedExpert:
             "carrying": self.world.carrying,
             "crawling": self.crawling,
             "stage_index": self._stage_index,
+            "previous_phase": self.stages[self._stage_index - 1].kind if self._stage_index > 0 else None,
+            "room": room_name(ep, xy),
             "num_stages": len(self.stages),
         }

@@ -130,6 +130,14 @@ def _room_of(xy, xs, ys) -> tuple[int, int]:
     return i, j
 
 
+def room_name(episode: Episode, xy) -> str | None:
+    """The type of the room holding `xy` in a VLN episode ("kitchen", ...); None for other episodes."""
+    if "room_types" not in episode.extras:
+        return None
+    i, j = _room_of(xy, np.array(episode.extras["xs"]), np.array(episode.extras["ys"]))
+    return episode.extras["room_types"][f"{i},{j}"]
+
+
 def _turn_word(delta: float) -> str:
     if abs(delta) < math.radians(35):
         return "straight"

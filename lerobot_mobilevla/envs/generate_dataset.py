@@ -1,0 +1,172 @@
+"""Generate a LeRobotDataset of scripted-expert episodes with MobileVLA-CoT text.
+
+    python -m lerobot_mobilevla.envs.generate_dataset --task all --episodes 2 \
+        --root data/mobilevla_sim --repo-id local/mobilevla_sim --seed 0 [--push-to-hub]
+
+`--task` is a QUARD task, `vln`, a comma list, or `all` (the six QUARD tasks and vln). Jobs are
+(task, seed + k) for k < episodes, interleaved over tasks; episode i of the dataset is job i, so
+re-running with the same arguments (or more episodes) skips what is saved and never duplicates. The
+CoT rows (step / episode / nav) are kept per episode under `meta/mobilevla_cot/` and written into the
+language columns with `write_cot_rows` at the end of every run.
+Features: RGB video, depth video ((H, W, 1) float32 metres, `is_depth_map` and the intrinsics in its
+info), points, state, action (CONTRACTS.md sections 2-3), task. fps 10.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from lerobot_mobilevla.cot import verify_completion
+
+from .cot_text import CoTRecorder
+from .gym_env import MobileVLAEnv
+from .quard import QUARD_TASKS
+from .rollout import expert_rollout
+from .world import STATE_NAMES
+
+ALL_TASKS = (*QUARD_TASKS, "vln")
+ACTION_NAMES = ["x.vel", "y.vel", "theta.vel", "action_id"]
+GENERATOR_META = "meta/mobilevla_generator.json"
+COT_DIR = "meta/mobilevla_cot"
+
+
+def parse_tasks(text: str) -> list[str]:
+    """`all`, one task or a comma list -> task names; unknown names list the valid ones."""
+    tasks = list(ALL_TASKS) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
+    bad = [t for t in tasks if t not in ALL_TASKS]
+    if bad or not tasks:
+        raise SystemExit(f"--task {text!r}: unknown {bad or 'empty'}; valid: all, {', '.join(ALL_TASKS)}")
+    return tasks
+
+
+def dataset_features(env: MobileVLAEnv) -> dict:
+    """LeRobot features of this world's frames (CONTRACTS.md section 3)."""
+    cam = env.config.camera
+    intr = {f"camera.{k}": float(v) for k, v in env.intrinsics.items() if k in ("fx", "fy", "cx", "cy")}
+    hw = [cam.height, cam.width]
+    return {
+        "observation.images.rgb": {"dtype": "video", "shape": (*hw, 3), "names": ["height", "width", "channels"], "info": dict(intr)},
+        "observation.images.depth": {
+            "dtype": "video", "shape": (*hw, 1), "names": ["height", "width", "channels"],
+            "info": {"is_depth_map": True, **intr},
+        },
+        "observation.points": {"dtype": "float32", "shape": (env.config.num_points, 3), "names": None},
+        "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
+        "action": {"dtype": "float32", "shape": (4,), "names": ACTION_NAMES},
+    }
+
+
+def jobs(tasks: list[str], episodes: int, seed: int) -> list[tuple[str, int]]:
+    """(task, episode seed) in dataset order: interleaved, so more episodes only appends."""
+    return [(task, seed + k) for k in range(episodes) for task in tasks]
+
+
+def _check_resume(root: Path, settings: dict) -> None:
+    path = root / GENERATOR_META
+    if path.exists():
+        old = json.loads(path.read_text())
+        same = {k: v for k, v in old.items() if k != "episodes"} == {k: v for k, v in settings.items() if k != "episodes"}
+        if not same:
+            raise SystemExit(f"{path}: dataset was generated with {old}, not {settings}; use another --root")
+
+
+def generate(
+    tasks: list[str], episodes: int, root: Path, repo_id: str, seed: int, image_size: int = 128,
+    num_points: int = 256, push_to_hub: bool = False, progress: bool = True,
+) -> dict:
+    """Generate (or resume) the dataset; returns {"episodes": total, "frames": added, "success": {...}}."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_mobilevla.data.language import write_cot_rows
+
+    settings = {"tasks": tasks, "seed": seed, "image_size": image_size, "num_points": num_points, "episodes": episodes}
+    envs = {t: MobileVLAEnv(suite="vln" if t == "vln" else "quard", task="go_to" if t == "vln" else t,
+                            image_size=image_size, num_points=num_points) for t in tasks}
+    features = dataset_features(next(iter(envs.values())))
+    fps = next(iter(envs.values())).config.fps
+    if (root / "meta" / "info.json").exists():
+        _check_resume(root, settings)
+        dataset = LeRobotDataset.resume(repo_id, root=root)
+    else:
+        dataset = LeRobotDataset.create(repo_id, fps=fps, features=features, root=root, robot_type="mobilevla_sim_go2", use_videos=True)
+    done = dataset.meta.total_episodes
+    # a resumed dataset already has language columns (written below); add_frame must be given them, and
+    # LeRobot drops what it is given there: write_cot_rows fills them in for every episode at the end
+    language_keys = [k for k in ("language_persistent", "language_events") if k in dataset.features]
+    todo = jobs(tasks, episodes, seed)[done:]
+    (root / COT_DIR).mkdir(parents=True, exist_ok=True)
+    (root / GENERATOR_META).write_text(json.dumps({**settings, "episodes": max(episodes, done // len(tasks))}, indent=1))
+    frames, results = 0, []
+    bar = tqdm(todo, desc="expert episodes", unit="ep", disable=not progress)
+    for k, (task, ep_seed) in enumerate(bar):
+        env = envs[task]
+        recorder = CoTRecorder(None, fps, np.random.default_rng([ep_seed, ALL_TASKS.index(task), 7]))  # type: ignore[arg-type]
+        n = 0
+        for rec in expert_rollout(env, ep_seed):
+            recorder.episode = env.episode  # set after reset
+            obs = rec.observation
+            dataset.add_frame({
+                "observation.images.rgb": obs["pixels"]["rgb"],
+                "observation.images.depth": obs["depth"],
+                "observation.points": obs["points"],
+                "observation.state": obs["agent_pos"],
+                "action": rec.action,
+                "task": env.task_description,
+                **{k: None for k in language_keys},
+            })
+            recorder.add_step(n, rec.facts, rec.action)
+            n += 1
+            last = rec
+        success = bool(last.info["is_success"])
+        rows = recorder.finish(success, n)
+        for row in rows:
+            ok, reason = verify_completion(row["content"])
+            if not ok:
+                raise RuntimeError(f"{task} seed {ep_seed}: generated CoT fails verification ({reason}): {row['content']}")
+        dataset.save_episode()
+        (root / COT_DIR / f"episode_{done + k:06d}.json").write_text(json.dumps(rows))
+        frames += n
+        results.append((task, success))
+        bar.set_postfix(task=task, ok=success)
+    dataset.finalize()
+    for env in envs.values():
+        env.close()
+    rows_by_episode = {
+        int(p.stem.split("_")[1]): json.loads(p.read_text()) for p in sorted((root / COT_DIR).glob("episode_*.json"))
+    }
+    write_cot_rows(root, rows_by_episode)
+    if push_to_hub:
+        LeRobotDataset(repo_id, root=root).push_to_hub()
+    total = done + len(todo)
+    return {"episodes": total, "frames": frames, "success": results}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="all", help=f"all, or a comma list of {', '.join(ALL_TASKS)}")
+    parser.add_argument("--episodes", type=int, default=2, help="episodes per task")
+    parser.add_argument("--root", type=Path, required=True)
+    parser.add_argument("--repo-id", required=True)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--num-points", type=int, default=256)
+    parser.add_argument("--push-to-hub", action="store_true")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        raise SystemExit(f"--episodes {args.episodes}: must be at least 1")
+    logging.basicConfig(level=logging.WARNING)
+    out = generate(parse_tasks(args.task), args.episodes, args.root, args.repo_id, args.seed, args.image_size,
+                   args.num_points, args.push_to_hub)
+    ok = sum(s for _, s in out["success"])
+    print(f"dataset {args.root}: {out['episodes']} episodes; this run added {len(out['success'])} episodes, "
+          f"{out['frames']} frames, expert success {ok}/{len(out['success'])}")
+
+
+if __name__ == "__main__":
+    main()
