@@ -106,9 +106,10 @@ def test_truncated_gzip_names_the_file_and_skip_bad_converts_the_rest(tmp_path, 
     data = (good / "val_unseen_gt.json.gz").read_bytes()
     (bad / "val_seen_gt.json.gz").write_bytes(data[: len(data) // 2])
 
-    proc = run_cli("r2r-ce", "--src", str(r2r_copy), "--root", str(tmp_path / "a"), "--repo-id", "t/a")
-    assert proc.returncode == 2
-    assert "val_seen_gt.json.gz" in proc.stderr and "truncated or corrupt gzip" in proc.stderr
+    conversion = vlnce.build(r2r_copy)
+    writer = ConversionWriter(tmp_path / "a", "t/a", conversion.fps, conversion.features, conversion.source_info)
+    with pytest.raises(SourceError, match=r"val_seen_gt.json.gz: truncated or corrupt gzip"):
+        writer.run(conversion.items, progress_bar=False)
 
     proc = run_cli("r2r-ce", "--src", str(r2r_copy), "--root", str(tmp_path / "b"), "--repo-id", "t/b", "--skip-bad")
     assert proc.returncode == 0, proc.stderr[-2000:]
