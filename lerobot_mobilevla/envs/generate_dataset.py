@@ -45,12 +45,13 @@ def parse_tasks(text: str) -> list[str]:
     return tasks
 
 
-def dataset_features(env: MobileVLAEnv) -> dict:
-    """LeRobot features of this world's frames (CONTRACTS.md section 3)."""
+def dataset_features(env: MobileVLAEnv, use_depth: bool = True, use_points: bool = True) -> dict:
+    """LeRobot features of this world's frames (CONTRACTS.md section 3); depth and points optional
+    (an RGB-only dataset is what LeRobot's 3-channel image policies such as ACT can train on)."""
     cam = env.config.camera
     intr = {f"camera.{k}": float(v) for k, v in env.intrinsics.items() if k in ("fx", "fy", "cx", "cy")}
     hw = [cam.height, cam.width]
-    return {
+    features = {
         "observation.images.rgb": {"dtype": "video", "shape": (*hw, 3), "names": ["height", "width", "channels"], "info": dict(intr)},
         "observation.images.depth": {
             "dtype": "video", "shape": (*hw, 1), "names": ["height", "width", "channels"],
@@ -60,6 +61,11 @@ def dataset_features(env: MobileVLAEnv) -> dict:
         "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
         "action": {"dtype": "float32", "shape": (4,), "names": ACTION_NAMES},
     }
+    if not use_depth:
+        del features["observation.images.depth"]
+    if not use_points:
+        del features["observation.points"]
+    return features
 
 
 def jobs(tasks: list[str], episodes: int, seed: int) -> list[tuple[str, int]]:
@@ -78,17 +84,19 @@ def _check_resume(root: Path, settings: dict) -> None:
 
 def generate(
     tasks: list[str], episodes: int, root: Path, repo_id: str, seed: int, image_size: int = 128,
-    num_points: int = 256, push_to_hub: bool = False, progress: bool = True,
+    num_points: int = 256, push_to_hub: bool = False, progress: bool = True, use_depth: bool = True,
+    use_points: bool = True,
 ) -> dict:
     """Generate (or resume) the dataset; returns {"episodes": total, "frames": added, "success": {...}}."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_mobilevla.data.language import write_cot_rows
 
-    settings = {"tasks": tasks, "seed": seed, "image_size": image_size, "num_points": num_points, "episodes": episodes}
+    settings = {"tasks": tasks, "seed": seed, "image_size": image_size, "num_points": num_points,
+                "depth": use_depth, "points": use_points, "episodes": episodes}
     envs = {t: MobileVLAEnv(suite="vln" if t == "vln" else "quard", task="go_to" if t == "vln" else t,
                             image_size=image_size, num_points=num_points) for t in tasks}
-    features = dataset_features(next(iter(envs.values())))
+    features = dataset_features(next(iter(envs.values())), use_depth, use_points)
     fps = next(iter(envs.values())).config.fps
     if (root / "meta" / "info.json").exists():
         _check_resume(root, settings)
@@ -111,7 +119,7 @@ def generate(
         for rec in expert_rollout(env, ep_seed):
             recorder.episode = env.episode  # set after reset
             obs = rec.observation
-            dataset.add_frame({
+            frame = {
                 "observation.images.rgb": obs["pixels"]["rgb"],
                 "observation.images.depth": obs["depth"],
                 "observation.points": obs["points"],
@@ -119,7 +127,8 @@ def generate(
                 "action": rec.action,
                 "task": env.task_description,
                 **{k: None for k in language_keys},
-            })
+            }
+            dataset.add_frame({k: v for k, v in frame.items() if k in features or k == "task" or k in language_keys})
             recorder.add_step(n, rec.facts, rec.action)
             n += 1
             last = rec
@@ -156,13 +165,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--num-points", type=int, default=256)
+    parser.add_argument("--no-depth", action="store_true", help="leave the depth camera out (RGB-only policies)")
+    parser.add_argument("--no-points", action="store_true", help="leave the point cloud out")
     parser.add_argument("--push-to-hub", action="store_true")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         raise SystemExit(f"--episodes {args.episodes}: must be at least 1")
     logging.basicConfig(level=logging.WARNING)
     out = generate(parse_tasks(args.task), args.episodes, args.root, args.repo_id, args.seed, args.image_size,
-                   args.num_points, args.push_to_hub)
+                   args.num_points, args.push_to_hub, use_depth=not args.no_depth, use_points=not args.no_points)
     ok = sum(s for _, s in out["success"])
     print(f"dataset {args.root}: {out['episodes']} episodes; this run added {len(out['success'])} episodes, "
           f"{out['frames']} frames, expert success {ok}/{len(out['success'])}")
