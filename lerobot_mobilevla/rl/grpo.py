@@ -112,6 +112,8 @@ class GRPOConfig:
             raise ValueError(f"GRPOConfig.temperature={self.temperature!r}: expected > 0 (sampling)")
         if not 0 <= self.epsilon < 1:
             raise ValueError(f"GRPOConfig.epsilon={self.epsilon!r}: expected 0 <= epsilon < 1")
+        if not self.max_grad_norm > 0:
+            raise ValueError(f"GRPOConfig.max_grad_norm={self.max_grad_norm!r}: expected > 0 (gradient clipping)")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -509,6 +511,7 @@ def train_grpo(
     model: trainable parameters = those with `requires_grad` (the LoRA adapter for a peft model).
     save_fn(step): called every `cfg.save_steps` steps and after the last one (the policy wrapper saves a
     LeRobot `pretrained_model` directory). generate_fn: the group sampler (the hook for online rollouts).
+    Seeds torch's global RNG with `cfg.seed`; the learning rate is constant (the paper names no schedule).
     """
     if not reward_funcs:
         raise ValueError("train_grpo: reward_funcs is empty; GRPO needs at least one reward function")

@@ -172,7 +172,7 @@ def test_reward_weights_and_switches():
 @pytest.mark.parametrize(
     ("field", "value", "match"),
     [("loss_type", "ppo", "loss_type='ppo'"), ("scale_rewards", "mean", "scale_rewards"), ("num_generations", 1, "at least 2"),
-     ("temperature", 0.0, "temperature"), ("epsilon", 1.5, "epsilon")],
+     ("temperature", 0.0, "temperature"), ("epsilon", 1.5, "epsilon"), ("max_grad_norm", 0.0, "max_grad_norm")],
 )
 def test_config_rejects_bad_values(field, value, match):
     with pytest.raises(ValueError, match=match):

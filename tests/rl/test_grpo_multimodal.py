@@ -4,7 +4,7 @@ along in `model_inputs`, the reference is the model with its LoRA disabled."""
 import pytest
 import torch
 
-from lerobot_mobilevla.model.config import tiny
+from lerobot_mobilevla.model.config import LoraSettings, tiny
 from lerobot_mobilevla.model.lora import apply_lora
 from lerobot_mobilevla.model.vla import MobileVLAModel
 from lerobot_mobilevla.rl.grpo import GRPOConfig, PromptBatch, Reference, freeze_all_but_adapters, train_grpo
@@ -35,7 +35,7 @@ def _even_first_token_reward(prompts, completions, completion_ids, **_):
 def test_grpo_on_the_multimodal_model(tokenizer):
     torch.manual_seed(0)
     cfg = tiny()
-    model = apply_lora(MobileVLAModel(cfg))
+    model = apply_lora(MobileVLAModel(cfg), LoraSettings(enabled=True, dropout=0.0))  # the paper's r=16, alpha=32
     with pytest.raises(ValueError, match="outside the adapter"):
         Reference(model)  # the projectors are trainable after apply_lora: they would leak into the reference
     freeze_all_but_adapters(model)

@@ -79,14 +79,16 @@ def test_lora_run_raises_a_learnable_reward_and_keeps_the_reference(tokenizer, t
     assert lines[0]["reward"] == pytest.approx(history[0]["reward"])
 
 
-def test_full_model_reference_is_a_frozen_deep_copy(tokenizer, tiny_llama, with_lora):
+def test_full_model_reference_is_a_frozen_deep_copy(tokenizer, tiny_llama, with_lora, capsys):
     model = tiny_llama()
     before = _logits(model, tokenizer)
     reference = Reference(model)
     assert not reference.uses_adapter and not any(p.requires_grad for p in reference.frozen.parameters())
     cfg = GRPOConfig(num_generations=4, samples_per_step=2, max_steps=3, max_completion_length=6,
-                     learning_rate=1e-2, progress=False, log_every=0)
+                     learning_rate=1e-2, progress=False, log_every=2)
     history = train_grpo(model, tokenizer, _source(tokenizer, samples_per_step=2), [small_id_reward], cfg)
+    printed = capsys.readouterr().out.splitlines()
+    assert len(printed) == 1 and printed[0].startswith("step=2 rewards/small_id_reward=") and " kl=" in printed[0]
     assert history[-1]["kl"] > 0
     assert not torch.allclose(_logits(model, tokenizer), before)
     torch.testing.assert_close(_logits(reference.frozen, tokenizer), before)
