@@ -129,7 +129,8 @@ class MobileVLAModelConfig:
 
 def tiny() -> MobileVLAModelConfig:
     """About a million parameters; random init; 64x64 RGB (patch 16), 64x64 depth (patch 8), 2-layer towers,
-    a 4-layer Llama with hidden 128 over the shipped tiny tokenizer. LoRA off (the LLM trains fully)."""
+    a 3-layer Llama with hidden 128 over the shipped tiny tokenizer (3 layers: a 64-token decision in
+    ~0.1 s of one CPU core). LoRA off (the LLM trains fully)."""
     from transformers import DepthAnythingConfig, Dinov2Config, LlamaConfig, SiglipVisionConfig
 
     from .tokenizer import load_tiny_tokenizer
@@ -146,7 +147,7 @@ def tiny() -> MobileVLAModelConfig:
     depth = DepthAnythingConfig(backbone_config=backbone, patch_size=8, neck_hidden_sizes=[16, 32, 64, 64],
                                 fusion_hidden_size=32, head_hidden_size=16, reassemble_hidden_size=64)
     llm = LlamaConfig(
-        vocab_size=len(tok), hidden_size=128, intermediate_size=256, num_hidden_layers=4,
+        vocab_size=len(tok), hidden_size=128, intermediate_size=256, num_hidden_layers=3,
         num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=1024, tie_word_embeddings=True,
         pad_token_id=tok.pad_token_id, bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id,
     )

@@ -314,7 +314,11 @@ class MobileVLAModel(nn.Module):
         n = num_return_sequences
         ids, mask, embeds = (t.repeat_interleave(n, dim=0) for t in (input_ids, attention_mask, embeds))
         positions = positions_from_mask(mask)
-        out = self.llm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions, use_cache=use_cache, logits_to_keep=1)
+        # Without padding the causal mask is implicit: passing None skips transformers' mask building
+        # (about a third of a decode step of the tiny model on CPU).
+        padded = not bool(mask.all())
+        out = self.llm(inputs_embeds=embeds, attention_mask=mask if padded else None, position_ids=positions,
+                       use_cache=use_cache, logits_to_keep=1)
         finished = torch.zeros(ids.shape[0], dtype=torch.bool, device=ids.device)
         new_tokens: list[torch.Tensor] = []
         embed_tokens = self.llm.get_input_embeddings()
@@ -335,13 +339,13 @@ class MobileVLAModel(nn.Module):
             next_position = positions[:, -1:] + 1
             if use_cache:
                 positions = next_position
-                out = self.llm(input_ids=token[:, None], attention_mask=mask, position_ids=positions,
-                               past_key_values=out.past_key_values, use_cache=True)
+                out = self.llm(input_ids=token[:, None], attention_mask=mask if padded else None,
+                               position_ids=positions, past_key_values=out.past_key_values, use_cache=True)
             else:
                 positions = torch.cat([positions, next_position], dim=1)
                 embeds = torch.cat([embeds, embed_tokens(token[:, None])], dim=1)
-                out = self.llm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions, use_cache=False,
-                               logits_to_keep=1)
+                out = self.llm(inputs_embeds=embeds, attention_mask=mask if padded else None, position_ids=positions,
+                               use_cache=False, logits_to_keep=1)
         return torch.cat([ids, torch.stack(new_tokens, dim=1)], dim=1)
 
     def completion_logprobs(
