@@ -23,8 +23,14 @@ def action_feature() -> dict:
     return vector_feature(ACTION_NAMES)
 
 
+MIN_VIDEO_WIDTH = 32  # LeRobot's default RGB codec (SVT-AV1) kills the process (SIGFPE) on narrower frames
+
+
 def rgb_feature(height: int, width: int) -> dict:
     """The RGB camera as a video feature of uint8 (H, W, 3) frames."""
+    if width < MIN_VIDEO_WIDTH:
+        raise ValueError(f"frames {width}x{height} are narrower than the {MIN_VIDEO_WIDTH} px the AV1 video encoder "
+                         "accepts; pass --image-size to resize them")
     return {"dtype": "video", "shape": (height, width, 3), "names": ["height", "width", "channels"]}
 
 
