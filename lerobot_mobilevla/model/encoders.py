@@ -61,6 +61,8 @@ class RGBTower(nn.Module):
     def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
         if pixel_values.ndim != 5 or pixel_values.shape[2] != 3:
             raise ValueError(f"pixel_values must be (B, T, 3, H, W) floats in [0, 1], got shape {tuple(pixel_values.shape)}")
+        if not torch.isfinite(pixel_values).all():
+            raise ValueError("pixel_values contains NaN or inf; expected RGB floats in [0, 1]")
         b, t = pixel_values.shape[:2]
         frames = _resize(pixel_values.flatten(0, 1).float(), self.image_size)
         frames = (frames - 0.5) / 0.5
@@ -209,7 +211,8 @@ class PointTransformerEncoder(nn.Module):
         xyz = point_values.float()
         if not torch.isfinite(xyz).all():
             raise ValueError("point_values contains NaN or inf; drop or replace invalid points before the model")
-        perms = self.serialisation_orders(xyz)
+        perms = self.serialisation_orders(xyz)  # serialisation in float32, features in the module's dtype
+        xyz = xyz.to(self.embed[0].weight.dtype)
         x = self.embed(xyz)
         current = torch.arange(n, device=xyz.device).expand(b, n)  # x[:, j] is the point current[:, j]
         for i, block in enumerate(self.blocks):

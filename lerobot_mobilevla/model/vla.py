@@ -85,12 +85,13 @@ class MobileVLAModel(nn.Module):
 
     # ----------------------------------------------------------------------------------------- building
     @classmethod
-    def from_pretrained_components(cls, config: MobileVLAModelConfig) -> MobileVLAModel:
+    def from_pretrained_components(cls, config: MobileVLAModelConfig, dtype: torch.dtype | None = None) -> MobileVLAModel:
         """Load the components named in `config.pretrained` (hub ids or local dirs in the same layout):
         `llm` (LlamaForCausalLM), `vision_tower` (SiglipVisionModel), `depth_tower`
         (DepthAnythingForDepthEstimation, its backbone kept). Safetensors only, no remote code. The
         returned model's config holds the loaded sub-configs, so `MobileVLAModel(model.config)` rebuilds
-        the same architecture offline (then load a state dict)."""
+        the same architecture offline (then load a state dict). `dtype` (e.g. torch.bfloat16 for the 8B
+        LLM) loads the components in it and casts the whole model to it."""
         from transformers import DepthAnythingForDepthEstimation, LlamaForCausalLM, SiglipVisionModel
 
         def load(kind: type, name: str) -> nn.Module | None:
@@ -100,6 +101,8 @@ class MobileVLAModel(nn.Module):
             if "repo" not in spec:
                 raise ValueError(f"config.pretrained[{name!r}] must be {{'repo': ..., 'subfolder': ...}}, got {spec}")
             kwargs = {"subfolder": spec["subfolder"]} if spec.get("subfolder") else {}
+            if dtype is not None:
+                kwargs["dtype"] = dtype
             return kind.from_pretrained(spec["repo"], use_safetensors=True, trust_remote_code=False, **kwargs)
 
         llm = load(LlamaForCausalLM, "llm")
@@ -113,7 +116,8 @@ class MobileVLAModel(nn.Module):
         if depth is not None:
             updates["depth"] = depth.config.to_dict()
         merged = MobileVLAModelConfig.from_dict({**config.to_dict(), **updates})
-        return cls(merged, llm=llm, vision_model=vision, depth_backbone=None if depth is None else depth.backbone)
+        model = cls(merged, llm=llm, vision_model=vision, depth_backbone=None if depth is None else depth.backbone)
+        return model if dtype is None else model.to(dtype)
 
     def train(self, mode: bool = True) -> MobileVLAModel:
         """Like `nn.Module.train`, but frozen parts stay in eval mode (no dropout / batch-stat updates)."""
@@ -165,13 +169,13 @@ class MobileVLAModel(nn.Module):
 
     def encode_modality(self, modality: str, values: torch.Tensor) -> torch.Tensor:
         """Encode and project one modality: -> (B, K, D_llm) with K its number of placeholders."""
-        if modality == "image":
-            return self.mm_projector(self._run("vision_tower", self.vision_tower, values))
-        if modality == "depth":
-            return self.depth_projector(self._run("depth_tower", self.depth_tower, values))
-        if modality == "points":
-            return self.point_projector(self._run("point_encoder", self.point_encoder, values))
-        raise ValueError(f"unknown modality {modality!r}; expected one of {MODALITIES}")
+        towers = {"image": ("vision_tower", self.mm_projector), "depth": ("depth_tower", self.depth_projector),
+                  "points": ("point_encoder", self.point_projector)}
+        if modality not in towers:
+            raise ValueError(f"unknown modality {modality!r}; expected one of {MODALITIES}")
+        name, projector = towers[modality]
+        features = self._run(name, getattr(self, name), values)
+        return projector(features.to(projector[0].weight.dtype))
 
     def _token_id(self, modality: str) -> int:
         return {"image": self.config.image_token_id, "depth": self.config.depth_token_id,
@@ -263,8 +267,8 @@ class MobileVLAModel(nn.Module):
         max_new_tokens: int = 96,
         do_sample: bool = False,
         temperature: float = 1.0,
-        top_p: float = 1.0,
-        top_k: int = 0,
+        top_p: float | None = 1.0,
+        top_k: int | None = 0,
         num_return_sequences: int = 1,
         use_cache: bool = True,
         eos_token_id: int | None = None,
@@ -303,9 +307,9 @@ class MobileVLAModel(nn.Module):
                 raise ValueError(f"temperature must be > 0 when sampling, got {temperature}")
             if temperature != 1.0:
                 warpers.append(TemperatureLogitsWarper(temperature))
-            if top_k > 0:
+            if top_k:  # None or 0 = off
                 warpers.append(TopKLogitsWarper(top_k))
-            if top_p < 1.0:
+            if top_p is not None and top_p < 1.0:
                 warpers.append(TopPLogitsWarper(top_p))
 
         banned = [t for t in (self.config.image_token_id, self.config.depth_token_id, self.config.points_token_id,
@@ -380,8 +384,9 @@ class MobileVLAModel(nn.Module):
         mask = torch.cat([attention_mask.repeat_interleave(n, dim=0), completion_mask], dim=1)
         logits = self.llm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions_from_mask(mask),
                           use_cache=False, logits_to_keep=lc + 1).logits[:, :-1]
-        logprobs = torch.log_softmax(logits.float() / temperature, dim=-1)
-        logprobs = logprobs.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+        logits = logits.float() / temperature
+        # log_softmax at the chosen ids only: gather - logsumexp (no (B, Lc, V) log-prob tensor kept)
+        logprobs = logits.gather(-1, tokens.unsqueeze(-1)).squeeze(-1) - torch.logsumexp(logits, dim=-1)
         return logprobs * completion_mask
 
     # ------------------------------------------------------------------------------------------ LoRA

@@ -237,3 +237,20 @@ def test_from_pretrained_components_loads_local_directories(cfg, tokenizer, tmp_
 def test_positions_from_mask():
     mask = torch.tensor([[0, 0, 1, 1, 1], [1, 1, 1, 1, 1]])
     assert positions_from_mask(mask).tolist() == [[0, 0, 0, 1, 2], [0, 1, 2, 3, 4]]
+
+
+def test_bfloat16_model_runs(model, tokenizer, cfg):
+    """The dtype path `from_pretrained_components(dtype=torch.bfloat16)` uses for the 8B model."""
+    model.to(torch.bfloat16)
+    inputs = _inputs(tokenizer, cfg)
+    logits = model(**inputs).logits
+    assert logits.dtype == torch.bfloat16 and torch.isfinite(logits.float()).all()
+    out = model.generate(**inputs, max_new_tokens=4)
+    assert out.shape[0] == 2
+
+
+def test_non_finite_pixels_are_rejected(model, tokenizer, cfg):
+    inputs = _inputs(tokenizer, cfg)
+    inputs["pixel_values"][0, 0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="pixel_values contains NaN"):
+        model(**inputs)
