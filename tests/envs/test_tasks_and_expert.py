@@ -1,0 +1,79 @@
+"""QUARD tasks and VLN apartments: deterministic per seed, clear errors, and the expert solves them."""
+
+import numpy as np
+import pytest
+
+from lerobot_mobilevla.cot import verify_completion
+from lerobot_mobilevla.envs import QUARD_TASKS, MobileVLAEnv, expert_rollout, make_episode
+from lerobot_mobilevla.envs.cot_text import CoTRecorder
+
+
+def test_episodes_are_deterministic_per_seed():
+    for task in QUARD_TASKS:
+        a, b, c = make_episode("quard", task, 7), make_episode("quard", task, 7), make_episode("quard", task, 8)
+        assert a.instruction == b.instruction and a.layout == b.layout
+        assert a.layout != c.layout
+    v1, v2 = make_episode("vln", "vln", 3), make_episode("vln", "vln", 3)
+    assert v1.instruction == v2.instruction
+    np.testing.assert_array_equal(v1.reference_path, v2.reference_path)
+
+
+def test_instructions_follow_quard_templates():
+    patterns = {
+        "go_to": "go to the ", "go_avoid": " and avoid the obstacle", "go_through": "go through the ",
+        "crawl": "crawl under the bar", "distinguish": "distinguish letter ", "unload": "unload the ball into the ",
+    }
+    for task, pattern in patterns.items():
+        texts = [make_episode("quard", task, seed).instruction for seed in range(12)]
+        assert all(t.startswith(pattern) or pattern in t for t in texts)
+        endings = {t.split()[-1] for t in texts}
+        assert endings & {"slowly", "normally", "quickly"}, f"{task}: no speed word in {texts}"
+
+
+def test_vln_apartment_size_and_instruction():
+    ep = make_episode("vln", "vln", 0)
+    xmin, xmax, ymin, ymax = ep.layout.bounds
+    assert 10 <= max(xmax - xmin, ymax - ymin) <= 20
+    assert "stop" in ep.instruction.lower() or "wait" in ep.instruction.lower()
+    assert ep.reference_path.shape[1] == 2 and len(ep.reference_path) > 10
+
+
+def test_unknown_task_lists_valid_ones():
+    with pytest.raises(ValueError, match="valid tasks: distinguish, go_to"):
+        MobileVLAEnv(task="jump_over")
+    with pytest.raises(ValueError, match="valid suites"):
+        MobileVLAEnv(suite="habitat")
+
+
+@pytest.mark.parametrize("task", [*QUARD_TASKS, "vln"])
+def test_expert_solves_task_and_writes_valid_cot(task):
+    env = MobileVLAEnv(suite="vln" if task == "vln" else "quard", task="go_to" if task == "vln" else task, image_size=32)
+    seeds = (0,) if task == "vln" else (0, 1)
+    for seed in seeds:
+        records = list(expert_rollout(env, seed))
+        last = records[-1]
+        assert last.terminated and not last.truncated, f"{task} seed {seed}: expert did not stop in time"
+        assert last.info["is_success"], f"{task} seed {seed}: {env.episode.instruction}"
+        assert not any(r.info["is_success"] for r in records[:-1])  # success is reported at the end only
+        recorder = CoTRecorder(env.episode, 10, np.random.default_rng(seed))
+        for i, r in enumerate(records):
+            recorder.add_step(i, r.facts, r.action)
+        rows = recorder.finish(True, len(records))
+        styles = {r["style"] for r in rows}
+        assert styles == {"cot_step", "cot_episode", "cot_nav"}
+        for row, rec in zip((r for r in rows if r["style"] == "cot_step"), records, strict=True):
+            ok, reason = verify_completion(row["content"], gt_velocity=rec.action[:3], gt_action=int(rec.action[3]))
+            assert ok, reason
+    if task == "vln":
+        m = last.info["vln_metrics"]
+        assert m["SR"] == 1.0 and m["NE"] < 3.0 and 0.5 < m["SPL"] <= 1.0 and 0.5 < m["nDTW"] <= 1.0
+    env.close()
+
+
+def test_time_limit_truncates_without_success():
+    env = MobileVLAEnv(task="go_to", image_size=32, max_episode_steps=5)
+    env.reset(seed=0)
+    for k in range(5):
+        _, reward, terminated, truncated, info = env.step(np.array([0.0, 0.0, 0.3, 0.0]))
+    assert truncated and not terminated and not info["is_success"] and reward == 0.0
+    env.close()
