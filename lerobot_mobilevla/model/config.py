@@ -63,6 +63,7 @@ class MobileVLAModelConfig:
     pooling of the patch grid); a prompt holds `num_frames * tokens_per_image` `<image>` placeholders,
     `tokens_per_depth` `<depth>` and `tokens_per_points` `<points>` (see `placeholder_counts`).
     `image_size`/`depth_size`: the side (pixels) inputs are resized to before their tower.
+    `vision_select_layer`: None = SigLIP's last (post-LayerNorm) state, i = its `hidden_states[i]`.
     `max_depth_m`: metric depth is clipped to [0, max_depth_m] and scaled to [0, 1].
     `pretrained`: component name -> {"repo": hub id or local dir, "subfolder": str | None}; used only by
     `MobileVLAModel.from_pretrained_components` (never by the plain constructor).
@@ -74,6 +75,7 @@ class MobileVLAModelConfig:
     points: dict[str, Any] = field(default_factory=lambda: asdict(PointEncoderConfig()))
     lora: dict[str, Any] = field(default_factory=lambda: asdict(LoraSettings()))
     projector_type: str = "mlp2x_gelu"
+    vision_select_layer: int | None = None
     tokens_per_image: int = 16
     tokens_per_depth: int = 16
     tokens_per_points: int = 16
@@ -191,7 +193,7 @@ def paper() -> MobileVLAModelConfig:
     return MobileVLAModelConfig(
         vision=vision.to_dict(), depth=depth.to_dict(), llm=llm.to_dict(),
         points=asdict(PointEncoderConfig(hidden_size=256, num_layers=6, num_heads=8, patch_size=128, voxel_size=0.02)),
-        tokens_per_image=196, tokens_per_depth=64, tokens_per_points=64, num_frames=8,
+        vision_select_layer=-2, tokens_per_image=196, tokens_per_depth=64, tokens_per_points=64, num_frames=8,
         image_size=384, depth_size=518, num_points=4096,
         image_token_id=-200, depth_token_id=-201, points_token_id=-202, pad_token_id=128001,
         bos_token_id=128000, eos_token_id=128009,

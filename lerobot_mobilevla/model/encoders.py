@@ -45,14 +45,20 @@ class RGBTower(nn.Module):
     Module layout `vision_tower.vision_model.*` = the transformers `SiglipVisionModel` keys.
     """
 
-    def __init__(self, vision_config: dict, tokens_per_image: int, image_size: int, model: nn.Module | None = None):
-        """`model`: an already built (e.g. pretrained) `SiglipVisionModel` to use instead of a random one."""
+    def __init__(
+        self, vision_config: dict, tokens_per_image: int, image_size: int, model: nn.Module | None = None,
+        select_layer: int | None = None,
+    ):
+        """`model`: an already built (e.g. pretrained) `SiglipVisionModel` to use instead of a random one.
+        `select_layer`: None = the post-LayerNorm last hidden state; an int i = encoder `hidden_states[i]`
+        (LLaVA / NaVILA use -2, the penultimate layer)."""
         super().__init__()
         from transformers import SiglipVisionConfig, SiglipVisionModel
 
         self.vision_tower = model if model is not None else SiglipVisionModel(SiglipVisionConfig.from_dict(vision_config))
         self.tokens_per_image = tokens_per_image
         self.image_size = image_size
+        self.select_layer = select_layer
 
     @property
     def hidden_size(self) -> int:
@@ -67,7 +73,10 @@ class RGBTower(nn.Module):
         frames = _resize(pixel_values.flatten(0, 1).float(), self.image_size)
         frames = (frames - 0.5) / 0.5
         dtype = self.vision_tower.dtype
-        hidden = self.vision_tower(pixel_values=frames.to(dtype)).last_hidden_state  # (B*T, n, C)
+        if self.select_layer is None:
+            hidden = self.vision_tower(pixel_values=frames.to(dtype)).last_hidden_state  # (B*T, n, C)
+        else:
+            hidden = self.vision_tower(pixel_values=frames.to(dtype), output_hidden_states=True).hidden_states[self.select_layer]
         return pool_patch_tokens(hidden, self.tokens_per_image).reshape(b, t * self.tokens_per_image, -1)
 
 

@@ -6,9 +6,11 @@ key mapping later (no mapping code here). NaVILA key -> ours:
 - `llm.model.*`, `llm.lm_head.*` (LlamaForCausalLM) -> `llm.model.*`, `llm.lm_head.*` (same; after
   `apply_lora`, peft nests them as `llm.base_model.model.model.*` with `...q_proj.base_layer.weight`);
 - `vision_tower.vision_tower.vision_model.*` (SigLIP) -> `vision_tower.vision_tower.vision_model.*` (same);
-- `mm_projector.*` -> `mm_projector.*` only for LLaVA's `mlp2x_gelu` (`0.*`, `2.*`). NaVILA's projector is
-  VILA's `mlp_downsample` (2x2 token merge, then LayerNorm/Linear/GELU/Linear at `layers.{1,2,4}`): its
-  input width is 4x ours, so it does not load into our `mlp2x_gelu` as is.
+- `mm_projector.*` -> `mm_projector.*` only for LLaVA's `mlp2x_gelu` (`0.*`, `2.*`). NaVILA trains with
+  `--mm_projector mlp_downsample` (VILA: a 2x2 token merge, then LayerNorm / Linear / GELU / Linear, which
+  we believe sit at `layers.{1,2,4}`; not checked against a downloaded checkpoint): its input width is 4x
+  the tower's, so it does not load into our `mlp2x_gelu` as is. NaVILA also feeds the penultimate SigLIP
+  layer (`--mm_vision_select_layer -2`): `paper()` sets `vision_select_layer=-2` to match.
 - Depth Anything V2's `backbone.*` (Dinov2) -> `depth_tower.backbone.*`; its `neck.*`/`head.*` are unused.
 - ours only: `depth_projector.*`, `point_encoder.*`, `point_projector.*` (trained from scratch).
 """
@@ -63,7 +65,8 @@ class MobileVLAModel(nn.Module):
 
         self.config = config
         self.llm = llm if llm is not None else LlamaForCausalLM(LlamaConfig.from_dict(config.llm))
-        self.vision_tower = RGBTower(config.vision, config.tokens_per_image, config.image_size, model=vision_model)
+        self.vision_tower = RGBTower(config.vision, config.tokens_per_image, config.image_size, model=vision_model,
+                                     select_layer=config.vision_select_layer)
         self.depth_tower = DepthTower(
             config.depth, config.tokens_per_depth, config.depth_size, config.max_depth_m, backbone=depth_backbone
         )

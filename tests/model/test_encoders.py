@@ -66,3 +66,14 @@ def test_serialisation_is_spatially_local():
 def test_pool_patch_tokens():
     tokens = torch.arange(16.0).view(1, 16, 1)  # a 4x4 grid
     assert pool_patch_tokens(tokens, 4).flatten().tolist() == [2.5, 4.5, 10.5, 12.5]
+
+
+def test_rgb_tower_select_layer(model):
+    """select_layer=-2 (NaVILA's choice) reads the penultimate encoder layer, not the post-LN output."""
+    from lerobot_mobilevla.model.encoders import RGBTower
+
+    pixels = torch.rand(1, 2, 3, 64, 64)
+    tower = RGBTower({}, 4, 64, model=model.vision_tower.vision_tower, select_layer=-2)
+    hidden = model.vision_tower.vision_tower((pixels.flatten(0, 1) - 0.5) / 0.5, output_hidden_states=True).hidden_states[-2]
+    torch.testing.assert_close(tower(pixels), pool_patch_tokens(hidden, 4).reshape(1, 8, -1))
+    assert not torch.allclose(tower(pixels), model.vision_tower(pixels))
