@@ -4,8 +4,9 @@ generation against one response at a time.
 (a) Both trainers get the same random-init tiny Llama (the tiny preset's LLM size) with the same LoRA, the
 same prompts, `num_generations` responses of exactly `completion_length` tokens (`min_new_tokens`), beta,
 epsilon, learning rate and loss type, in one process; a step = generation + rewards + reference + update.
-The two run alternately (`--rounds`) so that load from other processes hits both; the figure is the
-median step time after one warm-up step. (b) `generate_groups` (one `generate` call with
+The two run alternately (`--rounds`) so that load from other processes hits both; the figures are the
+median wall and CPU (process) time between step ends, after one warm-up step; both loops are timed the
+same way (TRL through a callback, ours through `save_fn`, called every step). (b) `generate_groups` (one `generate` call with
 `num_return_sequences`) against a loop of single-response `generate` calls, same prompts and lengths.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_grpo.py            # defaults: 5 prompts x 8, 32 tokens
@@ -66,37 +67,49 @@ def token_share_reward(prompts, completions, completion_ids=None, **_):
     return [sum(ch.isalpha() for ch in c) / max(len(c), 1) for c in completions]
 
 
-def ours_step_times(tokenizer, args) -> list[float]:
+def ours_step_times(tokenizer, args) -> StepClock:
     model = get_peft_model(tiny_llm(tokenizer), lora_config())
     rows = [{"prompt": p} for p in prompts(tokenizer, args.prompts)]
     source = FramePromptSource(rows, text_prompt_batcher(tokenizer), samples_per_step=args.prompts, seed=0)
     cfg = GRPOConfig(
         num_generations=args.generations, samples_per_step=args.prompts, max_steps=args.steps + 1,
         max_completion_length=args.completion_length, generation_kwargs={"min_new_tokens": args.completion_length},
-        learning_rate=1e-6, beta=0.04, epsilon=0.2, loss_type="dapo", progress=False, log_every=0,
+        learning_rate=1e-6, beta=0.04, epsilon=0.2, loss_type="dapo", progress=False, log_every=0, save_steps=1,
     )
-    history = train_grpo(model, tokenizer, source, [token_share_reward], cfg)
+    clock = StepClock()
+    history = train_grpo(model, tokenizer, source, [token_share_reward], cfg, save_fn=clock.tick)
     assert all(h["completion_length"] == args.completion_length for h in history), "completion length differs"
-    return [h["step_time_s"] for h in history[1:]]
+    return clock
 
 
-class _StepClock(TrainerCallback):
-    """Wall time between consecutive optimizer steps (the first measured from train begin)."""
+class StepClock(TrainerCallback):
+    """Wall and CPU (process) seconds between consecutive step ends; CPU time is steadier on a shared box.
+
+    A TRL callback (`on_train_begin` / `on_step_end`) and, through `tick`, our loop's `save_fn`.
+    """
 
     def __init__(self) -> None:
-        self.times: list[float] = []
-        self._last = 0.0
+        self.wall: list[float] = []
+        self.cpu: list[float] = []
+        self.start()
+
+    def start(self) -> None:
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+
+    def tick(self, *_: object) -> None:
+        wall, cpu = time.perf_counter(), time.process_time()
+        self.wall.append(wall - self._wall)
+        self.cpu.append(cpu - self._cpu)
+        self._wall, self._cpu = wall, cpu
 
     def on_train_begin(self, args, state, control, **kwargs):
-        self._last = time.perf_counter()
+        self.start()
 
     def on_step_end(self, args, state, control, **kwargs):
-        now = time.perf_counter()
-        self.times.append(now - self._last)
-        self._last = now
+        self.tick()
 
 
-def trl_step_times(tokenizer, args) -> list[float]:
+def trl_step_times(tokenizer, args) -> StepClock:
     from datasets import Dataset
     from trl import GRPOConfig as TRLGRPOConfig
     from trl import GRPOTrainer
@@ -112,7 +125,7 @@ def trl_step_times(tokenizer, args) -> list[float]:
             learning_rate=1e-6, beta=0.04, epsilon=0.2, loss_type="dapo", max_steps=args.steps + 1,
             logging_steps=1, disable_tqdm=True, dataloader_num_workers=0, seed=0,
         )
-        clock = _StepClock()
+        clock = StepClock()
         trainer = GRPOTrainer(
             model=tiny_llm(tokenizer), reward_funcs=[token_share_reward], args=trl_args, train_dataset=dataset,
             processing_class=tokenizer, peft_config=lora_config(), callbacks=[clock],
@@ -120,7 +133,7 @@ def trl_step_times(tokenizer, args) -> list[float]:
         trainer.train()
         lengths = [e["completions/mean_length"] for e in trainer.state.log_history if "completions/mean_length" in e]
         assert all(abs(x - args.completion_length) < 1e-6 for x in lengths), f"TRL completion lengths {lengths}"
-    return clock.times[1:]
+    return clock
 
 
 def generation_times(tokenizer, args) -> dict[str, float]:
@@ -166,27 +179,32 @@ def main(argv: list[str] | None = None) -> dict:
         torch.set_num_threads(args.threads)
     tokenizer = load_tiny_tokenizer()
 
-    ours, trl, round_ratios = [], [], []
+    times = {"ours": {"wall": [], "cpu": []}, "trl": {"wall": [], "cpu": []}}
+    round_ratios = {"wall": [], "cpu": []}
     for _ in range(args.rounds):
-        ours_round, trl_round = ours_step_times(tokenizer, args), trl_step_times(tokenizer, args)
-        round_ratios.append(statistics.median(ours_round) / statistics.median(trl_round))
-        ours, trl = ours + ours_round, trl + trl_round
+        clocks = {"ours": ours_step_times(tokenizer, args), "trl": trl_step_times(tokenizer, args)}
+        for kind in ("wall", "cpu"):
+            measured = {name: getattr(clock, kind)[1:] for name, clock in clocks.items()}  # drop the warm-up step
+            round_ratios[kind].append(statistics.median(measured["ours"]) / statistics.median(measured["trl"]))
+            for name in measured:
+                times[name][kind] += measured[name]
     gen = generation_times(tokenizer, args)
+    median = {name: {kind: statistics.median(v) for kind, v in by_kind.items()} for name, by_kind in times.items()}
     result = {
         "setup": {k: v for k, v in vars(args).items() if k != "json"} | {"torch_threads": torch.get_num_threads()},
-        "step_time_ours_median_s": statistics.median(ours),
-        "step_time_trl_median_s": statistics.median(trl),
-        "step_time_ratio_ours_over_trl": statistics.median(ours) / statistics.median(trl),
+        "step_time_median_s": median,
+        "step_time_ratio_ours_over_trl": {kind: median["ours"][kind] / median["trl"][kind] for kind in ("wall", "cpu")},
         "step_time_ratio_per_round": round_ratios,
-        "step_times_ours_s": ours,
-        "step_times_trl_s": trl,
+        "step_times_s": times,
         "generation": gen,
     }
+    ratio = result["step_time_ratio_ours_over_trl"]
     print(
-        f"GRPO step ({args.prompts} prompts x {args.generations} responses x {args.completion_length} tokens): "
-        f"ours {result['step_time_ours_median_s']:.3f} s, TRL GRPOTrainer {result['step_time_trl_median_s']:.3f} s, "
-        f"ratio {result['step_time_ratio_ours_over_trl']:.2f} (target <= 1.0; per round "
-        f"{', '.join(f'{r:.2f}' for r in round_ratios)})\n"
+        f"GRPO step ({args.prompts} prompts x {args.generations} responses x {args.completion_length} tokens), "
+        f"median over {args.rounds} x {args.steps} steps: ours {median['ours']['wall']:.3f} s wall / "
+        f"{median['ours']['cpu']:.3f} s CPU, TRL GRPOTrainer {median['trl']['wall']:.3f} s wall / "
+        f"{median['trl']['cpu']:.3f} s CPU; ratio ours/TRL {ratio['wall']:.2f} wall, {ratio['cpu']:.2f} CPU "
+        f"(target <= 1.0; per round CPU {', '.join(f'{r:.2f}' for r in round_ratios['cpu'])})\n"
         f"group generation: batched {gen['batched_s']:.3f} s, one at a time {gen['one_at_a_time_s']:.3f} s, "
         f"speed-up {gen['speedup']:.1f}x (target >= 4x)"
     )
