@@ -1,0 +1,68 @@
+"""The expert dataset generator: real LeRobotDataset files, depth info and intrinsics, CoT rows, resume."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+from lerobot_mobilevla.cot import verify_completion
+from lerobot_mobilevla.envs.generate_dataset import generate, jobs, parse_tasks
+
+
+def test_jobs_only_append_when_episodes_grow():
+    small, big = jobs(["go_to", "crawl"], 2, 5), jobs(["go_to", "crawl"], 3, 5)
+    assert big[: len(small)] == small
+    assert small == [("go_to", 5), ("crawl", 5), ("go_to", 6), ("crawl", 6)]
+    with pytest.raises(SystemExit, match="valid: all, distinguish"):
+        parse_tasks("go_to,teleport")
+
+
+def test_generate_then_resume_without_duplicates(tmp_path):
+    root = tmp_path / "sim"
+    out = generate(["go_to"], 1, root, "local/sim_test", seed=3, image_size=32, num_points=32, progress=False)
+    assert out["episodes"] == 1 and out["success"] == [("go_to", True)]
+    again = generate(["go_to"], 1, root, "local/sim_test", seed=3, image_size=32, num_points=32, progress=False)
+    assert again["frames"] == 0 and again["episodes"] == 1
+    more = generate(["go_to"], 2, root, "local/sim_test", seed=3, image_size=32, num_points=32, progress=False)
+    assert more["episodes"] == 2 and more["frames"] > 0
+
+    ds = LeRobotDataset("local/sim_test", root=root)
+    assert ds.num_episodes == 2
+    depth_info = ds.meta.features["observation.images.depth"]["info"]
+    assert depth_info["is_depth_map"] is True
+    assert depth_info["camera.fx"] == pytest.approx(16.0) and depth_info["camera.cx"] == pytest.approx(15.5)
+    assert ds.meta.features["action"]["names"] == ["x.vel", "y.vel", "theta.vel", "action_id"]
+    item = ds[0]
+    assert item["observation.images.depth"].shape == (1, 32, 32)
+    assert 0.0 < float(item["observation.images.depth"].min()) <= 10000.0  # decoded in mm
+    assert item["observation.points"].shape == (32, 3) and item["task"].startswith("go to the")
+    first_episode = [ds[i] for i in range(ds.meta.episodes[0]["length"])]
+    step_rows = [r for it in first_episode for r in it["language_events"] if r["style"] == "cot_step"]
+    assert len(step_rows) == len(first_episode)
+    for it in first_episode[:5]:
+        (row,) = [r for r in it["language_events"] if r["style"] == "cot_step"]
+        ok, reason = verify_completion(row["content"], gt_velocity=it["action"][:3].numpy(), gt_action=int(it["action"][3]))
+        assert ok, reason
+    persistent = {r["style"] for r in first_episode[-1]["language_persistent"]}
+    assert {"cot_episode", "cot_nav"} <= persistent
+
+    # a different setting refuses to mix into the same dataset
+    with pytest.raises(SystemExit, match="use another --root"):
+        generate(["go_to"], 1, root, "local/sim_test", seed=4, image_size=32, num_points=32, progress=False)
+    assert json.loads((root / "meta" / "mobilevla_generator.json").read_text())["episodes"] == 2
+
+
+def test_cli_reproducible_by_seed(tmp_path):
+    cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", "crawl", "--episodes", "1",
+           "--repo-id", "local/cli", "--seed", "2", "--image-size", "32", "--num-points", "16", "--no-depth"]
+    for name in ("a", "b"):
+        run = subprocess.run([*cmd, "--root", str(tmp_path / name)], capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stderr[-2000:]
+        assert "expert success 1/1" in run.stdout
+    a, b = LeRobotDataset("local/cli", root=tmp_path / "a"), LeRobotDataset("local/cli", root=tmp_path / "b")
+    assert "observation.images.depth" not in a.meta.features
+    np.testing.assert_array_equal(np.stack([a[i]["action"] for i in range(a.num_frames)]),
+                                  np.stack([b[i]["action"] for i in range(b.num_frames)]))
