@@ -122,6 +122,38 @@ class MobileVLAModel(nn.Module):
         model = cls(merged, llm=llm, vision_model=vision, depth_backbone=None if depth is None else depth.backbone)
         return model if dtype is None else model.to(dtype)
 
+    def adopt_tokenizer(self, tokenizer: Any) -> Any:
+        """Make a (pretrained, e.g. NaVILA's Llama-3) tokenizer and this model agree; returns the tokenizer.
+
+        Adds what is missing (in place): `<image> <depth> <points>` (and `<pad>` when the tokenizer has no
+        pad token) as special tokens, the CoT tags `<think> </think> <answer> </answer>` as plain added
+        tokens; grows the LLM's embeddings to `len(tokenizer)` (new rows = the mean embedding); writes the
+        token ids and the new vocabulary size into `self.config` (so a checkpoint rebuilds). Call it before
+        `apply_lora`. A no-op for the shipped tiny tokenizer with the tiny preset.
+        """
+        from tokenizers import AddedToken
+
+        from .tokenizer import DEPTH_TOKEN, IMAGE_TOKEN, PAD, POINTS_TOKEN, TAG_TOKENS
+
+        specials = [t for t in (IMAGE_TOKEN, DEPTH_TOKEN, POINTS_TOKEN) if t not in tokenizer.get_vocab()]
+        if specials:
+            tokenizer.add_special_tokens({"additional_special_tokens": specials}, replace_extra_special_tokens=False)
+        if tokenizer.pad_token is None:
+            tokenizer.add_special_tokens({"pad_token": PAD})
+        tags = [AddedToken(t, special=False, normalized=False) for t in TAG_TOKENS if t not in tokenizer.get_vocab()]
+        if tags:
+            tokenizer.add_tokens(tags)
+        if len(tokenizer) > self.llm.get_input_embeddings().num_embeddings:
+            self.llm.resize_token_embeddings(len(tokenizer))
+        ids = {name: tokenizer.convert_tokens_to_ids(token) for name, token in
+               (("image_token_id", IMAGE_TOKEN), ("depth_token_id", DEPTH_TOKEN), ("points_token_id", POINTS_TOKEN))}
+        for name, value in {**ids, "pad_token_id": tokenizer.pad_token_id, "eos_token_id": tokenizer.eos_token_id,
+                            "bos_token_id": tokenizer.bos_token_id}.items():
+            if value is not None:
+                setattr(self.config, name, int(value))
+        self.config.llm = json.loads(json.dumps(self.llm.config.to_dict()))  # vocab_size updated by the resize
+        return tokenizer
+
     def train(self, mode: bool = True) -> MobileVLAModel:
         """Like `nn.Module.train`, but frozen parts stay in eval mode (no dropout / batch-stat updates)."""
         super().train(mode)

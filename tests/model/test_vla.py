@@ -254,3 +254,52 @@ def test_non_finite_pixels_are_rejected(model, tokenizer, cfg):
     inputs["pixel_values"][0, 0, 0, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="pixel_values contains NaN"):
         model(**inputs)
+
+
+def test_adopt_tokenizer_extends_a_tokenizer_without_vla_tokens(tokenizer, tmp_path):
+    """The paper path: a pretrained tokenizer lacking placeholders / tags / pad gets them, the LLM grows."""
+    from tokenizers import Tokenizer, models, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    from lerobot_mobilevla.model import tiny
+
+    raw = Tokenizer(models.BPE(unk_token="<unk>"))
+    raw.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    raw.train_from_iterator(["go to the red cube", "turn left at the sofa"] * 20,
+                            trainers.BpeTrainer(vocab_size=300, special_tokens=["<|begin|>", "<|end|>", "<unk>"],
+                                                initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False))
+    plain = PreTrainedTokenizerFast(tokenizer_object=raw, bos_token="<|begin|>", eos_token="<|end|>", unk_token="<unk>")
+    cfg = tiny()
+    cfg.llm["vocab_size"] = len(plain)
+    torch.manual_seed(0)
+    model = MobileVLAModel(cfg)
+    model.adopt_tokenizer(plain)
+    for token in ("<image>", "<depth>", "<points>", "<pad>", "<think>", "</answer>"):
+        assert len(plain(token, add_special_tokens=False).input_ids) == 1, token
+    assert model.config.llm["vocab_size"] == len(plain) == model.llm.get_input_embeddings().num_embeddings
+    assert model.config.image_token_id == plain.convert_tokens_to_ids("<image>")
+    assert model.config.eos_token_id == plain.eos_token_id and model.config.pad_token_id == plain.pad_token_id
+    counts = model.config.placeholder_counts()
+    text = "<image>" * counts["image"] + "<depth>" * counts["depth"] + "<points>" * counts["points"] + "go"
+    enc = plain([text], return_tensors="pt")
+    logits = model(input_ids=enc.input_ids, attention_mask=enc.attention_mask, **modality_inputs(model.config, 1)).logits
+    assert logits.shape[-1] == len(plain)
+    rebuilt = MobileVLAModel(MobileVLAModelConfig.from_dict(json.loads(json.dumps(model.config.to_dict()))))
+    rebuilt.load_state_dict(model.state_dict())
+
+
+def test_construction_is_deterministic_under_a_seed(cfg):
+    torch.manual_seed(7)
+    a = MobileVLAModel(cfg).state_dict()
+    torch.manual_seed(7)
+    b = MobileVLAModel(cfg).state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_adopt_tokenizer_is_a_no_op_for_the_tiny_preset(model, cfg):
+    from lerobot_mobilevla.model import load_tiny_tokenizer
+
+    tok = load_tiny_tokenizer()
+    before = (len(tok), cfg.to_dict())
+    model.adopt_tokenizer(tok)
+    assert (len(tok), model.config.to_dict()) == before
