@@ -28,7 +28,8 @@ class PointEncoderConfig:
 
     voxel_size: metres per grid cell for serialisation; grid_bits: bits per axis of the z-order code
     (grid of 2**grid_bits cells per axis); patch_size: points per attention patch; orders: serialisation
-    orders cycled over the blocks ("xyz", "yxz", ... = the axis interleaving order of the z-curve).
+    orders cycled over the blocks, `<curve>-<axes>` with curve z (Morton) or hilbert and axes a
+    permutation of "xyz" (PTv3's z / z-trans / hilbert / hilbert-trans; a bare "xyz" means z-order).
     """
 
     hidden_size: int = 64
@@ -38,7 +39,7 @@ class PointEncoderConfig:
     patch_size: int = 32
     voxel_size: float = 0.05
     grid_bits: int = 10
-    orders: tuple[str, ...] = ("xyz", "yxz", "zxy")
+    orders: tuple[str, ...] = ("z-xyz", "hilbert-xyz", "z-yxz", "hilbert-yxz")
     dropout: float = 0.0
 
 

@@ -140,6 +140,46 @@ def zorder_codes(grid: torch.Tensor, bits: int, order: str = "xyz") -> torch.Ten
     return code
 
 
+def hilbert_codes(grid: torch.Tensor, bits: int, order: str = "xyz") -> torch.Tensor:
+    """3D Hilbert-curve index of integer voxel coordinates: (..., 3) int64 in [0, 2**bits) -> (...,) int64.
+
+    Skilling's transpose algorithm (AIP Conf. Proc. 707, 2004), vectorised: cells with consecutive codes
+    are face neighbours. `order` permutes the axes first (PTv3's hilbert / trans-hilbert).
+    """
+    x = [grid[..., "xyz".index(a)].clone() for a in order]
+    q = 1 << (bits - 1)
+    while q > 1:  # inverse undo of excess work
+        low = q - 1
+        x[0] = torch.where((x[0] & q) != 0, x[0] ^ low, x[0])
+        for i in (1, 2):
+            high = (x[i] & q) != 0  # set: invert the low bits of x[0]; clear: exchange them with x[i]'s
+            swap = (x[0] ^ x[i]) & low
+            x[0] = torch.where(high, x[0] ^ low, x[0] ^ swap)
+            x[i] = torch.where(high, x[i], x[i] ^ swap)
+        q >>= 1
+    for i in range(1, 3):  # Gray encode
+        x[i] = x[i] ^ x[i - 1]
+    flip = torch.zeros_like(x[0])
+    q = 1 << (bits - 1)
+    while q > 1:
+        flip = torch.where((x[2] & q) != 0, flip ^ (q - 1), flip)
+        q >>= 1
+    x = [v ^ flip for v in x]
+    code = torch.zeros_like(x[0])
+    for bit in range(bits - 1, -1, -1):  # interleave the transposed bits, most significant first
+        for i in range(3):
+            code = (code << 1) | ((x[i] >> bit) & 1)
+    return code
+
+
+def serialisation_codes(grid: torch.Tensor, bits: int, order: str) -> torch.Tensor:
+    """Codes for one serialisation `order`: "xyz" / "z-xyz" (z-order) or "hilbert-xyz", axes permutable."""
+    curve, _, axes = order.rpartition("-")
+    if sorted(axes) != ["x", "y", "z"] or curve not in ("", "z", "hilbert"):
+        raise ValueError(f"serialisation order {order!r}: expected [z-|hilbert-] + a permutation of 'xyz'")
+    return hilbert_codes(grid, bits, axes) if curve == "hilbert" else zorder_codes(grid, bits, axes)
+
+
 class PatchAttentionBlock(nn.Module):
     """Pre-norm transformer block with attention restricted to fixed-size patches of a serialised cloud.
 
@@ -174,7 +214,7 @@ class PointTransformerEncoder(nn.Module):
 
     forward: `point_values (B, N, 3)` metres (robot frame) -> `(B, tokens_per_points, hidden_size)`.
     1. Serialise: voxelise each cloud (`voxel_size` metres, origin at its minimum corner, clipped to a
-       2**grid_bits grid) and compute z-order codes for each order in `orders`.
+       2**grid_bits grid) and compute space-filling-curve codes (z-order or Hilbert) for each of `orders`.
     2. Embed xyz with an MLP; run `num_layers` blocks of patch attention, block i sorted along
        `orders[i % len(orders)]` (order shuffling widens the receptive field across blocks).
     3. Pool: sorted along the first order, the sequence is cut into `tokens_per_points` contiguous
@@ -205,7 +245,7 @@ class PointTransformerEncoder(nn.Module):
         """(B, N, 3) metres -> (len(orders), B, N) int64 permutations sorting each cloud along each curve."""
         corner = xyz.amin(dim=1, keepdim=True)
         grid = torch.floor((xyz - corner) / self.cfg.voxel_size).long().clamp_(0, 2**self.cfg.grid_bits - 1)
-        codes = torch.stack([zorder_codes(grid, self.cfg.grid_bits, order) for order in self.cfg.orders])
+        codes = torch.stack([serialisation_codes(grid, self.cfg.grid_bits, order) for order in self.cfg.orders])
         return codes.argsort(dim=-1, stable=True)
 
     def forward(self, point_values: torch.Tensor) -> torch.Tensor:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lerobot_mobilevla.model.encoders import PointTransformerEncoder, pool_patch_tokens, zorder_codes
+from lerobot_mobilevla.model.encoders import PointTransformerEncoder, pool_patch_tokens, serialisation_codes, zorder_codes
 
 
 def test_rgb_tower_tokens_per_frame(model, cfg):
@@ -53,9 +53,10 @@ def test_zorder_codes_interleave_bits():
     assert zorder_codes(grid, bits=2, order="yxz").tolist() == [0b010, 0b100, 0b001, 0b111111, 0b010000]
 
 
-def test_serialisation_is_spatially_local():
+@pytest.mark.parametrize("order", ["z-xyz", "hilbert-xyz"])
+def test_serialisation_is_spatially_local(order):
     """Sorted along the z-curve, consecutive points are much closer than in random order."""
-    enc = PointTransformerEncoder({"patch_size": 16, "voxel_size": 0.05}, tokens_per_points=4)
+    enc = PointTransformerEncoder({"patch_size": 16, "voxel_size": 0.05, "orders": [order]}, tokens_per_points=4)
     xyz = torch.rand(1, 1024, 3) * 5.0
     perm = enc.serialisation_orders(xyz)[0, 0]
     sorted_step = (xyz[0, perm[1:]] - xyz[0, perm[:-1]]).norm(dim=-1).mean()
@@ -77,3 +78,20 @@ def test_rgb_tower_select_layer(model):
     hidden = model.vision_tower.vision_tower((pixels.flatten(0, 1) - 0.5) / 0.5, output_hidden_states=True).hidden_states[-2]
     torch.testing.assert_close(tower(pixels), pool_patch_tokens(hidden, 4).reshape(1, 8, -1))
     assert not torch.allclose(tower(pixels), model.vision_tower(pixels))
+
+
+@pytest.mark.parametrize("order", ["hilbert-xyz", "hilbert-yxz", "hilbert-zxy"])
+def test_hilbert_curve_visits_face_neighbours(order):
+    """Every cell of a 8x8x8 grid once, each step to a face neighbour (the Hilbert property)."""
+    bits = 3
+    axis = torch.arange(2**bits)
+    grid = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), dim=-1).reshape(-1, 3)
+    codes = serialisation_codes(grid, bits, order)
+    assert sorted(codes.tolist()) == list(range(8**3))
+    path = grid[codes.argsort()]
+    assert ((path[1:] - path[:-1]).abs().sum(dim=-1) == 1).all()
+
+
+def test_unknown_serialisation_order_is_rejected():
+    with pytest.raises(ValueError, match="serialisation order 'peano-xyz'"):
+        serialisation_codes(torch.zeros(4, 3, dtype=torch.long), 2, "peano-xyz")
