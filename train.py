@@ -1,0 +1,198 @@
+#!/usr/bin/env python
+"""Train MobileVLA-R1 end to end from a preset: data, stage 1 (SFT through lerobot-train), stage 2 (GRPO).
+
+    python train.py --config policy_configs/tiny.json                 # the embedded CPU default
+    python train.py --config policy_configs/tiny.json --output-dir outputs/run2 --push-to-hub user/mobilevla-r1-tiny
+
+Stages, each resumable (a finished stage is skipped; an interrupted lerobot-train run resumes from its
+last checkpoint) and each checkpoint kept under `<output-dir>/`:
+
+1. `data/`: our MuJoCo expert's LeRobotDataset with step / episode / navigation CoT
+   (`lerobot_mobilevla.envs.generate_dataset`), unless the preset names an existing dataset.
+2. `sft/<phase>/`: the paper's cold start through the real `lerobot-train` CLI: first episode- and
+   navigation-level CoT (`mobilevla_cot_reasoning` recipe), then the step-level subset
+   (`mobilevla_cot_step`), the second phase starting from the first one's checkpoint.
+3. `grpo/`: GRPO on step-level frames with the movement, action and format rewards
+   (`lerobot_mobilevla.rl`), started from the SFT checkpoint.
+
+The final checkpoint is printed, a few of its decisions (reasoning text and command) are shown, and with
+`--push-to-hub` it is uploaded with a model card stating data, stages and measured results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+DONE = "stage_done.json"
+
+
+def load_preset(path: Path) -> dict:
+    if not path.is_file():
+        raise SystemExit(f"--config {path}: no such file (presets: {sorted(p.name for p in Path('policy_configs').glob('*.json'))})")
+    try:
+        preset = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise SystemExit(f"--config {path}: not valid JSON ({exc})") from exc
+    for key in ("data", "policy", "sft"):
+        if key not in preset:
+            raise SystemExit(f"--config {path}: missing the '{key}' section")
+    return preset
+
+
+def finished(stage_dir: Path) -> dict | None:
+    marker = stage_dir / DONE
+    return json.loads(marker.read_text()) if marker.is_file() else None
+
+
+def mark_finished(stage_dir: Path, record: dict) -> dict:
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    (stage_dir / DONE).write_text(json.dumps(record, indent=2))
+    return record
+
+
+def run(cmd: list[str], log: Path) -> float:
+    """Run a CLI with its output streamed to the terminal and to `log`. -> wall seconds; exits on failure."""
+    print("$", " ".join(cmd), flush=True)
+    start = time.perf_counter()
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("a") as out:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            out.write(line)
+            if "torchcodec" not in line.lower() and "ffmpeg" not in line.lower():
+                sys.stdout.write(line)
+        code = proc.wait()
+    if code != 0:
+        raise SystemExit(f"{cmd[0]} failed with exit code {code}; full log: {log}")
+    return time.perf_counter() - start
+
+
+def stage_data(preset: dict, out: Path) -> tuple[Path, str]:
+    data = preset["data"]
+    if "root" in data:  # an existing LeRobotDataset (converted or recorded)
+        return Path(data["root"]), data["repo_id"]
+    root, repo_id = out / "data", data.get("repo_id", f"local/{preset.get('name', 'mobilevla')}_sim")
+    if finished(root.parent / "data_stage"):
+        return root, repo_id
+    gen = data["generate"]
+    cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", gen.get("task", "all"),
+           "--episodes", str(gen["episodes"]), "--root", str(root), "--repo-id", repo_id, "--seed", str(gen.get("seed", 0)),
+           "--image-size", str(gen.get("image_size", 128))]
+    wall = run(cmd, out / "logs" / "data.log")
+    mark_finished(out / "data_stage", {"root": str(root), "repo_id": repo_id, "wall_s": wall})
+    return root, repo_id
+
+
+def _policy_flags(policy: dict) -> list[str]:
+    return [f"--policy.{key}={value if isinstance(value, str) else json.dumps(value)}" for key, value in policy.items()]
+
+
+def stage_sft(preset: dict, data_root: Path, repo_id: str, out: Path) -> Path:
+    """The cold start, phase by phase through lerobot-train. -> the last phase's pretrained_model dir."""
+    sft = preset["sft"]
+    previous: Path | None = None
+    for phase in sft["phases"]:
+        phase_dir = out / "sft" / phase["name"]
+        checkpoint = phase_dir / "checkpoints" / "last" / "pretrained_model"
+        if finished(phase_dir / "stage"):
+            previous = checkpoint
+            continue
+        common = [f"--dataset.repo_id={repo_id}", f"--dataset.root={data_root}", f"--steps={phase['steps']}",
+                  f"--batch_size={sft.get('batch_size', 8)}", f"--log_freq={sft.get('log_freq', 25)}",
+                  f"--save_freq={phase['steps']}", f"--num_workers={sft.get('num_workers', 0)}", "--wandb.enable=false",
+                  f"--seed={sft.get('seed', 1000)}"]
+        if checkpoint.is_dir():  # interrupted after a checkpoint: lerobot-train's own resume
+            cmd = [str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true"]
+        else:
+            shutil.rmtree(phase_dir, ignore_errors=True)
+            policy = {**preset["policy"], **phase.get("policy", {}), "recipe": phase["recipe"], "push_to_hub": "false"}
+            if previous is None:
+                source = [f"--policy.type={policy.pop('type', 'mobilevla_r1')}"]
+            else:
+                policy.pop("type", None)
+                for key in ("preset", "model"):  # fixed by the checkpoint
+                    policy.pop(key, None)
+                source = [f"--policy.path={previous}"]
+            cmd = [str(BIN / "lerobot-train"), *source, *_policy_flags(policy), f"--output_dir={phase_dir}", *common]
+        wall = run(cmd, out / "logs" / f"sft_{phase['name']}.log")
+        mark_finished(phase_dir / "stage", {"checkpoint": str(checkpoint), "wall_s": wall, "recipe": phase["recipe"], "steps": phase["steps"]})
+        previous = checkpoint
+    assert previous is not None, "the preset's sft.phases is empty"
+    return previous
+
+
+def stage_grpo(preset: dict, sft_checkpoint: Path, data_root: Path, repo_id: str, out: Path) -> Path:
+    """GRPO from the SFT checkpoint (lerobot_mobilevla.rl.stage). -> its pretrained_model dir."""
+    grpo = preset.get("grpo")
+    if not grpo:
+        return sft_checkpoint
+    grpo_dir = out / "grpo"
+    checkpoint = grpo_dir / "pretrained_model"
+    if finished(grpo_dir / "stage"):
+        return checkpoint
+    cmd = [sys.executable, "-m", "lerobot_mobilevla.rl.stage", f"--policy-path={sft_checkpoint}", f"--dataset-root={data_root}",
+           f"--repo-id={repo_id}", f"--output-dir={grpo_dir}", f"--config-json={json.dumps(grpo)}"]
+    wall = run(cmd, out / "logs" / "grpo.log")
+    mark_finished(grpo_dir / "stage", {"checkpoint": str(checkpoint), "wall_s": wall})
+    return checkpoint
+
+
+def show_decisions(checkpoint: Path, data_root: Path, repo_id: str, count: int = 3) -> None:
+    """Reload the checkpoint offline and print a few decisions on dataset frames."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+
+    policy = MobileVLAR1Policy.from_pretrained(checkpoint)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    dataset = LeRobotDataset(repo_id, root=data_root)
+    starts = dataset.meta.episodes["dataset_from_index"]
+    for i in range(min(count, len(starts))):
+        sample = dataset[int(starts[i * max(1, len(starts) // count)]) + 2]
+        obs = {k: v for k, v in sample.items() if k.startswith("observation.")}
+        obs["task"] = sample["task"]
+        policy.reset()
+        command = post(policy.select_action(pre(obs)))[0].tolist()
+        label = policy.config.actions[int(command[3])]
+        print(f"\ninstruction: {sample['task']}\nmodel output: {policy.last_reasoning[0]}\n"
+              f"command: vx={command[0]:.2f} m/s vy={command[1]:.2f} m/s wz={command[2]:.2f} rad/s action={label}"
+              f"   (dataset: {[round(x, 2) for x in sample['action'].tolist()]})")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="\n".join(__doc__.splitlines()[2:]))
+    parser.add_argument("--config", type=Path, required=True, help="a preset JSON in policy_configs/ (tiny.json, paper.json)")
+    parser.add_argument("--output-dir", type=Path, default=None, help="default: outputs/<preset name>")
+    parser.add_argument("--push-to-hub", metavar="REPO_ID", default=None, help="upload the final checkpoint with a model card")
+    parser.add_argument("--skip-grpo", action="store_true", help="stop after stage 1 (SFT)")
+    args = parser.parse_args(argv)
+    preset = load_preset(args.config)
+    out = args.output_dir or Path("outputs") / preset.get("name", args.config.stem)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    data_root, repo_id = stage_data(preset, out)
+    checkpoint = stage_sft(preset, data_root, repo_id, out)
+    if not args.skip_grpo:
+        checkpoint = stage_grpo(preset, checkpoint, data_root, repo_id, out)
+    print(f"\nfinal checkpoint: {checkpoint}  ({time.perf_counter() - start:.0f} s this run)")
+    show_decisions(checkpoint, data_root, repo_id)
+    if args.push_to_hub:
+        from lerobot_mobilevla.hub import push_checkpoint
+
+        push_checkpoint(checkpoint, args.push_to_hub, out)
+
+
+if __name__ == "__main__":
+    main()
