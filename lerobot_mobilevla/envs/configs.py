@@ -10,6 +10,7 @@ Observation keys reaching a policy (the same keys and units as our datasets, CON
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import torch
 
@@ -87,12 +88,21 @@ class _MobileVLAEnvBase(EnvConfig):
             self.features["points"] = PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3))
             self.features_map["points"] = f"{OBS_STR}.points"
 
+    suite: ClassVar[str] = "quard"
+    registered_gym_id: ClassVar[str] = QUARD_GYM_ID
+
     @property
     def package_name(self) -> str:
         return "lerobot_mobilevla.envs"
 
-    def _common_kwargs(self) -> dict:
+    @property
+    def gym_id(self) -> str:
+        return self.registered_gym_id
+
+    @property
+    def gym_kwargs(self) -> dict:
         return {
+            "suite": self.suite, "task": self.task,
             "image_size": self.image_size, "fovy_deg": self.fovy_deg, "num_points": self.num_points,
             "fps": self.fps, "max_episode_steps": self.episode_length, "backend": self.backend,
         }
@@ -112,14 +122,6 @@ class MobileVLAQuardEnvConfig(_MobileVLAEnvBase):
         check_task(self.task)
         super().__post_init__()
 
-    @property
-    def gym_id(self) -> str:
-        return QUARD_GYM_ID
-
-    @property
-    def gym_kwargs(self) -> dict:
-        return {"suite": "quard", "task": self.task, **self._common_kwargs()}
-
 
 @EnvConfig.register_subclass("mobilevla_vln")
 @dataclass
@@ -127,16 +129,10 @@ class MobileVLAVLNEnvConfig(_MobileVLAEnvBase):
     """Procedural apartments with R2R-style instructions; success as VLN-CE (stop within 3 m)."""
 
     task: str = "vln"
+    suite: ClassVar[str] = "vln"
+    registered_gym_id: ClassVar[str] = VLN_GYM_ID
 
     def __post_init__(self) -> None:
         if self.task != "vln":
             raise ValueError(f"mobilevla_vln has one task, 'vln'; got {self.task!r} (QUARD tasks: {', '.join(QUARD_TASKS)})")
         super().__post_init__()
-
-    @property
-    def gym_id(self) -> str:
-        return VLN_GYM_ID
-
-    @property
-    def gym_kwargs(self) -> dict:
-        return {"suite": "vln", **self._common_kwargs()}

@@ -94,7 +94,7 @@ def generate(
 
     settings = {"tasks": tasks, "seed": seed, "image_size": image_size, "num_points": num_points,
                 "depth": use_depth, "points": use_points, "episodes": episodes}
-    envs = {t: MobileVLAEnv(suite="vln" if t == "vln" else "quard", task="go_to" if t == "vln" else t,
+    envs = {t: MobileVLAEnv(suite="vln" if t == "vln" else "quard", task=t,
                             image_size=image_size, num_points=num_points) for t in tasks}
     features = dataset_features(next(iter(envs.values())), use_depth, use_points)
     fps = next(iter(envs.values())).config.fps
@@ -114,10 +114,13 @@ def generate(
     bar = tqdm(todo, desc="expert episodes", unit="ep", disable=not progress)
     for k, (task, ep_seed) in enumerate(bar):
         env = envs[task]
-        recorder = CoTRecorder(None, fps, np.random.default_rng([ep_seed, ALL_TASKS.index(task), 7]))  # type: ignore[arg-type]
+        cot_rng = np.random.default_rng([ep_seed, ALL_TASKS.index(task), 7])
+        recorder: CoTRecorder | None = None
         n = 0
         for rec in expert_rollout(env, ep_seed):
-            recorder.episode = env.episode  # set after reset
+            if recorder is None:  # the env has reset: its episode is this job's
+                assert env.episode is not None
+                recorder = CoTRecorder(env.episode, fps, cot_rng)
             obs = rec.observation
             frame = {
                 "observation.images.rgb": obs["pixels"]["rgb"],
@@ -133,6 +136,7 @@ def generate(
             n += 1
             last = rec
         success = bool(last.info["is_success"])
+        assert recorder is not None
         rows = recorder.finish(success, n)
         for row in rows:
             ok, reason = verify_completion(row["content"])

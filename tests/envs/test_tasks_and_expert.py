@@ -47,7 +47,7 @@ def test_unknown_task_lists_valid_ones():
 
 @pytest.mark.parametrize("task", [*QUARD_TASKS, "vln"])
 def test_expert_solves_task_and_writes_valid_cot(task):
-    env = MobileVLAEnv(suite="vln" if task == "vln" else "quard", task="go_to" if task == "vln" else task, image_size=32)
+    env = MobileVLAEnv(suite="vln" if task == "vln" else "quard", task=task, image_size=32)
     seeds = (0,) if task == "vln" else (0, 1)
     for seed in seeds:
         records = list(expert_rollout(env, seed))
