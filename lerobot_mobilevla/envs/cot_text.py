@@ -75,6 +75,8 @@ def step_completion(episode: Episode, facts: dict, action: np.ndarray, rng: np.r
             f"My goal lies {_side(facts['goal_bearing_deg'])}, {facts['goal_distance']:.1f} m from me.",
         ])),
     ]
+    if facts.get("room"):
+        sentences.append(f"I am in the {facts['room']}.")
     if facts["nearest_obstacle"] is not None and facts["nearest_obstacle_distance"] < 2.0:
         what = facts["nearest_obstacle"].split("_")[0]
         sentences.append(f"The nearest {what} is {facts['nearest_obstacle_distance']:.1f} m away.")

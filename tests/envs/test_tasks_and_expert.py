@@ -77,3 +77,16 @@ def test_time_limit_truncates_without_success():
         _, reward, terminated, truncated, info = env.step(np.array([0.0, 0.0, 0.3, 0.0]))
     assert truncated and not terminated and not info["is_success"] and reward == 0.0
     env.close()
+
+
+def test_gym_env_is_deterministic_per_seed():
+    a, b = MobileVLAEnv(task="unload", image_size=32), MobileVLAEnv(task="unload", image_size=32)
+    oa, _ = a.reset(seed=11)
+    ob, _ = b.reset(seed=11)
+    for cmd in ([0.4, 0.0, 0.2, 0], [0.4, 0.1, -0.2, 0], [0.0, 0.0, 0.0, 3], [0.2, 0.0, 0.0, 0]):
+        oa, *_ = a.step(np.array(cmd, dtype=np.float32))
+        ob, *_ = b.step(np.array(cmd, dtype=np.float32))
+    np.testing.assert_array_equal(oa["pixels"]["rgb"], ob["pixels"]["rgb"])
+    for key in ("depth", "points", "agent_pos"):
+        np.testing.assert_array_equal(oa[key], ob[key])
+    a.close(), b.close()
