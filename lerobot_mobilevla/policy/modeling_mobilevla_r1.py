@@ -146,7 +146,9 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             x = torch.cat([x[:, :1].expand(b, frames - t, *x.shape[2:]), x], dim=1)
         return x[:, -frames:]
 
-    def _model_inputs(self, batch: dict[str, Any]) -> dict[str, Tensor]:
+    def model_inputs(self, batch: dict[str, Any]) -> dict[str, Tensor]:
+        """The model's tensors from a preprocessed batch: pixel_values (B, T, 3, S, S) in [0, 1], depth_values
+        (B, 1, S, S) metres, point_values (B, N, 3) metres (only the modalities this policy uses)."""
         mc = self.model.config
         inputs = {"pixel_values": self._visual(batch, self.config.resolved_rgb_key, 3, mc.image_size, self.config.num_frames)}
         if self.use_depth:
@@ -205,7 +207,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
     # -------------------------------------------------------------------------------------- training
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
         """Masked next-token CE on the target completion. -> (loss, logs)."""
-        inputs = self._model_inputs(batch)
+        inputs = self.model_inputs(batch)
         b = inputs["pixel_values"].shape[0]
         tasks = self._tasks(batch, b)
         prompts = self._encode([self.prompt_text(t) for t in tasks])
@@ -228,7 +230,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
     @torch.no_grad()
     def generate_completions(self, batch: dict[str, Any], **overrides: Any) -> list[str]:
         """Generate one completion text per sample (decoding settings from the config, or `overrides`)."""
-        inputs = self._model_inputs(batch)
+        inputs = self.model_inputs(batch)
         tasks = self._tasks(batch, inputs["pixel_values"].shape[0])
         ids, mask = self._pad_left(self._encode([self.prompt_text(t) for t in tasks]), inputs["pixel_values"].device)
         settings = {"max_new_tokens": self.config.max_new_tokens, "do_sample": self.config.do_sample,
