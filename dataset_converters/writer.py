@@ -106,6 +106,46 @@ class Summary:
         return "\n".join(lines)
 
 
+def prefetch(frames: Iterable[dict], depth: int = 16) -> Iterator[dict]:
+    """Iterate ``frames`` in a background thread, ``depth`` ahead, so that reading and decoding the
+    source overlaps LeRobot's own image writing and video encoding. Exceptions are re-raised here."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def work() -> None:
+        try:
+            for frame in frames:
+                while not stop.is_set():
+                    try:
+                        q.put(frame, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put(done)
+        except BaseException as exc:  # handed to the consumer
+            q.put(exc)
+
+    thread = threading.Thread(target=work, daemon=True, name="source-prefetch")
+    thread.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+
+
 def _atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.parent.mkdir(parents=True, exist_ok=True)
@@ -319,7 +359,7 @@ class ConversionWriter:
         episode = item.load()
         n = 0
         try:
-            for frame in episode.frames:
+            for frame in prefetch(episode.frames):
                 frame = dict(frame)
                 frame["task"] = episode.task
                 try:
