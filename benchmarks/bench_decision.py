@@ -40,18 +40,20 @@ def make_inputs(cfg, tokenizer, seed: int = 0) -> dict[str, torch.Tensor]:
     }
 
 
-def time_decisions(model, inputs, n: int, new_tokens: int, use_cache: bool) -> tuple[list[float], list[float]]:
-    """Wall-clock and process CPU seconds of `n` decisions (after 2 warm-up decisions)."""
-    wall, cpu = [], []
-    for i in range(n + 2):
-        start, start_cpu = time.perf_counter(), time.process_time()
-        out = model.generate(**inputs, max_new_tokens=new_tokens, use_cache=use_cache, eos_token_id=-1)
-        elapsed, elapsed_cpu = time.perf_counter() - start, time.process_time() - start_cpu
-        assert out.shape[1] == inputs["input_ids"].shape[1] + new_tokens
-        if i >= 2:
-            wall.append(elapsed)
-            cpu.append(elapsed_cpu)
-    return wall, cpu
+def time_decisions(model, inputs, n: int, new_tokens: int) -> dict[bool, tuple[list[float], list[float]]]:
+    """Wall-clock and process CPU seconds of `n` decisions with and without the KV cache, alternated
+    decision by decision so both see the same machine load (after one warm-up decision of each)."""
+    times: dict[bool, tuple[list[float], list[float]]] = {True: ([], []), False: ([], [])}
+    for i in range(n + 1):
+        for use_cache in (True, False):
+            start, start_cpu = time.perf_counter(), time.process_time()
+            out = model.generate(**inputs, max_new_tokens=new_tokens, use_cache=use_cache, eos_token_id=-1)
+            elapsed, elapsed_cpu = time.perf_counter() - start, time.process_time() - start_cpu
+            assert out.shape[1] == inputs["input_ids"].shape[1] + new_tokens
+            if i:
+                times[use_cache][0].append(elapsed)
+                times[use_cache][1].append(elapsed_cpu)
+    return times
 
 
 def _p(values_ms: list[float], q: float) -> float:
@@ -93,9 +95,11 @@ def main(argv: list[str] | None = None) -> dict:
         "decisions": args.decisions,
     }
     with torch.inference_mode():
-        result["kv_cache"] = summarise(time_decisions(model, inputs, args.decisions, args.new_tokens, True), args.new_tokens)
-        result["no_cache"] = summarise(time_decisions(model, inputs, args.decisions, args.new_tokens, False), args.new_tokens)
+        times = time_decisions(model, inputs, args.decisions, args.new_tokens)
+    result["kv_cache"] = summarise(times[True], args.new_tokens)
+    result["no_cache"] = summarise(times[False], args.new_tokens)
     result["cache_speedup_p50"] = round(result["no_cache"]["p50_ms"] / result["kv_cache"]["p50_ms"], 2)
+    result["cache_speedup_cpu_p50"] = round(result["no_cache"]["cpu_p50_ms"] / result["kv_cache"]["cpu_p50_ms"], 2)
     result["load_average_1min"] = round(os.getloadavg()[0], 2)
     print(json.dumps(result, indent=2))
     return result

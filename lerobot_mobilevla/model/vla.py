@@ -347,8 +347,9 @@ class MobileVLAModel(nn.Module):
             if top_p is not None and top_p < 1.0:
                 warpers.append(TopPLogitsWarper(top_p))
 
-        banned = [t for t in (self.config.image_token_id, self.config.depth_token_id, self.config.points_token_id,
-                              self.config.pad_token_id, self.config.bos_token_id) if 0 <= t < self.llm.config.vocab_size]
+        banned = torch.tensor([t for t in (self.config.image_token_id, self.config.depth_token_id, self.config.points_token_id,
+                                           self.config.pad_token_id, self.config.bos_token_id)
+                               if 0 <= t < self.llm.config.vocab_size], dtype=torch.long, device=input_ids.device)
         embeds = self.embed_inputs(input_ids, pixel_values, depth_values, point_values)
         n = num_return_sequences
         ids, mask, embeds = (t.repeat_interleave(n, dim=0) for t in (input_ids, attention_mask, embeds))
@@ -363,7 +364,7 @@ class MobileVLAModel(nn.Module):
         embed_tokens = self.llm.get_input_embeddings()
         for step in range(max_new_tokens):
             logits = out.logits[:, -1].float()
-            logits[:, banned] = float("-inf")
+            logits.index_fill_(1, banned, float("-inf"))
             if do_sample:
                 scores = warpers(torch.cat([ids, *[t[:, None] for t in new_tokens]], dim=1), logits)
                 token = torch.multinomial(scores.softmax(dim=-1), 1, generator=generator).squeeze(1)
@@ -374,7 +375,8 @@ class MobileVLAModel(nn.Module):
             finished |= token == eos
             if finished.all() or step == max_new_tokens - 1:
                 break
-            mask = torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1)
+            if padded:
+                mask = torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1)
             next_position = positions[:, -1:] + 1
             if use_cache:
                 positions = next_position
