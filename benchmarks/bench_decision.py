@@ -16,6 +16,7 @@ import os
 import platform
 import statistics
 import time
+from pathlib import Path
 
 import torch
 
@@ -76,6 +77,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--new-tokens", type=int, default=64)
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path, default=None, help="also write the result to this file")
     args = parser.parse_args(argv)
 
     torch.set_num_threads(args.threads)
@@ -102,6 +104,8 @@ def main(argv: list[str] | None = None) -> dict:
     result["cache_speedup_cpu_p50"] = round(result["no_cache"]["cpu_p50_ms"] / result["kv_cache"]["cpu_p50_ms"], 2)
     result["load_average_1min"] = round(os.getloadavg()[0], 2)
     print(json.dumps(result, indent=2))
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
     return result
 
 
