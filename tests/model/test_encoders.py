@@ -17,6 +17,13 @@ def test_rgb_tower_tokens_per_frame(model, cfg):
     torch.testing.assert_close(out[:, cfg.tokens_per_image : 2 * cfg.tokens_per_image], single[:, :cfg.tokens_per_image])
 
 
+def test_rgb_tower_rejects_wrong_shapes(model):
+    with pytest.raises(ValueError, match=r"pixel_values must be \(B, T, 3, H, W\)"):
+        model.vision_tower(torch.rand(2, 3, 64, 64))  # no frame axis
+    with pytest.raises(ValueError, match=r"got shape \(1, 2, 1, 64, 64\)"):
+        model.vision_tower(torch.rand(1, 2, 1, 64, 64))  # one channel
+
+
 def test_depth_tower_shape_and_invalid_depth(model, cfg):
     depth = torch.rand(2, 1, 48, 64) * 4.0
     out = model.depth_tower(depth)
