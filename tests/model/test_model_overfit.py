@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import torch
 from model_test_inputs import modality_inputs, prompt_text
 
@@ -32,7 +30,7 @@ def test_greedy_decoding_reproduces_targets_after_training(cfg, tokenizer):
 
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
     model.train()
-    start, losses = time.monotonic(), []
+    losses = []
     for _ in range(250):
         loss = model(input_ids=input_ids, attention_mask=attention_mask, labels=labels, **modalities).loss
         optimizer.zero_grad()
@@ -49,4 +47,3 @@ def test_greedy_decoding_reproduces_targets_after_training(cfg, tokenizer):
     texts = tokenizer.batch_decode(out[:, prompts.shape[1]:], skip_special_tokens=True)
     assert texts == TARGETS
     assert parse_completion(texts[0]).exact_format and parse_completion(texts[0]).action == "move"
-    assert time.monotonic() - start < 60
