@@ -70,6 +70,9 @@ class _MobileVLAEnvBase(EnvConfig):
     use_points: bool = True
     depth_unit: str = "mm"
     backend: str = "kinematic"  # "go2": the legged Go2 backend (not implemented yet)
+    # JSONL file the env appends one record to per finished, explicitly seeded episode (seed, success,
+    # VLN metrics): what eval.py aggregates, since lerobot-eval keeps only success and rewards
+    episode_log: str | None = None
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -105,6 +108,7 @@ class _MobileVLAEnvBase(EnvConfig):
             "suite": self.suite, "task": self.task,
             "image_size": self.image_size, "fovy_deg": self.fovy_deg, "num_points": self.num_points,
             "fps": self.fps, "max_episode_steps": self.episode_length, "backend": self.backend,
+            "episode_log": self.episode_log,
         }
 
     def get_env_processors(self):

@@ -9,11 +9,15 @@ Observation (what LeRobot's `preprocess_observation` maps, see `configs.py`):
 Action: `[vx m/s, vy m/s, wz rad/s, action_id]`; action `stop` ends the episode (terminated), the task's
 time limit truncates it. `info["is_success"]` is the task's success at the end of an episode and False
 before; VLN episodes also report `info["vln_metrics"]` (NE, OS, SR, SPL, nDTW, SDTW) at the end.
+With `episode_log` set, each finished episode that was reset with an explicit seed appends one JSON line
+(`episode_record`) to that file, so the per-episode results survive `lerobot-eval`, which keeps only success.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -57,6 +61,7 @@ class MobileVLAEnv(gym.Env):
         max_episode_steps: int | None = None,
         backend: str = "kinematic",
         render_mode: str = "rgb_array",
+        episode_log: str | None = None,
     ):
         if suite not in SUITES:
             raise ValueError(f"unknown suite {suite!r}; valid suites: {', '.join(SUITES)}")
@@ -86,6 +91,8 @@ class MobileVLAEnv(gym.Env):
         })
         self.episode: Episode | None = None
         self._steps = 0
+        self.episode_log = episode_log
+        self._seeded = False
 
     # ----- LeRobot's hooks -----
     @property
@@ -102,6 +109,7 @@ class MobileVLAEnv(gym.Env):
         super().reset(seed=seed)
         episode_seed = int(seed) if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
         self.episode = make_episode(self.suite, self.task, episode_seed)
+        self._seeded = seed is not None  # autoresets (no seed) are not logged
         obs = self.world.load(self.episode.layout)
         self._steps = 0
         self._crossed = False
@@ -130,6 +138,8 @@ class MobileVLAEnv(gym.Env):
         info = {"is_success": False, "task": self.task}
         if terminated or truncated:
             info.update(self._final_info(called_stop))
+            if self.episode_log and self._seeded:
+                self._append_episode_record(info, called_stop)
         reward = 1.0 if info["is_success"] else 0.0
         return self._obs(obs), reward, terminated, truncated, info
 
@@ -150,6 +160,25 @@ class MobileVLAEnv(gym.Env):
             "points": obs["points"],
             "agent_pos": obs["state"],
         }
+
+    def episode_record(self, info: dict, called_stop: bool) -> dict:
+        """One finished episode as plain JSON data: suite, task, seed, steps, called_stop, is_success
+        (and `vln_metrics` for VLN)."""
+        assert self.episode is not None
+        record = {"suite": self.suite, "task": self.task, "seed": int(self.episode.seed), "steps": self._steps,
+                  "called_stop": bool(called_stop), "is_success": bool(info["is_success"])}
+        if "vln_metrics" in info:
+            record["vln_metrics"] = {k: float(v) for k, v in info["vln_metrics"].items()}
+        return record
+
+    def _append_episode_record(self, info: dict, called_stop: bool) -> None:
+        # one O_APPEND write per line: whole lines even when several env processes share the file
+        line = (json.dumps(self.episode_record(info, called_stop)) + "\n").encode()
+        fd = os.open(self.episode_log, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, line)
+        finally:
+            os.close(fd)
 
     def _final_info(self, called_stop: bool) -> dict:
         ep = self.episode
