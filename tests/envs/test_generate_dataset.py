@@ -57,12 +57,14 @@ def test_generate_then_resume_without_duplicates(tmp_path):
 
 def test_cli_reproducible_by_seed(tmp_path):
     cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", "crawl", "--episodes", "1",
-           "--repo-id", "local/cli", "--seed", "2", "--image-size", "32", "--num-points", "16", "--no-depth"]
-    for name in ("a", "b"):
-        run = subprocess.run([*cmd, "--root", str(tmp_path / name)], capture_output=True, text=True, timeout=300)
-        assert run.returncode == 0, run.stderr[-2000:]
-        assert "expert success 1/1" in run.stdout
-    a, b = LeRobotDataset("local/cli", root=tmp_path / "a"), LeRobotDataset("local/cli", root=tmp_path / "b")
+           "--repo-id", "local/cli", "--seed", "2", "--image-size", "32", "--num-points", "16", "--no-depth",
+           "--root", str(tmp_path / "cli")]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "expert success 1/1" in run.stdout
+    generate(["crawl"], 1, tmp_path / "api", "local/cli", seed=2, image_size=32, num_points=16, progress=False,
+             use_depth=False)
+    a, b = LeRobotDataset("local/cli", root=tmp_path / "cli"), LeRobotDataset("local/cli", root=tmp_path / "api")
     assert "observation.images.depth" not in a.meta.features
     np.testing.assert_array_equal(np.stack([a[i]["action"] for i in range(a.num_frames)]),
                                   np.stack([b[i]["action"] for i in range(b.num_frames)]))
