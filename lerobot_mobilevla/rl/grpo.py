@@ -505,14 +505,19 @@ def train_grpo(
     cfg: GRPOConfig,
     save_fn: Callable[[int], None] | None = None,
     generate_fn: Callable[[nn.Module, Any, PromptBatch, GRPOConfig], Groups] = generate_groups,
+    first_step: int = 1,
 ) -> list[dict[str, float]]:
-    """Run `cfg.max_steps` GRPO steps on `model` in place; returns the per-step logs (also JSONL / stdout).
+    """Run GRPO steps `first_step..cfg.max_steps` on `model` in place; returns the per-step logs (also JSONL / stdout).
 
     model: trainable parameters = those with `requires_grad` (the LoRA adapter for a peft model).
     save_fn(step): called every `cfg.save_steps` steps and after the last one (the policy wrapper saves a
     LeRobot `pretrained_model` directory). generate_fn: the group sampler (the hook for online rollouts).
     Seeds torch's global RNG with `cfg.seed`; the learning rate is constant (the paper names no schedule).
+    first_step > 1 continues a run that saved after step `first_step - 1` (the caller restores the weights
+    and passes a fresh `cfg.seed`; the optimiser's moments restart).
     """
+    if not 1 <= first_step <= cfg.max_steps:
+        raise ValueError(f"train_grpo: first_step={first_step}, expected 1 <= first_step <= max_steps={cfg.max_steps}")
     if not reward_funcs:
         raise ValueError("train_grpo: reward_funcs is empty; GRPO needs at least one reward function")
     torch.manual_seed(cfg.seed)
@@ -531,7 +536,7 @@ def train_grpo(
     history: list[dict[str, float]] = []
     model.train()
 
-    for step in (bar := tqdm(range(1, cfg.max_steps + 1), desc="GRPO", disable=not cfg.progress)):
+    for step in (bar := tqdm(range(first_step, cfg.max_steps + 1), desc="GRPO", disable=not cfg.progress)):
         t0 = time.perf_counter()
 
         # 1-2. N responses per prompt in one batch, then every reward function on every response

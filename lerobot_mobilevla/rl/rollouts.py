@@ -1,0 +1,183 @@
+"""Online GRPO (beyond the paper): each group is N rollouts from the same seeded start in the MuJoCo world.
+
+Design (short horizon, one decision per group member):
+
+1. A start = a seeded episode of `MobileVLAEnv` (`suite`, `task`) advanced along the scripted expert's own
+   trajectory to a step k drawn uniformly from the expert's episode (so starts cover the whole task, the
+   states right before the expert stops included). The expert runs once per start; its first k commands
+   are kept to restore that state exactly (the world is deterministic).
+2. The policy sees the start's observation (RGB, depth, points, state, instruction) through the
+   checkpoint's preprocessor and samples N completions in ONE `generate` call (`grpo.generate_groups`).
+3. Each completion is parsed with the CoT contract (an unparsable one gives stop, as on the robot), the
+   world is restored to the start, and the command is executed for `hold_steps` control steps (a decision
+   held as the policy holds it), or until the episode ends ("stop" ends it, as in the env).
+4. The rollout fills two reward columns per completion: `success` (1.0 when the episode ended and
+   `info["is_success"]`, else 0.0) and `progress` (the decrease of the distance to the episode's goal,
+   divided by the largest possible in `hold_steps` at the forward speed limit: in [-1, 1]).
+   `ONLINE_REWARD_FUNCTIONS` reads them: `success_reward`, `progress_reward`, and the paper's
+   `format_reward` kept.
+
+`RolloutWorld(policy, preprocessor, settings)` holds the env; `start_source(samples_per_step)` is the
+`PromptSource` and `generate_fn` the hook for `train_grpo(..., generate_fn=...)`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from lerobot_mobilevla import cot
+from lerobot_mobilevla.rewards import format_reward
+
+from .grpo import GRPOConfig, Groups, PromptBatch, generate_groups
+from .policy_bridge import observation_prompt_batch
+
+
+@dataclass
+class OnlineSettings:
+    """The online mode's world: `suite` "quard" (with a QUARD `task`) or "vln"; seconds = steps / fps."""
+
+    suite: str = "quard"
+    task: str = "go_to"
+    hold_steps: int = 5  # control steps each sampled decision is executed for (0.5 s at 10 fps)
+    seed: int = 0  # episode seeds are seed, seed + 1, ...
+    image_size: int | None = None  # None: the policy's RGB feature size
+
+    def __post_init__(self) -> None:
+        if self.hold_steps < 1:
+            raise ValueError(f"online hold_steps={self.hold_steps}: expected >= 1")
+
+
+@dataclass
+class Start:
+    """A restorable start state: the episode seed and the expert commands that lead to it."""
+
+    seed: int
+    commands: list[np.ndarray] = field(repr=False)
+    instruction: str = ""
+
+    @property
+    def step(self) -> int:
+        return len(self.commands)
+
+
+@dataclass
+class Outcome:
+    """What one rollout measured: success in [0, 1], progress in [-1, 1] (see the module docstring)."""
+
+    success: float
+    progress: float
+    ended: bool
+
+
+class RolloutWorld:
+    """The env, the starts and the rollouts of the online mode for one policy."""
+
+    def __init__(self, policy: Any, preprocessor: Any, settings: OnlineSettings) -> None:
+        from lerobot_mobilevla.envs import MobileVLAEnv
+
+        self.policy, self.preprocessor, self.settings = policy, preprocessor, settings
+        features = policy.config.input_features or {}
+        rgb = features.get(policy.config.resolved_rgb_key)
+        size = settings.image_size or (int(rgb.shape[-1]) if rgb is not None else 128)
+        points = features.get(policy.config.points_key)
+        self.use_points = points is not None
+        self.env = MobileVLAEnv(suite=settings.suite, task=settings.task, image_size=size,
+                                num_points=int(points.shape[0]) if points is not None else 256, fps=int(policy.config.control_fps))
+        self.rng = np.random.default_rng(settings.seed)
+
+    # ------------------------------------------------------------------------------------------ starts
+    def make_start(self, seed: int) -> tuple[Start, dict]:
+        """Run the expert on episode `seed`, pick a step k uniformly. -> (start, the observation at k)."""
+        from lerobot_mobilevla.envs import ScriptedExpert
+
+        obs, _ = self.env.reset(seed=seed)
+        expert = ScriptedExpert(self.env.episode, self.env.world)
+        observations, commands = [obs], []
+        while True:
+            command = np.asarray(expert.act(), dtype=np.float32)
+            obs, _, terminated, truncated, _ = self.env.step(command)
+            commands.append(command)
+            if terminated or truncated:
+                break
+            observations.append(obs)
+        k = int(self.rng.integers(0, len(observations)))
+        return Start(seed, commands[:k], self.env.episode.instruction), observations[k]
+
+    def restore(self, start: Start) -> None:
+        """Put the env back in the state of `start` (reset with its seed, replay its commands)."""
+        self.env.reset(seed=start.seed)
+        for command in start.commands:
+            self.env.step(command)
+
+    def prompt_batch(self, starts: list[Start], observations: list[dict]) -> PromptBatch:
+        """B env observations -> the policy's preprocessed inputs -> `PromptBatch` with a `start` column."""
+        from lerobot.envs.utils import preprocess_observation
+
+        from lerobot_mobilevla.envs.configs import MobileVLADepthProcessorStep
+
+        stacked = {
+            "pixels": {"rgb": np.stack([o["pixels"]["rgb"] for o in observations])},
+            "depth": np.stack([o["depth"] for o in observations]).astype(np.float32),
+            "agent_pos": np.stack([o["agent_pos"] for o in observations]).astype(np.float32),
+        }
+        if self.use_points:
+            stacked["points"] = np.stack([o["points"] for o in observations]).astype(np.float32)
+        batch = preprocess_observation(stacked)
+        batch = MobileVLADepthProcessorStep(unit=self.policy.config.depth_unit).observation(batch)
+        batch["task"] = [s.instruction for s in starts]
+        return observation_prompt_batch(self.policy, self.preprocessor(batch), {"start": starts})
+
+    def start_source(self, samples_per_step: int, first_start: int = 0) -> Iterator[PromptBatch]:
+        """Endless `PromptBatch`es of `samples_per_step` fresh starts (episode seeds seed + i, i >= first_start)."""
+        i = first_start
+        while True:
+            pairs = [self.make_start(self.settings.seed + i + j) for j in range(samples_per_step)]
+            i += samples_per_step
+            yield self.prompt_batch([p[0] for p in pairs], [p[1] for p in pairs])
+
+    # ---------------------------------------------------------------------------------------- rollouts
+    def rollout(self, start: Start, completion: str) -> Outcome:
+        """Execute the parsed `completion` from `start` for `hold_steps` steps (or until the episode ends)."""
+        cfg = self.policy.config
+        command = cot.parse_completion(completion, cfg.actions, cfg.limits).as_vector()
+        self.restore(start)
+        episode = self.env.episode
+        before = float(np.linalg.norm(self.env.world.pose[:2] - episode.goal_xy))
+        ended, info = False, {"is_success": False}
+        for _ in range(self.settings.hold_steps):
+            _, _, terminated, truncated, info = self.env.step(command)
+            if terminated or truncated:
+                ended = True
+                break
+        after = float(np.linalg.norm(self.env.world.pose[:2] - episode.goal_xy))
+        reach = cfg.limits.vx * self.settings.hold_steps / cfg.control_fps
+        progress = float(np.clip((before - after) / reach, -1.0, 1.0))
+        return Outcome(float(ended and bool(info.get("is_success", False))), progress, ended)
+
+    def generate_fn(self, model: Any, tokenizer: Any, batch: PromptBatch, cfg: GRPOConfig) -> Groups:
+        """`train_grpo`'s hook: N completions per start (one generate call), then one rollout each."""
+        groups = generate_groups(model, tokenizer, batch, cfg)
+        outcomes = [self.rollout(start, text) for start, text in zip(groups.reward_columns["start"], groups.completions)]
+        columns = {**groups.reward_columns, "success": [o.success for o in outcomes], "progress": [o.progress for o in outcomes]}
+        return groups._replace(reward_columns=columns)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def success_reward(prompts, completions, success, **_) -> list[float]:
+    """1.0 where the rollout ended the episode successfully (`info["is_success"]`), else 0.0."""
+    return [float(s) for s in success]
+
+
+def progress_reward(prompts, completions, progress, **_) -> list[float]:
+    """The rollout's progress towards the episode's goal in [-1, 1] (see the module docstring)."""
+    return [float(p) for p in progress]
+
+
+#: The online mode's reward functions by name (config `rewards` switches them, as offline).
+ONLINE_REWARD_FUNCTIONS = {"success": success_reward, "progress": progress_reward, "format": format_reward}

@@ -1,0 +1,230 @@
+"""The GRPO stage as a command: SFT checkpoint in, GRPO checkpoint (LeRobot `pretrained_model`) out.
+
+    python -m lerobot_mobilevla.rl.stage --policy-path=outputs/tiny/sft/step/checkpoints/last/pretrained_model \\
+        --dataset-root=outputs/tiny/data --repo-id=local/tiny_sim --output-dir=outputs/tiny/grpo \\
+        --config-json='{"max_steps": 50, "num_generations": 4, "samples_per_step": 2, "rewards": ["movement", "format"]}'
+
+`--config-json` is the preset's "grpo" section: any `GRPOConfig` field (`num_generations`,
+`samples_per_step`, `max_steps`, `max_completion_length`, `temperature`, `beta`, `epsilon`,
+`learning_rate`, `num_iterations`, `save_steps`, `seed`, ...) plus these stage keys:
+
+- `mode`: "offline" (the paper's: prompts and ground truth from the dataset's step-level frames) or
+  "online" (rollouts in the MuJoCo world, `lerobot_mobilevla.rl.rollouts`); `--mode` overrides it.
+- `rewards`: the reward functions that count (the ablation switch). Every function of the mode is still
+  computed and logged; the others are switched off. Offline: "movement", "action", "format" (default all);
+  online: "success", "progress", "format" (default all).
+- `reward_weights`: `{name: weight}` (default 1 each).
+- `lora`: `{"r", "alpha", "dropout", "target_modules"}` of the NEW adapter (default r=16, alpha=32, 0.05).
+- `online`: `rollouts.OnlineSettings` fields (`suite`, `task`, `hold_steps`, `seed`).
+- `device`: where to train (default: the checkpoint's).
+
+Outputs in `--output-dir`: `pretrained_model/` (loadable by `lerobot-eval --policy.path` and
+`MobileVLAR1Policy.from_pretrained`), `grpo_log.jsonl` (one line per step), `grpo_progress.json` (the last
+saved step), `grpo_summary.json` (steps, first/last mean of each reward component, wall time, peak RSS).
+Resume: with `save_steps`, an interrupted run restarts from its last saved step (same config), the adapter
+reloaded from `pretrained_model/`, the optimiser's moments restarted. A finished run is not rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from .grpo import GRPOConfig, config_to_dict
+
+MODES = ("offline", "online")
+STAGE_KEYS = ("mode", "rewards", "reward_weights", "lora", "online", "device")
+LOG_NAME, PROGRESS_NAME, SUMMARY_NAME, CHECKPOINT_NAME = "grpo_log.jsonl", "grpo_progress.json", "grpo_summary.json", "pretrained_model"
+
+
+def reward_names_for(mode: str) -> tuple[str, ...]:
+    """Every reward function a mode computes, in log order."""
+    if mode == "offline":
+        from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
+    else:
+        from .rollouts import ONLINE_REWARD_FUNCTIONS as REWARD_FUNCTIONS
+    return tuple(REWARD_FUNCTIONS)
+
+
+@dataclasses.dataclass
+class StageSettings:
+    """The parsed `--config-json`: the loop's `GRPOConfig` and what the stage itself reads."""
+
+    mode: str
+    grpo: GRPOConfig
+    reward_names: tuple[str, ...]
+    lora: dict
+    online: dict
+    device: str | None
+
+
+def parse_stage_config(raw: dict[str, Any], mode: str | None = None) -> StageSettings:
+    """Validate the "grpo" section; errors name the key, the value and what was expected."""
+    if not isinstance(raw, dict):
+        raise ValueError(f"--config-json: expected a JSON object, got {type(raw).__name__}")
+    grpo_fields = {f.name for f in dataclasses.fields(GRPOConfig)}
+    unknown = sorted(set(raw) - grpo_fields - set(STAGE_KEYS))
+    if unknown:
+        raise ValueError(f"--config-json: unknown keys {unknown}; expected GRPOConfig fields {sorted(grpo_fields)} or {list(STAGE_KEYS)}")
+    mode = mode or raw.get("mode", "offline")
+    if mode not in MODES:
+        raise ValueError(f"--config-json mode={mode!r}: expected one of {list(MODES)}")
+    names = reward_names_for(mode)
+    enabled = raw.get("rewards", list(names))
+    if not isinstance(enabled, list) or not enabled or any(name not in names for name in enabled):
+        raise ValueError(f"--config-json rewards={enabled!r}: expected a non-empty list of {list(names)} ({mode} mode)")
+    weights = raw.get("reward_weights", {})
+    if not isinstance(weights, dict) or any(name not in names or not isinstance(w, (int, float)) for name, w in weights.items()):
+        raise ValueError(f"--config-json reward_weights={weights!r}: expected {{name: number}} with names from {list(names)}")
+    for key in ("lora", "online"):
+        if not isinstance(raw.get(key, {}), dict):
+            raise ValueError(f"--config-json {key}={raw[key]!r}: expected a JSON object")
+    fields = {k: v for k, v in raw.items() if k in grpo_fields}
+    if "reward_weights" in fields or "reward_switches" in fields:
+        raise ValueError("--config-json: give rewards / reward_weights by name (the stage builds reward_switches)")
+    if isinstance(fields.get("adam_betas"), list):
+        fields["adam_betas"] = tuple(fields["adam_betas"])
+    grpo = GRPOConfig(
+        **fields,
+        reward_weights=[float(weights.get(name, 1.0)) for name in names],
+        reward_switches=[name in enabled for name in names],
+    )
+    return StageSettings(mode, grpo, names, dict(raw.get("lora", {})), dict(raw.get("online", {})), raw.get("device"))
+
+
+def fingerprint(settings: StageSettings, policy_path: str, dataset_root: str | None) -> str:
+    """Identity of a run (config + inputs) so that a resume never mixes two different runs."""
+    payload = {"grpo": {k: v for k, v in config_to_dict(settings.grpo).items() if k not in ("log_path", "progress", "log_every")},
+               "mode": settings.mode, "lora": settings.lora, "online": settings.online,
+               "policy": str(Path(policy_path).resolve()), "dataset": dataset_root}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def summarize(log_path: Path, reward_names: tuple[str, ...], wall_s: float) -> dict[str, Any]:
+    """`grpo_summary.json`: steps, first/last-window mean of each reward (10% of the steps, >= 1), wall, RSS."""
+    by_step: dict[int, dict] = {}
+    for line in log_path.read_text().splitlines() if log_path.is_file() else []:
+        if line.strip():
+            record = json.loads(line)
+            by_step[int(record["step"])] = record  # a resumed step overwrites the interrupted one
+    records = [by_step[s] for s in sorted(by_step)]
+    window = max(1, len(records) // 10)
+    keys = [f"rewards/{name}_reward" for name in reward_names] + ["reward", "kl", "completion_length"]
+
+    def mean(rows: list[dict], key: str) -> float | None:
+        values = [r[key] for r in rows if key in r]
+        return sum(values) / len(values) if values else None
+
+    return {
+        "steps": len(records),
+        "window": window,
+        "first": {key: mean(records[:window], key) for key in keys},
+        "last": {key: mean(records[-window:], key) for key in keys},
+        "step_time_s": mean(records, "step_time_s"),
+        "wall_s": wall_s,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+
+
+def run_stage(policy_path: str, output_dir: str, settings: StageSettings, dataset_root: str | None = None,
+              repo_id: str | None = None) -> dict[str, Any]:
+    """Train, save and summarise one GRPO stage. -> the summary dict (also `grpo_summary.json`)."""
+    from .grpo import FramePromptSource, train_grpo
+    from .policy_bridge import bound_rewards, frames_to_prompt_batch, load_for_grpo, save_checkpoint
+
+    start = time.perf_counter()
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoint = out / CHECKPOINT_NAME
+    progress_path = out / PROGRESS_NAME
+    run_id = fingerprint(settings, policy_path, dataset_root)
+    done = json.loads(progress_path.read_text()) if progress_path.is_file() else None
+    if done is not None and done.get("run") != run_id:
+        raise SystemExit(
+            f"{progress_path}: written by another run (config or inputs differ: {done.get('run')} != {run_id}); "
+            "use a fresh --output-dir or delete it"
+        )
+    cfg = settings.grpo
+    last_step = int(done["step"]) if done is not None and checkpoint.is_dir() else 0
+    if last_step >= cfg.max_steps:
+        print(f"GRPO stage already finished ({last_step} steps) in {out}; nothing to do")
+        return json.loads((out / SUMMARY_NAME).read_text())
+    if last_step == 0 and (out / LOG_NAME).is_file():
+        (out / LOG_NAME).unlink()  # a run that never saved starts over
+    if last_step:
+        print(f"resuming GRPO after step {last_step} from {checkpoint}")
+        policy, pre, post = load_for_grpo(checkpoint, settings.lora, settings.device, fresh_adapter=False)
+    else:
+        policy, pre, post = load_for_grpo(policy_path, settings.lora, settings.device)
+    cfg = dataclasses.replace(cfg, log_path=out / LOG_NAME, seed=cfg.seed + last_step)
+
+    if settings.mode == "offline":
+        from lerobot.datasets.factory import resolve_delta_timestamps
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+        from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
+
+        if dataset_root is None or repo_id is None:
+            raise SystemExit("--mode offline needs --dataset-root and --repo-id (the LeRobotDataset of step-level frames)")
+        meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
+        dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+        source = FramePromptSource(dataset, frames_to_prompt_batch(policy, pre), cfg.samples_per_step, seed=cfg.seed)
+        rewards = bound_rewards(REWARD_FUNCTIONS, settings.reward_names, policy)
+        generate_fn = None
+    else:
+        from .rollouts import ONLINE_REWARD_FUNCTIONS, OnlineSettings, RolloutWorld
+
+        world = RolloutWorld(policy, pre, OnlineSettings(**{**settings.online, "seed": settings.online.get("seed", cfg.seed)}))
+        source = world.start_source(cfg.samples_per_step, first_start=last_step * cfg.samples_per_step)
+        rewards = bound_rewards(ONLINE_REWARD_FUNCTIONS, settings.reward_names, policy)
+        generate_fn = world.generate_fn
+
+    def save(step: int) -> None:
+        save_checkpoint(policy, pre, post, checkpoint)
+        progress_path.write_text(json.dumps({"run": run_id, "step": step, "max_steps": cfg.max_steps}))
+
+    kwargs = {} if generate_fn is None else {"generate_fn": generate_fn}
+    train_grpo(policy.model, policy.tokenizer, source, rewards, cfg, save_fn=save, first_step=last_step + 1, **kwargs)
+    summary = summarize(out / LOG_NAME, settings.reward_names, time.perf_counter() - start)
+    summary.update(mode=settings.mode, checkpoint=str(checkpoint), config=config_to_dict(settings.grpo),
+                   rewards_enabled=[n for n, on in zip(settings.reward_names, settings.grpo.reward_switches) if on])
+    (out / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="\n".join(__doc__.splitlines()[2:]))
+    parser.add_argument("--policy-path", required=True, help="the SFT checkpoint (a pretrained_model directory)")
+    parser.add_argument("--dataset-root", default=None, help="the LeRobotDataset root (offline mode)")
+    parser.add_argument("--repo-id", default=None, help="its repo id (offline mode)")
+    parser.add_argument("--output-dir", required=True)
+    parser.add_argument("--config-json", default="{}", help="the preset's 'grpo' section as JSON (see above)")
+    parser.add_argument("--mode", choices=MODES, default=None, help="overrides the config's mode")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    try:
+        raw = json.loads(args.config_json)
+    except json.JSONDecodeError as exc:
+        raise SystemExit(f"--config-json is not valid JSON ({exc}): {args.config_json[:200]!r}") from exc
+    try:
+        settings = parse_stage_config(raw, args.mode)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    summary = run_stage(args.policy_path, args.output_dir, settings, args.dataset_root, args.repo_id)
+    first, last = summary["first"], summary["last"]
+    print(f"GRPO {summary['steps']} steps in {summary['wall_s']:.0f} s; reward {first['reward']:.3f} -> {last['reward']:.3f}; "
+          f"checkpoint {summary['checkpoint']}")
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
