@@ -94,7 +94,10 @@ class MobileVLAKeyboardTeleopConfig(TeleoperatorConfig):
     No key held: `move` at zero velocity (stand still; the episode goes on).
     """
 
-    # Forward/backward speed while W/S is held (m/s, <= 1.0).
+    # Keys (hold): W/S forward/backward, A/D left/right, J/L turn left/right, C crawl, U unload, space
+    # stop (ends the episode), 1/2/3/4 gestures hello/stretch/jump/dance; none held: stand still.
+    # lerobot-record keeps the arrows, Esc, n, r, q. Needs pynput and an X11 display.
+    # W/S speed (m/s, <= 1.0):
     linear_speed: float = 0.5
     # Sideways speed while A/D is held (m/s, <= 0.5).
     lateral_speed: float = 0.3
