@@ -23,12 +23,29 @@ from lerobot_mobilevla.envs import MobileVLAEnv
 from lerobot_mobilevla.envs.camera import RGBDRenderer
 
 
+def drive(model, data) -> None:
+    """Same motion as `env_rate`'s action [0.3, 0, 0.2, move], so the raw loops see the same views."""
+    yaw = data.qpos[model.joint("yaw").qposadr[0]]
+    data.ctrl[model.actuator("ax").id] = 0.3 * np.cos(yaw)
+    data.ctrl[model.actuator("ay").id] = 0.3 * np.sin(yaw)
+    data.ctrl[model.actuator("awz").id] = 0.2
+
+
+def fresh_data(env: MobileVLAEnv):
+    """MjData at the episode's start pose (as the env's reset leaves it)."""
+    data = mujoco.MjData(env.world.model)
+    data.qpos[:] = env.world.start_qpos
+    mujoco.mj_forward(env.world.model, data)
+    return data
+
+
 def raw_renderer_rate(model, data, substeps: int, size: int, steps: int) -> float:
     r = mujoco.Renderer(model, size, size)
     r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
     r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
     t = time.perf_counter()
     for _ in range(steps):
+        drive(model, data)
         mujoco.mj_step(model, data, nstep=substeps)
         r.update_scene(data, "ego")
         r.render()
@@ -45,6 +62,7 @@ def raw_single_pass_rate(model, data, substeps: int, env: MobileVLAEnv, steps: i
     r.render(model, data, "ego")
     t = time.perf_counter()
     for _ in range(steps):
+        drive(model, data)
         mujoco.mj_step(model, data, nstep=substeps)
         r.render(model, data, "ego")
     rate = steps / (time.perf_counter() - t)
@@ -54,7 +72,7 @@ def raw_single_pass_rate(model, data, substeps: int, env: MobileVLAEnv, steps: i
 
 def env_rate(env: MobileVLAEnv, steps: int) -> float:
     env.reset(seed=0)
-    action = np.array([0.3, 0.0, 0.2, 0.0], dtype=np.float32)
+    action = np.array([0.3, 0.0, 0.2, 0.0], dtype=np.float32)  # see drive()
     t = time.perf_counter()
     for _ in range(steps):
         _, _, term, trunc, _ = env.step(action)
@@ -91,12 +109,12 @@ def main() -> None:
     env = MobileVLAEnv(task=args.task, image_size=args.image_size)
     env.reset(seed=0)
     model, substeps = env.world.model, env.config.substeps
-    raw_renderer_rate(model, mujoco.MjData(model), substeps, args.image_size, 20)  # warm up
+    raw_renderer_rate(model, fresh_data(env), substeps, args.image_size, 20)  # warm up
     # the machine is shared: interleave short rounds of the three loops and report medians
     per_round = max(20, args.steps // args.rounds)
     rounds = [
-        (raw_renderer_rate(model, mujoco.MjData(model), substeps, args.image_size, per_round),
-         raw_single_pass_rate(model, mujoco.MjData(model), substeps, env, per_round),
+        (raw_renderer_rate(model, fresh_data(env), substeps, args.image_size, per_round),
+         raw_single_pass_rate(model, fresh_data(env), substeps, env, per_round),
          env_rate(env, per_round))
         for _ in range(args.rounds)
     ]
@@ -106,7 +124,8 @@ def main() -> None:
     env.close()
     out = {
         "machine": f"{platform.machine()} {os.cpu_count()} cpus",
-        "load_average_1min": round(os.getloadavg()[0], 2),  # other processes share the CPUs "image_size": args.image_size, "task": args.task,
+        "load_average_1min": round(os.getloadavg()[0], 2),  # other processes share the CPUs
+        "image_size": args.image_size, "task": args.task,
         "steps": args.steps, "physics_substeps_per_step": substeps,
         "raw_mujoco_renderer_rgb_plus_depth_per_s": round(raw_a, 1),
         "raw_single_pass_rgbd_per_s": round(raw_b, 1),

@@ -102,6 +102,7 @@ class MobileVLAWorld:
             d.qpos[self._ball_qpos + 3 : self._ball_qpos + 7] = [math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
             d.eq_active[self._carry_eq] = 1
         mujoco.mj_forward(m, d)
+        self.start_qpos = d.qpos.copy()
         self.touched = set()
         self.command = np.array([0.0, 0.0, 0.0, float(cfg.actions.index("stop"))], dtype=np.float32)
         return self.observe()
