@@ -25,14 +25,13 @@ import platform
 import threading
 from collections.abc import Mapping
 
-from lerobot.teleoperators.teleoperator import Teleoperator
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS
-from lerobot_mobilevla.envs.generate_dataset import ACTION_NAMES
 
 from .configs import MobileVLAKeyboardTeleopConfig
 from .sim_robot import vector_to_action
+from .teleop_base import MobileVLATeleopBase
 
 logger = logging.getLogger(__name__)
 
@@ -81,7 +80,7 @@ def keyboard_unavailable_reason(environ: Mapping[str, str] | None = None, system
     return None
 
 
-class MobileVLAKeyboardTeleop(Teleoperator):
+class MobileVLAKeyboardTeleop(MobileVLATeleopBase):
     """See the module docstring."""
 
     config_class = MobileVLAKeyboardTeleopConfig
@@ -89,26 +88,13 @@ class MobileVLAKeyboardTeleop(Teleoperator):
 
     def __init__(self, config: MobileVLAKeyboardTeleopConfig):
         super().__init__(config)
-        self.config = config
         self.listener = None
         self._pressed: set[str] = set()
         self._lock = threading.Lock()
 
     @property
-    def action_features(self) -> dict:
-        return dict.fromkeys(ACTION_NAMES, float)
-
-    @property
-    def feedback_features(self) -> dict:
-        return {}
-
-    @property
     def is_connected(self) -> bool:
         return self.listener is not None
-
-    @property
-    def is_calibrated(self) -> bool:
-        return True
 
     @check_if_already_connected
     def connect(self, calibrate: bool = True) -> None:
@@ -141,20 +127,11 @@ class MobileVLAKeyboardTeleop(Teleoperator):
         self.listener.start()
         logger.info("mobilevla_keyboard: W/S A/D J/L move, C crawl, U unload, space stop, 1-4 gestures")
 
-    def calibrate(self) -> None:
-        """Nothing to calibrate."""
-
-    def configure(self) -> None:
-        """Nothing to configure."""
-
     @check_if_not_connected
     def get_action(self) -> dict[str, float]:
         with self._lock:
             pressed = set(self._pressed)
         return keys_to_action(pressed, self.config)
-
-    def send_feedback(self, feedback: dict) -> None:
-        """No feedback channel."""
 
     @check_if_not_connected
     def disconnect(self) -> None:

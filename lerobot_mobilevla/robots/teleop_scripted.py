@@ -8,17 +8,16 @@ It drives a `mobilevla_sim` robot connected in the same process (lerobot-record 
 
 from __future__ import annotations
 
-from lerobot.teleoperators.teleoperator import Teleoperator
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
 from lerobot_mobilevla.envs.expert import ScriptedExpert
-from lerobot_mobilevla.envs.generate_dataset import ACTION_NAMES
 
 from .configs import MobileVLAScriptedTeleopConfig
 from .sim_robot import connected_sim_robot, vector_to_action
+from .teleop_base import MobileVLATeleopBase
 
 
-class MobileVLAScriptedTeleop(Teleoperator):
+class MobileVLAScriptedTeleop(MobileVLATeleopBase):
     """See the module docstring. `expert` is the planner of the current scene (None before the first action)."""
 
     config_class = MobileVLAScriptedTeleopConfig
@@ -26,37 +25,18 @@ class MobileVLAScriptedTeleop(Teleoperator):
 
     def __init__(self, config: MobileVLAScriptedTeleopConfig):
         super().__init__(config)
-        self.config = config
         self.expert: ScriptedExpert | None = None
         self._scene: tuple[int, int] | None = None  # (id of the robot, its scene_index) the expert plans for
         self._connected = False
 
     @property
-    def action_features(self) -> dict:
-        return dict.fromkeys(ACTION_NAMES, float)
-
-    @property
-    def feedback_features(self) -> dict:
-        return {}
-
-    @property
     def is_connected(self) -> bool:
         return self._connected
-
-    @property
-    def is_calibrated(self) -> bool:
-        return True
 
     @check_if_already_connected
     def connect(self, calibrate: bool = True) -> None:
         """Nothing to open: the robot is looked up at each action (lerobot-record connects it after us)."""
         self._connected = True
-
-    def calibrate(self) -> None:
-        """Nothing to calibrate."""
-
-    def configure(self) -> None:
-        """Nothing to configure."""
 
     @check_if_not_connected
     def get_action(self) -> dict[str, float]:
@@ -66,9 +46,6 @@ class MobileVLAScriptedTeleop(Teleoperator):
             self.expert = ScriptedExpert(robot.episode, robot.world)
             self._scene = scene
         return vector_to_action(self.expert.act())
-
-    def send_feedback(self, feedback: dict) -> None:
-        """No feedback channel."""
 
     @check_if_not_connected
     def disconnect(self) -> None:
