@@ -3,24 +3,14 @@ checkpoint reloads offline (weights, tokenizer, processors) and drives `select_a
 
 from __future__ import annotations
 
-import os
 import re
 import subprocess
-import sys
 from pathlib import Path
 
-import numpy as np
-import pytest
 import torch
+from policy_cli_helpers import BIN, run_cli
 
 from lerobot_mobilevla.cot import DEFAULT_LIMITS
-
-BIN = Path(sys.executable).parent
-
-
-def run_cli(args: list[str], tmp_path: Path, timeout: int = 420) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(tmp_path / "hf_lerobot"), "OMP_NUM_THREADS": "2"}
-    return subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env)
 
 
 def train(dataset: Path, out: Path, tmp_path: Path, steps: int, extra: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
