@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from lerobot_mobilevla.pointcloud import camera_to_robot
+
 
 @dataclass(frozen=True)
 class CameraSpec:
@@ -144,7 +146,4 @@ def depth_to_points(
     z = flat[pick]
     x_cam = (u - intrinsics["cx"]) / intrinsics["fx"] * z
     y_cam = (v - intrinsics["cy"]) / intrinsics["fy"] * z
-    points[:, 0] = z + camera_in_robot[0]
-    points[:, 1] = -x_cam + camera_in_robot[1]
-    points[:, 2] = -y_cam + camera_in_robot[2]
-    return points
+    return camera_to_robot(np.stack([x_cam, y_cam, z], axis=1), camera_in_robot)
