@@ -136,7 +136,7 @@ class MobileVLASimRobot(Robot):
         )
         _CONNECTED[cfg.id] = self
         self.scene_index = -1
-        self._start_scene()
+        self.start_next_scene()
         self._deadline = None  # the recording's clock starts at the first observation
 
     @check_if_not_connected
@@ -160,7 +160,8 @@ class MobileVLASimRobot(Robot):
         """The current scene's instruction (what `--dataset.single_task` should say)."""
         return self._require().task_description
 
-    def _start_scene(self) -> None:
+    def start_next_scene(self) -> None:
+        """Load the next scene now (what the recording clock does after episode_time_s)."""
         env = self._require()
         self.scene_index += 1
         cfg = self.config
@@ -179,7 +180,7 @@ class MobileVLASimRobot(Robot):
         if self._deadline is None:
             self._deadline = now + self.config.resolved_episode_time_s
         elif now >= self._deadline:
-            self._start_scene()
+            self.start_next_scene()
             self._deadline = now + self.config.resolved_episode_time_s
         assert self._obs is not None
         state = self._obs["agent_pos"]
