@@ -38,11 +38,9 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lerobot_mobilevla import evaluation
-from lerobot_mobilevla.envs.generate_dataset import GENERATOR_META
-from lerobot_mobilevla.envs.quard import QUARD_TASKS
+from lerobot_mobilevla.envs.generate_dataset import ALL_TASKS, GENERATOR_META, parse_tasks
 
 BIN = Path(sys.executable).parent
-ALL_TASKS = (*QUARD_TASKS, "vln")
 RUN_MARKER = "run.json"
 EXPERT_IMAGE_SIZE = 32  # the expert reads the simulator's state, not the pixels
 
@@ -96,14 +94,6 @@ def parse_policies(items: list[str]) -> dict[str, Path]:
             raise SystemExit(f"--policy {item!r}: {ckpt / 'config.json'} not found; give a pretrained_model folder")
         out[name] = ckpt
     return out
-
-
-def parse_task_list(text: str) -> list[str]:
-    tasks = list(ALL_TASKS) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
-    bad = [t for t in tasks if t not in ALL_TASKS]
-    if bad or not tasks:
-        raise SystemExit(f"--tasks {text!r}: unknown {bad or 'empty'}; valid: all, {', '.join(ALL_TASKS)}")
-    return tasks
 
 
 def check_held_out(dataset: Path, seeds: range, tasks: list[str]) -> None:
@@ -221,7 +211,7 @@ def main(argv: list[str] | None = None) -> dict[str, Path]:
     if args.episodes < 1 or args.batch_size < 1 or args.videos < 0 or (args.episode_length is not None and args.episode_length < 1):
         raise SystemExit("--episodes and --batch-size must be at least 1, --videos at least 0, --episode-length at least 1")
     vln_episodes = args.episodes if args.vln_episodes is None else args.vln_episodes
-    tasks = [t for t in parse_task_list(args.tasks) if t != "vln" or vln_episodes > 0]
+    tasks = [t for t in parse_tasks(args.tasks) if t != "vln" or vln_episodes > 0]
     if not tasks:
         raise SystemExit("nothing to evaluate: --tasks vln with --vln-episodes 0")
     episodes = {task: vln_episodes if task == "vln" else args.episodes for task in tasks}
