@@ -20,12 +20,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot_mobilevla import metrics
+from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
 
 EVAL_INFO = "eval_info.json"
 EPISODE_LOG = "episodes.jsonl"
 VLN_COLUMNS = ("NE", "OS", "SR", "SPL", "nDTW")  # the paper's R2R-CE columns (plus RxR's nDTW)
 QUARD_COLUMNS = (*(label for _, label in metrics.QUARD_ORDER), "Average")
-REWARDS = ("movement", "action", "format")  # GRPO reward names, the ablation's columns R_m, R_action, R_format
+REWARDS = tuple(REWARD_FUNCTIONS)  # ("movement", "action", "format"): the ablation's R_m, R_action, R_format
 EXPERT = "expert"
 
 
