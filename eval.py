@@ -180,8 +180,10 @@ def header_line(args, episodes: dict[str, int], policies: dict[str, Path]) -> st
         parts.append(f"{episodes['vln']} VLN episodes")
     longest = max(episodes.values())
     length = f", episodes cut at {args.episode_length} steps" if args.episode_length else ""
+    held_out = (f"checked to be disjoint from the training seeds of {args.train_dataset}" if args.train_dataset
+                else "held out: the expert dataset's seeds start at 0 by default")
     return (f"Our MuJoCo world, {', '.join(parts)}, seeds {args.seed_offset}..{args.seed_offset + longest - 1} "
-            f"(held out from the expert dataset's training seeds){length}: not QUARD / R2R-CE numbers. "
+            f"({held_out}){length}: not QUARD / R2R-CE numbers. "
             f"Checkpoints: " + ", ".join(f"{n} = `{p}`" for n, p in policies.items()) + ".")
 
 

@@ -251,7 +251,8 @@ def test_eval_py_end_to_end_on_a_tiny_checkpoint(tmp_path):
     expert = [json.loads(x) for x in (runs / "expert" / "go_to" / "episodes.jsonl").read_text().splitlines()]
     assert [r["seed"] for r in expert] == [10000]
     md = (out / "results.md").read_text()
-    assert "Our MuJoCo world, 1 episodes per QUARD task, seeds 10000..10000" in md and "not QUARD / R2R-CE numbers" in md
+    assert "Our MuJoCo world, 1 episodes per QUARD task, seeds 10000..10000 (checked to be disjoint" in md
+    assert "not QUARD / R2R-CE numbers" in md
     assert "| sft | - |" in md and "| expert | - |" in md
     assert (out / "results.csv").is_file() and (out / "quard_success.png").stat().st_size > 1000
     # resumable: a second call with the same settings runs nothing again
