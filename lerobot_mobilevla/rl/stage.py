@@ -87,9 +87,9 @@ def parse_stage_config(raw: dict[str, Any], mode: str | None = None) -> StageSet
     for key in ("lora", "online"):
         if not isinstance(raw.get(key, {}), dict):
             raise ValueError(f"--config-json {key}={raw[key]!r}: expected a JSON object")
-    fields = {k: v for k, v in raw.items() if k in grpo_fields}
-    if "reward_weights" in fields or "reward_switches" in fields:
-        raise ValueError("--config-json: give rewards / reward_weights by name (the stage builds reward_switches)")
+    if "reward_switches" in raw:
+        raise ValueError("--config-json reward_switches: give the enabled rewards by name in 'rewards' instead")
+    fields = {k: v for k, v in raw.items() if k in grpo_fields and k not in STAGE_KEYS}
     if isinstance(fields.get("adam_betas"), list):
         fields["adam_betas"] = tuple(fields["adam_betas"])
     grpo = GRPOConfig(

@@ -1,0 +1,100 @@
+"""Shared by test_stage.py and test_online.py: a tiny expert LeRobotDataset from the MuJoCo world (real
+frames, the generator's features, no CoT rows so SFT targets are the short canonical answers) and a tiny
+SFT checkpoint trained on it in process (LeRobot's factories, the policy's own forward, LeRobot's layout)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO_ID = "local/grpo_stage"
+IMAGE_SIZE = 32
+NUM_POINTS = 64
+
+
+def write_expert_dataset(root: Path, seeds: tuple[int, ...] = (0, 1), frames: int = 12, task: str = "go_to") -> Path:
+    """`len(seeds)` expert episodes of `task`, the first `frames` control steps each (plus the stop step)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_mobilevla.envs import MobileVLAEnv, expert_rollout
+    from lerobot_mobilevla.envs.generate_dataset import dataset_features
+
+    env = MobileVLAEnv(task=task, image_size=IMAGE_SIZE, num_points=NUM_POINTS)
+    dataset = LeRobotDataset.create(REPO_ID, fps=10, features=dataset_features(env), root=root, use_videos=True)
+    for seed in seeds:
+        records = list(expert_rollout(env, seed))
+        for rec in records[:frames] + records[-1:]:  # keep the final stop: both labels occur
+            obs = rec.observation
+            dataset.add_frame({"observation.images.rgb": obs["pixels"]["rgb"], "observation.images.depth": obs["depth"],
+                               "observation.points": obs["points"], "observation.state": obs["agent_pos"],
+                               "action": rec.action, "task": env.task_description})
+        dataset.save_episode()
+    dataset.finalize()
+    env.close()
+    return root
+
+
+def train_sft(dataset_root: Path, out: Path, steps: int, lr: float = 3e-3, batch_size: int = 8, seed: int = 0) -> Path:
+    """A tiny `mobilevla_r1` trained `steps` steps (AdamW) -> its `pretrained_model` directory."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+    from lerobot.utils.collate import lerobot_collate_fn
+
+    from lerobot_mobilevla.policy.configuration_mobilevla_r1 import MobileVLAR1Config
+
+    torch.manual_seed(seed)
+    dataset = LeRobotDataset(REPO_ID, root=dataset_root)
+    cfg = MobileVLAR1Config(device="cpu", push_to_hub=False)
+    policy = make_policy(cfg, ds_meta=dataset.meta)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=lr)
+    generator = torch.Generator().manual_seed(seed)
+    policy.train()
+    for _ in range(steps):
+        picked = torch.randint(0, len(dataset), (batch_size,), generator=generator).tolist()
+        loss, _ = policy.forward(pre(lerobot_collate_fn([dataset[i] for i in picked])))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    out.mkdir(parents=True, exist_ok=True)
+    policy.save_pretrained(out)
+    pre.save_pretrained(out)
+    post.save_pretrained(out)
+    return out
+
+
+def run_stage_cli(args: list[str], tmp_path: Path, timeout: int = 240) -> subprocess.CompletedProcess:
+    """`python -m lerobot_mobilevla.rl.stage ARGS` in a subprocess, offline."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(tmp_path / "hf_lerobot"), "OMP_NUM_THREADS": "1",
+           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    return subprocess.run([sys.executable, "-m", "lerobot_mobilevla.rl.stage", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+@contextmanager
+def torch_threads(n: int):
+    """Run a block with `n` torch threads (the shared 2-core machine thrashes with more), then restore."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def expert_dataset(tmp_path_factory) -> Path:
+    return write_expert_dataset(tmp_path_factory.mktemp("grpo_stage") / "ds")
+
+
+@pytest.fixture(scope="session")
+def sft_checkpoint(expert_dataset, tmp_path_factory) -> Path:
+    """SFT a little (60 steps): sampled completions are well formed about half the time."""
+    with torch_threads(1):
+        return train_sft(expert_dataset, tmp_path_factory.mktemp("grpo_stage") / "sft", steps=60)

@@ -1,0 +1,180 @@
+"""The GRPO stage (`python -m lerobot_mobilevla.rl.stage`) on a tiny SFT checkpoint of our MuJoCo expert data:
+the checkpoint it writes reloads with its new adapter and acts; the SFT (base) weights stay as they were;
+the reward ablation is a flag; an interrupted run resumes; the format reward rises."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from grpo_stage_helpers import REPO_ID, expert_dataset, run_stage_cli, sft_checkpoint, torch_threads  # noqa: F401
+from safetensors.torch import load_file
+
+from lerobot_mobilevla.rl.stage import parse_stage_config
+
+GRPO_SMALL = {"num_generations": 4, "samples_per_step": 2, "max_completion_length": 40, "learning_rate": 1e-2,
+              "log_every": 0, "progress": False}
+
+
+def stage_args(checkpoint, dataset, out, config: dict) -> list[str]:
+    return [f"--policy-path={checkpoint}", f"--dataset-root={dataset}", f"--repo-id={REPO_ID}", f"--output-dir={out}",
+            f"--config-json={json.dumps(config)}"]
+
+
+def log_records(out) -> list[dict]:
+    return [json.loads(line) for line in (out / "grpo_log.jsonl").read_text().splitlines()]
+
+
+def base_key(grpo_key: str) -> str:
+    """A GRPO checkpoint key without peft's wrapping: the SFT checkpoint's key of the same weight."""
+    return grpo_key.replace("base_model.model.", "").replace(".base_layer", "")
+
+
+def format_rate(checkpoint, dataset_root, fresh_adapter: bool) -> float:
+    """Mean format reward of 8 sampled completions per dataset frame (seeded), as `select_action` would decode."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
+    from lerobot_mobilevla.rl.grpo import GRPOConfig, generate_groups, score_completions
+    from lerobot_mobilevla.rl.policy_bridge import bound_rewards, frames_to_prompt_batch, load_for_grpo
+
+    with torch_threads(1):
+        torch.manual_seed(123)
+        policy, pre, _ = load_for_grpo(checkpoint, fresh_adapter=fresh_adapter)
+        dataset = LeRobotDataset(REPO_ID, root=dataset_root)
+        batch = frames_to_prompt_batch(policy, pre)([dataset[i] for i in range(len(dataset))])
+        cfg = GRPOConfig(num_generations=8, samples_per_step=len(dataset), max_completion_length=40, progress=False)
+        groups = generate_groups(policy.model, policy.tokenizer, batch, cfg)
+        return float(score_completions(bound_rewards(REWARD_FUNCTIONS, ["format"], policy), groups).mean())
+
+
+def test_offline_stage_writes_a_checkpoint_that_reloads_acts_and_keeps_the_sft_weights(sft_checkpoint, expert_dataset, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
+    from peft import PeftModel
+
+    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+
+    out = tmp_path / "grpo"
+    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, {**GRPO_SMALL, "max_steps": 3, "rewards": ["movement", "format"]}), tmp_path)
+    assert done.returncode == 0, done.stderr[-4000:]
+    checkpoint = out / "pretrained_model"
+    for name in ("config.json", "model.safetensors", "tokenizer.json", "policy_preprocessor.json", "policy_postprocessor.json"):
+        assert (checkpoint / name).is_file(), name
+
+    # the log and the summary: every reward logged, the ablated one out of the total
+    records = log_records(out)
+    assert [r["step"] for r in records] == [1, 2, 3]
+    for r in records:
+        assert r["reward"] == pytest.approx(r["rewards/movement_reward"] + r["rewards/format_reward"], abs=1e-5)
+        assert 0.0 <= r["rewards/action_reward"] <= 1.0
+    summary = json.loads((out / "grpo_summary.json").read_text())
+    assert summary["steps"] == 3 and summary["rewards_enabled"] == ["movement", "format"]
+    assert set(summary["first"]) >= {"rewards/movement_reward", "rewards/action_reward", "rewards/format_reward", "reward"}
+    assert summary["wall_s"] > 0 and summary["peak_rss_mib"] > 100
+
+    # reloads with the new adapter (config records it) and drives select_action
+    policy = MobileVLAR1Policy.from_pretrained(checkpoint)
+    assert policy.config.use_lora and policy.config.lora_r == 16 and policy.config.lora_alpha == 32
+    assert isinstance(policy.model.llm, PeftModel)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    sample = LeRobotDataset(REPO_ID, root=expert_dataset)[4]
+    # batched by hand: LeRobot's AddBatchDimension step leaves the (N, 3) point cloud unbatched
+    obs = {k: v.unsqueeze(0) for k, v in sample.items() if k.startswith("observation.")} | {"task": [sample["task"]]}
+    policy.reset()
+    action = post(policy.select_action(pre(obs)))
+    assert action.shape == (1, 4) and torch.isfinite(action).all()
+
+    # the SFT weights are untouched: every non-adapter tensor equals the SFT checkpoint's; the adapter moved
+    sft, grpo = load_file(sft_checkpoint / "model.safetensors"), load_file(checkpoint / "model.safetensors")
+    base = {base_key(k): v for k, v in grpo.items() if "lora_" not in k}
+    assert base.keys() == sft.keys()
+    for key, value in sft.items():
+        torch.testing.assert_close(base[key], value, rtol=0, atol=0, msg=key)
+    lora_b = [v for k, v in grpo.items() if "lora_B" in k]
+    assert lora_b and any(v.abs().max() > 0 for v in lora_b)  # zero-initialised, trained away from zero
+
+
+def test_saved_checkpoint_reloads_with_the_same_logits(sft_checkpoint, expert_dataset, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+    from lerobot_mobilevla.rl.policy_bridge import frames_to_prompt_batch, load_for_grpo, save_checkpoint
+
+    policy, pre, post = load_for_grpo(sft_checkpoint, {"r": 4, "alpha": 8, "dropout": 0.0})
+    trainable = [n for n, p in policy.named_parameters() if p.requires_grad]
+    assert trainable and all("lora_" in n for n in trainable)
+    with torch.no_grad():  # a non-zero adapter, as after training
+        for name, param in policy.named_parameters():
+            if "lora_B" in name:
+                param.normal_(0, 0.05)
+    save_checkpoint(policy, pre, post, tmp_path / "pretrained_model")
+    reloaded = MobileVLAR1Policy.from_pretrained(tmp_path / "pretrained_model")
+    assert reloaded.config.lora_r == 4
+
+    dataset = LeRobotDataset(REPO_ID, root=expert_dataset)
+    batch = frames_to_prompt_batch(policy, pre)([dataset[0], dataset[7]])
+    policy.eval()
+    with torch.no_grad():
+        expected = policy.model(**batch.model_inputs).logits
+        torch.testing.assert_close(reloaded.model(**batch.model_inputs).logits, expected)
+        with policy.model.disable_adapter():
+            assert not torch.allclose(policy.model(**batch.model_inputs).logits, expected)
+
+
+def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is_not_rerun(sft_checkpoint, expert_dataset, tmp_path):
+    out = tmp_path / "grpo"
+    config = {**GRPO_SMALL, "max_steps": 2, "save_steps": 1}
+    assert run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path).returncode == 0
+    # pretend the run died after saving step 1 (the log holds a half-finished step 2 as well)
+    progress = json.loads((out / "grpo_progress.json").read_text())
+    (out / "grpo_progress.json").write_text(json.dumps({**progress, "step": 1}))
+    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "resuming GRPO after step 1" in done.stdout
+    assert [r["step"] for r in log_records(out)] == [1, 2, 2]
+    assert json.loads((out / "grpo_summary.json").read_text())["steps"] == 2
+    again = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path)
+    assert again.returncode == 0 and "already finished" in again.stdout
+    # another config in the same directory is refused, naming the file
+    other = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, {**config, "beta": 0.1}), tmp_path)
+    assert other.returncode != 0 and "grpo_progress.json" in other.stderr and "another run" in other.stderr
+
+
+@pytest.mark.parametrize(
+    "config, message",
+    [
+        ({"num_generation": 4}, "unknown keys ['num_generation']"),
+        ({"rewards": ["movement", "speed"]}, "rewards=['movement', 'speed']"),
+        ({"rewards": ["success"]}, "offline mode"),
+        ({"reward_weights": {"format": "high"}}, "reward_weights"),
+        ({"mode": "simulated"}, "mode='simulated'"),
+        ({"num_generations": 1}, "num_generations=1"),
+    ],
+)
+def test_bad_config_is_refused_naming_the_key(config, message):
+    with pytest.raises(ValueError) as info:
+        parse_stage_config(config)
+    assert message in str(info.value)
+
+
+def test_ablation_switches_follow_the_reward_names():
+    settings = parse_stage_config({"rewards": ["action"], "reward_weights": {"format": 0.5}})
+    assert settings.reward_names == ("movement", "action", "format")
+    assert list(settings.grpo.reward_switches) == [False, True, False]
+    assert list(settings.grpo.reward_weights) == [1.0, 1.0, 0.5]
+    online = parse_stage_config({}, mode="online")
+    assert online.reward_names == ("success", "progress", "format") and all(online.grpo.reward_switches)
+
+
+def test_format_reward_rises_on_a_little_sft_trained_checkpoint(sft_checkpoint, expert_dataset, tmp_path):
+    out = tmp_path / "grpo"
+    config = {"num_generations": 8, "samples_per_step": 2, "max_completion_length": 40, "learning_rate": 2e-3,
+              "max_steps": 40, "rewards": ["format"], "log_every": 0, "progress": False}
+    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    before = format_rate(sft_checkpoint, expert_dataset, fresh_adapter=True)  # zero-initialised adapter = SFT
+    after = format_rate(out / "pretrained_model", expert_dataset, fresh_adapter=False)
+    assert 0.2 < before < 0.8, before  # a learnable starting point
+    assert after > before + 0.05, (before, after)
