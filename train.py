@@ -159,7 +159,7 @@ def show_decisions(checkpoint: Path, data_root: Path, repo_id: str, count: int =
     dataset = LeRobotDataset(repo_id, root=data_root)
     starts = dataset.meta.episodes["dataset_from_index"]
     for i in range(min(count, len(starts))):
-        sample = dataset[int(starts[i * max(1, len(starts) // count)]) + 2]
+        sample = dataset[int(starts[i]) + 2]  # episodes 0, 1, 2: different tasks (the generator interleaves them)
         obs = {k: v for k, v in sample.items() if k.startswith("observation.")}
         obs["task"] = sample["task"]
         policy.reset()

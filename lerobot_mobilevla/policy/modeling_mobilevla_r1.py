@@ -155,6 +155,8 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             inputs["depth_values"] = self._visual(batch, self.config.resolved_depth_key, 1, mc.depth_size, None)
         if self.use_points:
             points = batch.get(self.config.points_key)
+            if isinstance(points, Tensor) and points.dim() == 2:  # one unbatched (N, 3) cloud
+                points = points.unsqueeze(0)
             if not isinstance(points, Tensor) or points.dim() != 3 or points.shape[-1] != 3:
                 raise ValueError(f"'{self.config.points_key}': expected (B, N, 3) metres, got {None if points is None else tuple(points.shape)}")
             points = torch.nan_to_num(points.float(), nan=0.0, posinf=0.0, neginf=0.0)
