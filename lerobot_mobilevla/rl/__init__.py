@@ -2,6 +2,9 @@
 
 - `grpo`: the GRPO stage (paper section "Reinforcement Learning"): `GRPOConfig`, `train_grpo`, the
   `PromptSource` / `PromptBatch` interface of the offline mode, `FramePromptSource`, `text_prompt_batcher`.
-- Online mode (MuJoCo rollouts as groups): planned as `rollouts.py`, plugged in through
+- `policy_bridge`: a `MobileVLAR1Policy` checkpoint for the loop (new LoRA adapter, frames -> `PromptBatch`,
+  rewards bound to the policy's vocabulary, `pretrained_model` checkpoints).
+- `rollouts`: the online mode (groups of MuJoCo rollouts from one seeded start), plugged in through
   `train_grpo(..., generate_fn=...)`.
+- `stage`: the command `python -m lerobot_mobilevla.rl.stage` that `train.py` runs as stage 2.
 """

@@ -1,0 +1,83 @@
+"""Online GRPO: groups of rollouts from the same seeded start in the real MuJoCo world (go_to), rewarded by
+success and progress with the format reward kept; the stage CLI's `--mode online` runs and saves."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from grpo_stage_helpers import expert_dataset, run_stage_cli, sft_checkpoint, torch_threads  # noqa: F401
+
+from lerobot_mobilevla import cot
+from lerobot_mobilevla.rl.rollouts import ONLINE_REWARD_FUNCTIONS, OnlineSettings, RolloutWorld
+
+
+@pytest.fixture
+def world(sft_checkpoint):
+    from lerobot_mobilevla.rl.policy_bridge import load_for_grpo
+
+    policy, pre, _ = load_for_grpo(sft_checkpoint)
+    w = RolloutWorld(policy, pre, OnlineSettings(task="go_to", hold_steps=4, seed=3))
+    yield w
+    w.close()
+
+
+def test_rollouts_from_one_start_are_reproducible_and_measure_progress(world):
+    start, obs = world.make_start(seed=5)
+    assert start.instruction == world.env.episode.instruction and start.step >= 0
+    batch = world.prompt_batch([start], [obs])
+    assert batch.model_inputs["input_ids"].shape[0] == 1 and batch.reward_columns["start"] == [start]
+    assert batch.model_inputs["pixel_values"].shape[:3] == (1, 1, 3)
+
+    # restoring the start is exact: the same command from it gives the same outcome
+    forward = cot.format_completion("", 0.8, 0.0, 0.0, "move")
+    assert world.rollout(start, forward) == world.rollout(start, forward)
+    # towards or away from the goal: the expert's own next heading vs. reversing it
+    world.restore(start)
+    goal = world.env.episode.goal_xy - world.env.world.pose[:2]
+    yaw = world.env.world.pose[2]
+    ahead = np.array([np.cos(yaw), np.sin(yaw)]) @ goal  # goal distance along the body's heading
+    sign = 1.0 if ahead >= 0 else -1.0
+    towards = world.rollout(start, cot.format_completion("", sign * 0.8, 0.0, 0.0, "move"))
+    away = world.rollout(start, cot.format_completion("", -sign * 0.8, 0.0, 0.0, "move"))
+    assert -1.0 <= away.progress < towards.progress <= 1.0
+    # "stop" ends the episode (success is the task's verdict); an unparsable text is executed as stop
+    stop = world.rollout(start, cot.format_completion("", 0.0, 0.0, 0.0, "stop"))
+    assert stop.ended and stop.success in (0.0, 1.0)
+    assert world.rollout(start, "no answer here") == stop
+
+
+def test_group_rewards_read_the_rollout_columns(world):
+    from lerobot_mobilevla.rl.grpo import GRPOConfig, score_completions
+    from lerobot_mobilevla.rl.policy_bridge import bound_rewards
+
+    cfg = GRPOConfig(num_generations=3, samples_per_step=2, max_completion_length=40, progress=False)
+    with torch_threads(1):
+        groups = world.generate_fn(world.policy.model, world.policy.tokenizer, next(world.start_source(2)), cfg)
+    assert len(groups.completions) == 6 and len(groups.reward_columns["progress"]) == 6
+    starts = groups.reward_columns["start"]
+    assert starts[0] is starts[2] and starts[3] is starts[5] and starts[0].seed != starts[3].seed  # groups share a start
+    rewards = score_completions(bound_rewards(ONLINE_REWARD_FUNCTIONS, list(ONLINE_REWARD_FUNCTIONS), world.policy), groups)
+    assert rewards.shape == (6, 3)
+    assert rewards[:, 0].tolist() == groups.reward_columns["success"]
+    assert rewards[:, 1].tolist() == pytest.approx(groups.reward_columns["progress"])
+    assert set(rewards[:, 2].tolist()) <= {0.0, 1.0}
+
+
+def test_stage_cli_online_mode_runs_and_saves(sft_checkpoint, tmp_path):
+    out = tmp_path / "online"
+    config = {"num_generations": 3, "samples_per_step": 2, "max_steps": 2, "max_completion_length": 40,
+              "learning_rate": 1e-3, "log_every": 0, "progress": False, "rewards": ["progress", "format"],
+              "online": {"task": "go_to", "hold_steps": 3}}
+    done = run_stage_cli([f"--policy-path={sft_checkpoint}", f"--output-dir={out}", "--mode=online",
+                          f"--config-json={json.dumps(config)}"], tmp_path)
+    assert done.returncode == 0, done.stderr[-4000:]
+    records = [json.loads(line) for line in (out / "grpo_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2]
+    for r in records:
+        assert -1.0 <= r["rewards/progress_reward"] <= 1.0 and 0.0 <= r["rewards/success_reward"] <= 1.0
+        assert r["reward"] == pytest.approx(r["rewards/progress_reward"] + r["rewards/format_reward"], abs=1e-5)
+    summary = json.loads((out / "grpo_summary.json").read_text())
+    assert summary["mode"] == "online" and summary["rewards_enabled"] == ["progress", "format"]
+    assert (out / "pretrained_model" / "model.safetensors").is_file()
