@@ -14,6 +14,10 @@ last checkpoint) and each checkpoint kept under `<output-dir>/`:
    (`mobilevla_cot_step`), the second phase starting from the first one's checkpoint.
 3. `grpo/`: GRPO on step-level frames with the movement, action and format rewards
    (`lerobot_mobilevla.rl`), started from the SFT checkpoint.
+4. `baselines/<name>/`: LeRobot policies (ACT) trained on the RGB-only copy of the same data with the
+   same number of steps and batch size.
+5. `eval/`: `eval.py` over the task suite on held-out seeds: the paper's tables for our world
+   (Markdown, CSV, PNG) and a few videos; printed at the end.
 
 The final checkpoint is printed, a few of its decisions (reasoning text and command) are shown, and with
 `--push-to-hub` it is uploaded with a model card stating data, stages and measured results.
@@ -146,6 +150,56 @@ def stage_grpo(preset: dict, sft_checkpoint: Path, data_root: Path, repo_id: str
     return checkpoint
 
 
+def stage_baselines(preset: dict, out: Path) -> dict[str, Path]:
+    """LeRobot baselines (e.g. ACT) trained on the RGB-only copy of the same expert data with the same
+    budget as SFT (LeRobot's image policies take 3-channel cameras only). -> name -> pretrained_model dir."""
+    baselines = preset.get("baselines") or {}
+    if not baselines:
+        return {}
+    gen = preset["data"]["generate"]
+    rgb_root, rgb_repo = out / "data_rgb", f"local/{preset.get('name', 'mobilevla')}_sim_rgb"
+    if not finished(out / "data_rgb_stage"):
+        cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", gen.get("task", "all"),
+               "--episodes", str(gen["episodes"]), "--root", str(rgb_root), "--repo-id", rgb_repo,
+               "--seed", str(gen.get("seed", 0)), "--image-size", str(gen.get("image_size", 128)), "--no-depth", "--no-points"]
+        wall = run(cmd, out / "logs" / "data_rgb.log")
+        mark_finished(out / "data_rgb_stage", {"root": str(rgb_root), "wall_s": wall})
+    sft = preset["sft"]
+    steps = sum(phase["steps"] for phase in sft["phases"])
+    checkpoints = {}
+    for name, policy in baselines.items():
+        run_dir = out / "baselines" / name
+        checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
+        checkpoints[name] = checkpoint
+        if finished(run_dir / "stage"):
+            continue
+        shutil.rmtree(run_dir, ignore_errors=True)
+        cmd = [str(BIN / "lerobot-train"), *_policy_flags({**policy, "push_to_hub": "false"}), f"--dataset.repo_id={rgb_repo}",
+               f"--dataset.root={rgb_root}", f"--output_dir={run_dir}", f"--steps={steps}", f"--batch_size={sft.get('batch_size', 8)}",
+               f"--log_freq={sft.get('log_freq', 25)}", f"--save_freq={steps}", "--num_workers=0", "--wandb.enable=false"]
+        wall = run(cmd, out / "logs" / f"baseline_{name}.log")
+        mark_finished(run_dir / "stage", {"checkpoint": str(checkpoint), "wall_s": wall, "steps": steps})
+    return checkpoints
+
+
+def stage_eval(preset: dict, checkpoints: dict[str, Path], data_root: Path, out: Path) -> Path | None:
+    """eval.py over the task suite (held-out seeds) -> the results.md path."""
+    settings = preset.get("eval")
+    if not settings:
+        return None
+    cmd = [sys.executable, str(Path(__file__).with_name("eval.py")), f"--out={out / 'eval'}", f"--train-dataset={data_root}"]
+    for name, checkpoint in checkpoints.items():
+        cmd.append(f"--policy={name}={checkpoint}")
+    for key in ("episodes", "vln_episodes", "episode_length", "batch_size", "videos", "tasks"):
+        if key in settings:
+            cmd.append(f"--{key.replace('_', '-')}={settings[key]}")
+    wall = run(cmd, out / "logs" / "eval.log")
+    mark_finished(out / "eval_stage", {"wall_s": wall, **settings})
+    results = out / "eval" / "results.md"
+    print("\n" + results.read_text())
+    return results
+
+
 def show_decisions(checkpoint: Path, data_root: Path, repo_id: str, count: int = 3) -> None:
     """Reload the checkpoint offline and print a few decisions on dataset frames."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -177,17 +231,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--output-dir", type=Path, default=None, help="default: outputs/<preset name>")
     parser.add_argument("--push-to-hub", metavar="REPO_ID", default=None, help="upload the final checkpoint with a model card")
     parser.add_argument("--skip-grpo", action="store_true", help="stop after stage 1 (SFT)")
+    parser.add_argument("--skip-eval", action="store_true", help="do not train baselines nor run eval.py")
     args = parser.parse_args(argv)
     preset = load_preset(args.config)
     out = args.output_dir or Path("outputs") / preset.get("name", args.config.stem)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     data_root, repo_id = stage_data(preset, out)
-    checkpoint = stage_sft(preset, data_root, repo_id, out)
-    if not args.skip_grpo:
-        checkpoint = stage_grpo(preset, checkpoint, data_root, repo_id, out)
-    print(f"\nfinal checkpoint: {checkpoint}  ({time.perf_counter() - start:.0f} s this run)")
+    sft_checkpoint = checkpoint = stage_sft(preset, data_root, repo_id, out)
+    checkpoints = {"sft": sft_checkpoint}
+    if not args.skip_grpo and preset.get("grpo"):
+        checkpoint = checkpoints["grpo"] = stage_grpo(preset, sft_checkpoint, data_root, repo_id, out)
+    print(f"\nfinal checkpoint: {checkpoint}  ({time.perf_counter() - start:.0f} s this run so far)")
     show_decisions(checkpoint, data_root, repo_id)
+    if not args.skip_eval:
+        checkpoints.update(stage_baselines(preset, out))
+        stage_eval(preset, checkpoints, data_root, out)
+    print(f"\ndone in {time.perf_counter() - start:.0f} s this run; outputs in {out}")
     if args.push_to_hub:
         from lerobot_mobilevla.hub import push_checkpoint
 

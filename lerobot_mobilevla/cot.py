@@ -430,8 +430,9 @@ def safe_command(
 ) -> np.ndarray:
     """Sanitise an action vector ``[vx, vy, wz, action_id]`` before it reaches an env or a robot.
 
-    Non-finite or malformed input gives the stop command; velocities are clamped to ``limits``; an
-    unknown action id becomes stop. Returns float32, shape (4,). Never raises.
+    Non-finite or malformed input gives the stop command; velocities are clamped to ``limits``; the
+    action id is rounded to the nearest integer and one outside the vocabulary becomes stop. Returns
+    float32, shape (4,). Never raises.
     """
     stop = np.array([0.0, 0.0, 0.0, float(_stop_id(actions))], dtype=np.float32)
     try:
@@ -441,8 +442,9 @@ def safe_command(
     if arr.shape[0] < 3 or not np.all(np.isfinite(arr)):
         return stop
     velocity, _ = _clamp(arr[:3], limits)
-    action_index = arr[3] if arr.shape[0] > 3 else float(list(actions).index("move") if "move" in actions else 0)
-    label = canonical_action(float(action_index), actions)
+    # A regression policy (ACT) outputs a continuous id: the nearest integer counts; out of range is stop.
+    action_index = round(arr[3]) if arr.shape[0] > 3 else (list(actions).index("move") if "move" in actions else 0)
+    label = canonical_action(int(action_index), actions)
     if label is None:
         return stop
     if label == "stop":

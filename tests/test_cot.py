@@ -151,3 +151,9 @@ def test_safe_command_is_always_safe(values):
 def test_completion_for_action_vector_has_empty_think():
     text = cot.completion_for_action_vector([0.25, 0, -0.5, 0])
     assert text == '<think></think><answer>{"velocity": [0.25, 0.0, -0.5], "action": "move"}</answer>'
+
+
+def test_safe_command_rounds_a_continuous_action_id():
+    assert cot.safe_command([0.2, 0.0, 0.1, 0.3]).tolist() == pytest.approx([0.2, 0.0, 0.1, 0.0])  # move
+    assert cot.safe_command([0.2, 0.0, 0.1, 2.4])[3] == DEFAULT_ACTIONS.index("crawl")
+    assert cot.safe_command([0.2, 0.0, 0.1, 7.6])[3] == DEFAULT_ACTIONS.index("stop")  # rounds to 8: unknown
