@@ -5,10 +5,22 @@ the reward ablation is a flag; an interrupted run resumes; the format reward ris
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
-from grpo_stage_helpers import REPO_ID, expert_dataset, run_stage_cli, sft_checkpoint, torch_threads  # noqa: F401
+from grpo_stage_helpers import (  # noqa: F401 (fixtures)
+    IMAGE_SIZE,
+    NUM_POINTS,
+    REPO_ID,
+    expert_dataset,
+    run_stage_cli,
+    sft_checkpoint,
+    torch_threads,
+)
 from safetensors.torch import load_file
 
 from lerobot_mobilevla.rl.stage import parse_stage_config
@@ -49,16 +61,23 @@ def format_rate(checkpoint, dataset_root, fresh_adapter: bool) -> float:
         return float(score_completions(bound_rewards(REWARD_FUNCTIONS, ["format"], policy), groups).mean())
 
 
-def test_offline_stage_writes_a_checkpoint_that_reloads_acts_and_keeps_the_sft_weights(sft_checkpoint, expert_dataset, tmp_path):
+@pytest.fixture(scope="module")
+def ablation_run(sft_checkpoint, expert_dataset, tmp_path_factory):
+    """3 GRPO steps through the CLI with the action reward switched off. -> the output dir."""
+    tmp = tmp_path_factory.mktemp("grpo_run")
+    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, tmp / "grpo", {**GRPO_SMALL, "max_steps": 3, "rewards": ["movement", "format"]}), tmp)
+    assert done.returncode == 0, done.stderr[-4000:]
+    return tmp / "grpo"
+
+
+def test_offline_stage_writes_a_checkpoint_that_reloads_acts_and_keeps_the_sft_weights(ablation_run, sft_checkpoint, expert_dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors
     from peft import PeftModel
 
     from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
 
-    out = tmp_path / "grpo"
-    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, {**GRPO_SMALL, "max_steps": 3, "rewards": ["movement", "format"]}), tmp_path)
-    assert done.returncode == 0, done.stderr[-4000:]
+    out = ablation_run
     checkpoint = out / "pretrained_model"
     for name in ("config.json", "model.safetensors", "tokenizer.json", "policy_preprocessor.json", "policy_postprocessor.json"):
         assert (checkpoint / name).is_file(), name
@@ -94,6 +113,19 @@ def test_offline_stage_writes_a_checkpoint_that_reloads_acts_and_keeps_the_sft_w
         torch.testing.assert_close(base[key], value, rtol=0, atol=0, msg=key)
     lora_b = [v for k, v in grpo.items() if "lora_B" in k]
     assert lora_b and any(v.abs().max() > 0 for v in lora_b)  # zero-initialised, trained away from zero
+
+
+def test_lerobot_eval_runs_the_grpo_checkpoint_in_the_mujoco_world(ablation_run, tmp_path):
+    eval_dir = tmp_path / "eval"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(tmp_path / "hf"), "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(
+        [str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={ablation_run / 'pretrained_model'}",
+         "--policy.device=cpu", "--env.type=mobilevla_quard", "--env.task=go_to", f"--env.image_size={IMAGE_SIZE}",
+         f"--env.num_points={NUM_POINTS}", "--env.episode_length=10", "--eval.n_episodes=1", "--eval.batch_size=1",
+         f"--output_dir={eval_dir}"], capture_output=True, text=True, timeout=240, env=env)
+    assert done.returncode == 0, done.stderr[-4000:]
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
 
 
 def test_saved_checkpoint_reloads_with_the_same_logits(sft_checkpoint, expert_dataset, tmp_path):
