@@ -40,8 +40,10 @@ def write_expert_dataset(root: Path, seeds: tuple[int, ...] = (0, 1), frames: in
     return root
 
 
-def train_sft(dataset_root: Path, out: Path, steps: int, lr: float = 3e-3, batch_size: int = 8, seed: int = 0) -> Path:
-    """A tiny `mobilevla_r1` trained `steps` steps (AdamW) -> its `pretrained_model` directory."""
+def train_sft(dataset_root: Path, out: Path, steps: int, lr: float = 3e-3, batch_size: int = 8, seed: int = 0,
+              **config: object) -> Path:
+    """A tiny `mobilevla_r1` (`config`: MobileVLAR1Config overrides) trained `steps` steps (AdamW) -> its
+    `pretrained_model` directory."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from lerobot.utils.collate import lerobot_collate_fn
@@ -50,7 +52,7 @@ def train_sft(dataset_root: Path, out: Path, steps: int, lr: float = 3e-3, batch
 
     torch.manual_seed(seed)
     dataset = LeRobotDataset(REPO_ID, root=dataset_root)
-    cfg = MobileVLAR1Config(device="cpu", push_to_hub=False)
+    cfg = MobileVLAR1Config(device="cpu", push_to_hub=False, **config)
     policy = make_policy(cfg, ds_meta=dataset.meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
     optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=lr)

@@ -155,6 +155,31 @@ def test_saved_checkpoint_reloads_with_the_same_logits(sft_checkpoint, expert_da
             assert not torch.allclose(policy.model(**batch.model_inputs).logits, expected)
 
 
+def test_an_sft_adapter_is_merged_and_the_new_adapter_starts_as_the_sft_model(expert_dataset, tmp_path):
+    from grpo_stage_helpers import train_sft
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from peft import PeftModel
+
+    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+    from lerobot_mobilevla.rl.policy_bridge import frames_to_prompt_batch, load_for_grpo
+
+    with torch_threads(1):  # an SFT run with LoRA (the paper's setting), its adapter trained away from zero
+        checkpoint = train_sft(expert_dataset, tmp_path / "sft_lora", steps=2, lr=5e-2, use_lora=True, lora_r=4, lora_alpha=8)
+    sft = MobileVLAR1Policy.from_pretrained(checkpoint).eval()
+    assert any(p.abs().max() > 0 for n, p in sft.named_parameters() if "lora_B" in n)
+    policy, pre, _ = load_for_grpo(checkpoint, {"r": 8, "alpha": 16})
+    assert isinstance(policy.model.llm, PeftModel) and policy.config.lora_r == 8
+    assert {p.shape[0] for n, p in policy.model.named_parameters() if "lora_A" in n} == {8}  # only the new adapter
+
+    batch = frames_to_prompt_batch(policy, pre)([LeRobotDataset(REPO_ID, root=expert_dataset)[3]])
+    policy.eval()
+    with torch.no_grad():
+        expected = sft.model(**batch.model_inputs).logits
+        torch.testing.assert_close(policy.model(**batch.model_inputs).logits, expected, rtol=1e-4, atol=1e-4)
+        with policy.model.disable_adapter():  # the reference is the SFT model, its adapter merged in
+            torch.testing.assert_close(policy.model(**batch.model_inputs).logits, expected, rtol=1e-4, atol=1e-4)
+
+
 def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is_not_rerun(sft_checkpoint, expert_dataset, tmp_path):
     out = tmp_path / "grpo"
     config = {**GRPO_SMALL, "max_steps": 2, "save_steps": 1}
