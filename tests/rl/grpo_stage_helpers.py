@@ -5,6 +5,7 @@ SFT checkpoint trained on it in process (LeRobot's factories, the policy's own f
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from contextlib import contextmanager
@@ -90,13 +91,31 @@ def torch_threads(n: int):
         torch.set_num_threads(before)
 
 
+def _shared_dir(tmp_path_factory, name: str) -> tuple[Path, bool]:
+    """A per-session folder shared by the test modules that import these fixtures (imported fixtures are
+    per module). -> (path, whether it is already complete)."""
+    path = tmp_path_factory.getbasetemp() / "grpo_stage_shared" / name
+    ready = (path / ".complete").is_file()
+    if not ready:
+        shutil.rmtree(path, ignore_errors=True)  # a half-built one from a failed fixture
+    return path, ready
+
+
 @pytest.fixture(scope="session")
 def expert_dataset(tmp_path_factory) -> Path:
-    return write_expert_dataset(tmp_path_factory.mktemp("grpo_stage") / "ds")
+    root, ready = _shared_dir(tmp_path_factory, "ds")
+    if not ready:
+        write_expert_dataset(root)
+        (root / ".complete").touch()
+    return root
 
 
 @pytest.fixture(scope="session")
 def sft_checkpoint(expert_dataset, tmp_path_factory) -> Path:
     """SFT a little (60 steps): sampled completions are well formed about half the time."""
-    with torch_threads(1):
-        return train_sft(expert_dataset, tmp_path_factory.mktemp("grpo_stage") / "sft", steps=60)
+    out, ready = _shared_dir(tmp_path_factory, "sft")
+    if not ready:
+        with torch_threads(1):
+            train_sft(expert_dataset, out, steps=60)
+        (out / ".complete").touch()
+    return out
