@@ -18,7 +18,8 @@ UPLOAD_PATTERNS = ["*.safetensors", "*.json", "*.yaml", "*.md"]
 def _stage_records(run_dir: Path) -> list[tuple[str, dict]]:
     records = []
     for marker in sorted(run_dir.rglob("stage_done.json")):
-        records.append((str(marker.parent.relative_to(run_dir)), json.loads(marker.read_text())))
+        name = str(marker.parent.relative_to(run_dir)).removesuffix("/stage").removesuffix("_stage")
+        records.append((name, json.loads(marker.read_text())))
     return records
 
 
