@@ -133,8 +133,9 @@ def finished(run: Path, settings: dict) -> bool:
 def lerobot_eval(checkpoint: Path, task: str, flags: EnvFlags, seeds: range, run: Path, args) -> None:
     """One real `lerobot-eval` run into `run/` (episodes = seeds, in order); exits with the log's tail on failure."""
     cmd = [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", f"--policy.device={args.device}",
-           *env_type_flags(task), *flags.cli(), f"--env.episode_log={run / evaluation.EPISODE_LOG}",
-           f"--eval.n_episodes={len(seeds)}", f"--eval.batch_size={min(args.batch_size, len(seeds))}",
+           *env_type_flags(task), *flags.cli(), f"--env.episode_log={(run / evaluation.EPISODE_LOG).resolve()}",
+           # VLN metrics come from the env's episode log, which only one in-process env writes reliably
+           f"--eval.n_episodes={len(seeds)}", f"--eval.batch_size={1 if task == 'vln' else min(args.batch_size, len(seeds))}",
            f"--seed={seeds.start}", f"--output_dir={run}"]
     if args.episode_length:
         cmd.append(f"--env.episode_length={args.episode_length}")
