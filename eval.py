@@ -155,7 +155,7 @@ def expert_run(task: str, seeds: range, run: Path, episode_length: int | None) -
     from lerobot_mobilevla.envs import MobileVLAEnv, expert_rollout
 
     env = MobileVLAEnv(suite="vln" if task == "vln" else "quard", task=task, image_size=EXPERT_IMAGE_SIZE,
-                       max_episode_steps=episode_length, episode_log=str(run / evaluation.EPISODE_LOG))
+                       episode_steps=episode_length, episode_log=str(run / evaluation.EPISODE_LOG))
     try:
         for seed in seeds:
             for _ in expert_rollout(env, seed):

@@ -179,7 +179,7 @@ def test_bad_run_files_name_the_file_and_what_was_expected(tmp_path):
 
 def test_env_logs_seeded_episodes_only(tmp_path):
     log = tmp_path / "episodes.jsonl"
-    env = MobileVLAEnv(suite="quard", task="go_to", image_size=16, num_points=8, max_episode_steps=2, episode_log=str(log))
+    env = MobileVLAEnv(suite="quard", task="go_to", image_size=16, num_points=8, episode_steps=2, episode_log=str(log))
     try:
         for seed in (None, 10007):  # an unseeded reset is what gymnasium's autoreset does: not logged
             env.reset(seed=seed)

@@ -107,7 +107,9 @@ class _MobileVLAEnvBase(EnvConfig):
         return {
             "suite": self.suite, "task": self.task,
             "image_size": self.image_size, "fovy_deg": self.fovy_deg, "num_points": self.num_points,
-            "fps": self.fps, "max_episode_steps": self.episode_length, "backend": self.backend,
+            # `episode_steps`, not gym.make's `max_episode_steps`: its TimeLimit wrapper would cut episodes
+            # before the env scores them (success, VLN metrics, the episode log)
+            "fps": self.fps, "episode_steps": self.episode_length, "backend": self.backend,
             "episode_log": self.episode_log,
         }
 

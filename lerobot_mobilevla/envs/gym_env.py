@@ -58,7 +58,7 @@ class MobileVLAEnv(gym.Env):
         fovy_deg: float = 90.0,
         num_points: int = 256,
         fps: int = 10,
-        max_episode_steps: int | None = None,
+        episode_steps: int | None = None,
         backend: str = "kinematic",
         render_mode: str = "rgb_array",
         episode_log: str | None = None,
@@ -75,7 +75,7 @@ class MobileVLAEnv(gym.Env):
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": fps}
         limit_s = VLN_TIME_LIMIT_S if suite == "vln" else TIME_LIMIT_S[self.task]
-        self._max_episode_steps = int(max_episode_steps or math.ceil(limit_s * fps))
+        self._max_episode_steps = int(episode_steps or math.ceil(limit_s * fps))
         lim = self.config.limits
         n_act = len(self.config.actions)
         self.action_space = gym.spaces.Box(

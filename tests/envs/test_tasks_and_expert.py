@@ -71,7 +71,7 @@ def test_expert_solves_task_and_writes_valid_cot(task):
 
 
 def test_time_limit_truncates_without_success():
-    env = MobileVLAEnv(task="go_to", image_size=32, max_episode_steps=5)
+    env = MobileVLAEnv(task="go_to", image_size=32, episode_steps=5)
     env.reset(seed=0)
     for k in range(5):
         _, reward, terminated, truncated, info = env.step(np.array([0.0, 0.0, 0.3, 0.0]))
