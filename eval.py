@@ -136,7 +136,7 @@ def lerobot_eval(checkpoint: Path, task: str, flags: EnvFlags, seeds: range, run
            *env_type_flags(task), *flags.cli(), f"--env.episode_log={(run / evaluation.EPISODE_LOG).resolve()}",
            # VLN metrics come from the env's episode log, which only one in-process env writes reliably
            f"--eval.n_episodes={len(seeds)}", f"--eval.batch_size={1 if task == 'vln' else min(args.batch_size, len(seeds))}",
-           f"--seed={seeds.start}", f"--output_dir={run}"]
+           f"--seed={seeds.start}", f"--output_dir={run}", *(f"--policy.{kv}" for kv in args.policy_override)]
     if args.episode_length:
         cmd.append(f"--env.episode_length={args.episode_length}")
     log = run / "eval.log"
@@ -201,6 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--videos", type=int, default=2, help="videos kept per run (lerobot-eval writes up to 10)")
     p.add_argument("--episode-length", type=int, default=None, help="cap on steps per episode (default: each task's time limit)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--policy-override", action="append", default=[], metavar="KEY=VALUE",
+                   help="passed to lerobot-eval as --policy.KEY=VALUE for every checkpoint (repeat), e.g. "
+                        "n_action_steps=5: one decision every 5 control steps (the paper's low-rate CoT remedy)")
     p.add_argument("--train-dataset", type=Path, default=None, help="expert dataset root: refuse seeds it was generated from")
     p.add_argument("--no-expert", action="store_true", help="skip the scripted expert's reference row")
     return p
@@ -235,7 +238,7 @@ def main(argv: list[str] | None = None) -> dict[str, Path]:
         run = args.out / "runs" / run_dir_name(name) / task
         settings = {"policy": name, "checkpoint": str(policies.get(name, "scripted expert")),
                     "weights_mtime_ns": weights_mtime(policies.get(name)), "task": task,
-                    "seeds": [seeds[task].start, seeds[task].stop], "episode_length": args.episode_length}
+                    "seeds": [seeds[task].start, seeds[task].stop], "episode_length": args.episode_length, "policy_override": list(args.policy_override)}
         if not finished(run, settings):
             shutil.rmtree(run, ignore_errors=True)
             run.mkdir(parents=True)

@@ -193,6 +193,7 @@ def stage_eval(preset: dict, checkpoints: dict[str, Path], data_root: Path, out:
     for key in ("episodes", "vln_episodes", "episode_length", "batch_size", "videos", "tasks"):
         if key in settings:
             cmd.append(f"--{key.replace('_', '-')}={settings[key]}")
+    cmd += [f"--policy-override={key}={value}" for key, value in settings.get("policy_override", {}).items()]
     wall = run(cmd, out / "logs" / "eval.log")
     mark_finished(out / "eval_stage", {"wall_s": wall, **settings})
     results = out / "eval" / "results.md"

@@ -27,6 +27,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--tasks", default="go_to,crawl,vln")
     parser.add_argument("--episode-length", type=int, default=60)
+    parser.add_argument("--grpo-steps", type=int, default=None, help="override the preset's GRPO max_steps for every variant")
     args = parser.parse_args()
     preset = json.loads(args.config.read_text())
     sft = args.run_dir / "sft" / preset["sft"]["phases"][-1]["name"] / "checkpoints" / "last" / "pretrained_model"
@@ -40,14 +41,16 @@ def main() -> None:
             name = f"grpo[{','.join(subset)}]" if size < 3 else "grpo"
             out = args.run_dir / "ablation" / "_".join(subset)
             if not (out / "pretrained_model").is_dir() or not (out / "grpo_summary.json").is_file():
-                config = {**preset["grpo"], "rewards": list(subset)}
+                config = {**preset["grpo"], "rewards": list(subset), **({"max_steps": args.grpo_steps} if args.grpo_steps else {})}
                 subprocess.run([sys.executable, "-m", "lerobot_mobilevla.rl.stage", f"--policy-path={sft}",
                                 f"--dataset-root={data}", f"--repo-id={repo_id}", f"--output-dir={out}",
                                 f"--config-json={json.dumps(config)}"], check=True)
             policies.append(f"--policy={name}={out / 'pretrained_model'}")
     subprocess.run([sys.executable, "eval.py", *policies, f"--out={args.run_dir / 'ablation' / 'eval'}",
                     f"--episodes={args.episodes}", f"--tasks={args.tasks}", f"--episode-length={args.episode_length}",
-                    "--batch-size=1", "--videos=0", f"--train-dataset={data}"], check=True)
+                    "--batch-size=1", "--videos=0", f"--train-dataset={data}",
+                    *(f"--policy-override={k}={v}" for k, v in preset.get("eval", {}).get("policy_override", {}).items())],
+                   check=True)
 
 
 if __name__ == "__main__":
