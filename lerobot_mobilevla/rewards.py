@@ -28,6 +28,11 @@ from lerobot_mobilevla.cot import (
 ZERO_VELOCITY_NORM = 1e-6
 
 
+def _parse_all(completions: Sequence[object], actions: Sequence[str], limits: VelocityLimits) -> list:
+    """Every completion (string or TRL conversational list) through the CoT contract's parser."""
+    return [parse_completion(completion_text(c), actions, limits) for c in completions]
+
+
 def velocity_cosine(predicted: Sequence[float], ground_truth: Sequence[float]) -> float:
     """Cosine similarity of two ``(vx, vy, wz)`` vectors, in [-1, 1].
 
@@ -54,11 +59,8 @@ def movement_reward(
     **_: object,
 ) -> list[float]:
     """``R_m``: cosine of predicted and ground-truth velocity; 0.0 when the completion does not parse."""
-    rewards = []
-    for completion, gt in zip(completions, velocity, strict=True):
-        parsed = parse_completion(completion_text(completion), actions, limits)
-        rewards.append(velocity_cosine(parsed.velocity, gt) if parsed.ok else 0.0)
-    return rewards
+    parsed = _parse_all(completions, actions, limits)
+    return [velocity_cosine(p.velocity, gt) if p.ok else 0.0 for p, gt in zip(parsed, velocity, strict=True)]
 
 
 def action_reward(
@@ -70,12 +72,9 @@ def action_reward(
     **_: object,
 ) -> list[float]:
     """``R_action``: 1.0 when the parsed action equals the ground-truth label, else 0.0."""
-    rewards = []
-    for completion, gt in zip(completions, action, strict=True):
-        parsed = parse_completion(completion_text(completion), actions, limits)
-        expected = canonical_action(gt, actions)
-        rewards.append(1.0 if parsed.ok and expected is not None and parsed.action == expected else 0.0)
-    return rewards
+    parsed = _parse_all(completions, actions, limits)
+    expected = [canonical_action(gt, actions) for gt in action]
+    return [1.0 if p.ok and e is not None and p.action == e else 0.0 for p, e in zip(parsed, expected, strict=True)]
 
 
 def format_reward(
@@ -86,11 +85,7 @@ def format_reward(
     **_: object,
 ) -> list[float]:
     """``R_format``: 1.0 when the text is the canonical template and its answer parses, else 0.0."""
-    rewards = []
-    for completion in completions:
-        parsed = parse_completion(completion_text(completion), actions, limits)
-        rewards.append(1.0 if parsed.ok and parsed.exact_format else 0.0)
-    return rewards
+    return [1.0 if p.ok and p.exact_format else 0.0 for p in _parse_all(completions, actions, limits)]
 
 
 #: The paper's reward functions by name (for configs and the ablation).
