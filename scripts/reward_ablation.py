@@ -2,10 +2,14 @@
 """The paper's reward ablation on our MuJoCo world: GRPO from one SFT checkpoint with each reward alone,
 each pair and all three, then `eval.py` over the same held-out seeds, in the paper's ablation layout.
 
-    python scripts/reward_ablation.py --run-dir outputs/tiny [--episodes 3] [--tasks go_to,crawl,vln]
+    python scripts/reward_ablation.py --config policy_configs/tiny_results.json [--episodes 10] [--tasks all]
 
-Uses the run of `train.py` in `--run-dir` (its data, SFT checkpoint and the preset's "grpo" section);
-each variant's GRPO output goes to `<run-dir>/ablation/<name>/`, the tables to `<run-dir>/ablation/eval/`.
+Uses the run of `train.py --config <preset>` in `--run-dir` (default `outputs/<preset name>`): its data,
+SFT checkpoint and the preset's "grpo" section. Each variant's GRPO output goes to
+`<run-dir>/ablation/<rewards>/`, the tables to `<run-dir>/ablation/eval/`. The all-three variant is the
+run's own GRPO checkpoint (`<run-dir>/grpo/`) unless `--grpo-steps` changes the budget, and evaluation
+runs that the run's `eval/` already holds for the same checkpoint and seeds are reused, not repeated.
+Interrupted: run it again; finished variants and evaluation runs are skipped.
 """
 
 from __future__ import annotations
@@ -13,43 +17,80 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 REWARDS = ("movement", "action", "format")
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def variant_name(subset: tuple[str, ...]) -> str:
+    """The policy name `eval.py` reads the reward set from: grpo[movement,action], or grpo for all three."""
+    return "grpo" if len(subset) == len(REWARDS) else f"grpo[{','.join(subset)}]"
+
+
+def train_variant(sft: Path, data: Path, repo_id: str, out: Path, config: dict) -> Path:
+    """GRPO with `config["rewards"]` from `sft` into `out` (skipped when finished). -> its pretrained_model."""
+    if not (out / "pretrained_model").is_dir() or not (out / "grpo_summary.json").is_file():
+        subprocess.run([sys.executable, "-m", "lerobot_mobilevla.rl.stage", f"--policy-path={sft}",
+                        f"--dataset-root={data}", f"--repo-id={repo_id}", f"--output-dir={out}",
+                        f"--config-json={json.dumps(config)}"], check=True)
+    return out / "pretrained_model"
+
+
+def reuse_main_runs(run_dir: Path, out: Path, names: list[str]) -> None:
+    """Copy the run's own evaluation runs of `names` into the ablation's eval folder; eval.py keeps a copied
+    run only when its recorded settings (checkpoint, weights, seeds, overrides) equal the ones asked for."""
+    for name in names:
+        source = run_dir / "eval" / "runs" / name
+        target = out / "runs" / name
+        if source.is_dir() and not target.exists():
+            shutil.copytree(source, target)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run-dir", type=Path, default=Path("outputs/tiny"))
-    parser.add_argument("--config", type=Path, default=Path("policy_configs/tiny.json"))
-    parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--tasks", default="go_to,crawl,vln")
-    parser.add_argument("--episode-length", type=int, default=60)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="\n".join(__doc__.splitlines()[2:]))
+    parser.add_argument("--config", type=Path, default=Path("policy_configs/tiny.json"), help="the preset train.py ran")
+    parser.add_argument("--run-dir", type=Path, default=None, help="train.py's --output-dir (default: outputs/<preset name>)")
+    parser.add_argument("--episodes", type=int, default=None, help="episodes per QUARD task (default: the preset's eval episodes)")
+    parser.add_argument("--vln-episodes", type=int, default=None, help="VLN episodes (default: --episodes; 0 skips VLN)")
+    parser.add_argument("--tasks", default="all", help="eval.py's --tasks")
+    parser.add_argument("--batch-size", type=int, default=None, help="parallel envs per lerobot-eval run (default: --episodes)")
+    parser.add_argument("--episode-length", type=int, default=None, help="cap on steps per episode (default: each task's time limit)")
     parser.add_argument("--grpo-steps", type=int, default=None, help="override the preset's GRPO max_steps for every variant")
     args = parser.parse_args()
     preset = json.loads(args.config.read_text())
-    sft = args.run_dir / "sft" / preset["sft"]["phases"][-1]["name"] / "checkpoints" / "last" / "pretrained_model"
-    data = args.run_dir / "data"
+    run_dir = args.run_dir or Path("outputs") / preset.get("name", args.config.stem)
+    sft = run_dir / "sft" / preset["sft"]["phases"][-1]["name"] / "checkpoints" / "last" / "pretrained_model"
+    data = run_dir / "data"
     repo_id = preset["data"].get("repo_id", f"local/{preset.get('name', 'mobilevla')}_sim")
     if not sft.is_dir():
         raise SystemExit(f"{sft}: no SFT checkpoint; run `python train.py --config {args.config}` first")
-    policies = [f"--policy=sft={sft}"]
+    settings = preset.get("eval", {})
+    episodes = args.episodes or int(settings.get("episodes", 3))
+    vln_episodes = episodes if args.vln_episodes is None else args.vln_episodes
+
+    policies = {"sft": sft}
     for size in (1, 2, 3):
         for subset in itertools.combinations(REWARDS, size):
-            name = f"grpo[{','.join(subset)}]" if size < 3 else "grpo"
-            out = args.run_dir / "ablation" / "_".join(subset)
-            if not (out / "pretrained_model").is_dir() or not (out / "grpo_summary.json").is_file():
-                config = {**preset["grpo"], "rewards": list(subset), **({"max_steps": args.grpo_steps} if args.grpo_steps else {})}
-                subprocess.run([sys.executable, "-m", "lerobot_mobilevla.rl.stage", f"--policy-path={sft}",
-                                f"--dataset-root={data}", f"--repo-id={repo_id}", f"--output-dir={out}",
-                                f"--config-json={json.dumps(config)}"], check=True)
-            policies.append(f"--policy={name}={out / 'pretrained_model'}")
-    subprocess.run([sys.executable, "eval.py", *policies, f"--out={args.run_dir / 'ablation' / 'eval'}",
-                    f"--episodes={args.episodes}", f"--tasks={args.tasks}", f"--episode-length={args.episode_length}",
-                    "--batch-size=1", "--videos=0", f"--train-dataset={data}",
-                    *(f"--policy-override={k}={v}" for k, v in preset.get("eval", {}).get("policy_override", {}).items())],
+            name = variant_name(subset)
+            main_grpo = run_dir / "grpo" / "pretrained_model"
+            if size == len(REWARDS) and args.grpo_steps is None and (run_dir / "grpo" / "stage" / "stage_done.json").is_file():
+                policies[name] = main_grpo
+                continue
+            config = {**preset["grpo"], "rewards": list(subset), **({"max_steps": args.grpo_steps} if args.grpo_steps else {})}
+            policies[name] = train_variant(sft, data, repo_id, run_dir / "ablation" / "_".join(subset), config)
+
+    out = run_dir / "ablation" / "eval"
+    reuse_main_runs(run_dir, out, ["sft", "grpo"])
+    subprocess.run([sys.executable, str(ROOT / "eval.py"), *(f"--policy={n}={p}" for n, p in policies.items()), f"--out={out}",
+                    f"--episodes={episodes}", f"--vln-episodes={vln_episodes}", f"--tasks={args.tasks}",
+                    f"--batch-size={args.batch_size or episodes}", "--videos=0", f"--train-dataset={data}", "--no-expert",
+                    *([f"--episode-length={args.episode_length}"] if args.episode_length else []),
+                    *(f"--policy-override={k}={v}" for k, v in settings.get("policy_override", {}).items())],
                    check=True)
 
 

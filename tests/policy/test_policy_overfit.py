@@ -35,7 +35,6 @@ def test_greedy_generation_reproduces_targets_after_overfitting(cot_dataset):
             policy.eval()
             if policy.generate_completions(batch) == targets:
                 break
-            print("step", step, "loss", loss.item())
             policy.train()
     policy.eval()
     generated = policy.generate_completions(batch)
