@@ -134,8 +134,9 @@ def lerobot_eval(checkpoint: Path, task: str, flags: EnvFlags, seeds: range, run
     """One real `lerobot-eval` run into `run/` (episodes = seeds, in order); exits with the log's tail on failure."""
     cmd = [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", f"--policy.device={args.device}",
            *env_type_flags(task), *flags.cli(), f"--env.episode_log={(run / evaluation.EPISODE_LOG).resolve()}",
-           # VLN metrics come from the env's episode log, which only one in-process env writes reliably
-           f"--eval.n_episodes={len(seeds)}", f"--eval.batch_size={1 if task == 'vln' else min(args.batch_size, len(seeds))}",
+           # the envs of a batch live in this process (SyncVectorEnv): no process start per env on 2 cores;
+           # each appends its own seeded episodes to the shared episode log (one O_APPEND write a line)
+           f"--eval.n_episodes={len(seeds)}", f"--eval.batch_size={min(args.batch_size, len(seeds))}", "--eval.use_async_envs=false",
            f"--seed={seeds.start}", f"--output_dir={run}", *(f"--policy.{kv}" for kv in args.policy_override)]
     if args.episode_length:
         cmd.append(f"--env.episode_length={args.episode_length}")

@@ -60,6 +60,7 @@ def main() -> None:
     parser.add_argument("--tasks", default="all", help="eval.py's --tasks")
     parser.add_argument("--batch-size", type=int, default=None, help="parallel envs per lerobot-eval run (default: --episodes)")
     parser.add_argument("--episode-length", type=int, default=None, help="cap on steps per episode (default: each task's time limit)")
+    parser.add_argument("--train-only", action="store_true", help="train the variants, evaluate later (a second call)")
     parser.add_argument("--grpo-steps", type=int, default=None, help="override the preset's GRPO max_steps for every variant")
     args = parser.parse_args()
     preset = json.loads(args.config.read_text())
@@ -84,6 +85,8 @@ def main() -> None:
             config = {**preset["grpo"], "rewards": list(subset), **({"max_steps": args.grpo_steps} if args.grpo_steps else {})}
             policies[name] = train_variant(sft, data, repo_id, run_dir / "ablation" / "_".join(subset), config)
 
+    if args.train_only:
+        return
     out = run_dir / "ablation" / "eval"
     reuse_main_runs(run_dir, out, ["sft", "grpo"])
     subprocess.run([sys.executable, str(ROOT / "eval.py"), *(f"--policy={n}={p}" for n, p in policies.items()), f"--out={out}",

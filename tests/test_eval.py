@@ -236,7 +236,8 @@ def test_eval_py_end_to_end_on_a_tiny_checkpoint(tmp_path):
     ckpt = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
     out = tmp_path / "eval"
     cmd = [sys.executable, str(ROOT / "eval.py"), f"--policy=sft={ckpt}", "--out", str(out), "--episodes", "1",
-           "--tasks", "go_to", "--episode-length", "5", "--videos", "1", "--train-dataset", str(data)]
+           "--tasks", "go_to,vln", "--vln-episodes", "2", "--batch-size", "2", "--episode-length", "5", "--videos", "1",
+           "--train-dataset", str(data)]
     first = run(cmd, tmp_path)
     assert "eval runs" in first.stderr  # the progress bar over runs
     runs = out / "runs"
@@ -248,10 +249,16 @@ def test_eval_py_end_to_end_on_a_tiny_checkpoint(tmp_path):
     for flag in ("--env.task=go_to", "--env.image_size=64", "--env.use_depth=true", "--env.episode_length=5", "--seed=10000"):
         assert flag in command, flag
     assert len(list((runs / "sft" / "go_to" / "videos").rglob("*.mp4"))) == 1
+    # VLN: two episodes in one batch of in-process envs, each writing its own metrics to the episode log
+    vln_command = (runs / "sft" / "vln" / "eval.log").read_text().splitlines()[0]
+    assert "--eval.batch_size=2" in vln_command and "--eval.use_async_envs=false" in vln_command
+    vln_log = [json.loads(x) for x in (runs / "sft" / "vln" / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(r["seed"] for r in vln_log) == [10000, 10001]
+    assert all(set(r["vln_metrics"]) >= {"NE", "OS", "SR", "SPL", "nDTW"} for r in vln_log)
     expert = [json.loads(x) for x in (runs / "expert" / "go_to" / "episodes.jsonl").read_text().splitlines()]
     assert [r["seed"] for r in expert] == [10000]
     md = (out / "results.md").read_text()
-    assert "Our MuJoCo world, 1 episodes per QUARD task, seeds 10000..10000 (checked to be disjoint" in md
+    assert "Our MuJoCo world, 1 episodes per QUARD task, 2 VLN episodes, seeds 10000..10001 (checked to be disjoint" in md
     assert "not QUARD / R2R-CE numbers" in md
     assert "| sft | - |" in md and "| expert | - |" in md
     assert (out / "results.csv").is_file() and (out / "quard_success.png").stat().st_size > 1000
