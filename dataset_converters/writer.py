@@ -31,8 +31,6 @@ from typing import Any
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_mobilevla.data.video import depth_encoder
-
 from .errors import SourceError
 
 logger = logging.getLogger(__name__)
@@ -200,7 +198,7 @@ class ConversionWriter:
         self.source_info = source_info
         self.commit_every = commit_every
         self.robot_type = robot_type
-        self.dataset_kwargs = {"depth_encoder": depth_encoder(), **(dataset_kwargs or {})}
+        self.dataset_kwargs = dict(dataset_kwargs or {})
         self.fingerprint = self._fingerprint()
         self._dataset: LeRobotDataset | None = None
         self._progress: dict[str, Any] = {}

@@ -23,7 +23,6 @@ import numpy as np
 from tqdm import tqdm
 
 from lerobot_mobilevla.cot import verify_completion
-from lerobot_mobilevla.data.video import depth_encoder
 
 from .cot_text import CoTRecorder
 from .gym_env import MobileVLAEnv
@@ -101,10 +100,9 @@ def generate(
     fps = next(iter(envs.values())).config.fps
     if (root / "meta" / "info.json").exists():
         _check_resume(root, settings)
-        dataset = LeRobotDataset.resume(repo_id, root=root, depth_encoder=depth_encoder())
+        dataset = LeRobotDataset.resume(repo_id, root=root)
     else:
-        dataset = LeRobotDataset.create(repo_id, fps=fps, features=features, root=root, robot_type="mobilevla_sim_go2", use_videos=True,
-                                         depth_encoder=depth_encoder())
+        dataset = LeRobotDataset.create(repo_id, fps=fps, features=features, root=root, robot_type="mobilevla_sim_go2", use_videos=True)
     done = dataset.meta.total_episodes
     # a resumed dataset already has language columns (written below); add_frame must be given them, and
     # LeRobot drops what it is given there: write_cot_rows fills them in for every episode at the end

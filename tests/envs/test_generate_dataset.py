@@ -4,7 +4,6 @@ import json
 import subprocess
 import sys
 
-import av
 import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -49,16 +48,6 @@ def test_generate_then_resume_without_duplicates(tmp_path):
         assert ok, reason
     persistent = {r["style"] for r in first_episode[-1]["language_persistent"]}
     assert {"cot_episode", "cot_nav"} <= persistent
-
-    # depth video without B-frames, so that every frame decodes at its own timestamp through PyAV (LeRobot's
-    # decoder where torchcodec has no FFmpeg), the frames of the episode appended by the resumed run included
-    depth_files = sorted((root / "videos" / "observation.images.depth").rglob("*.mp4"))
-    assert depth_files
-    for path in depth_files:
-        with av.open(str(path)) as container:
-            assert container.streams.video[0].codec_context.has_b_frames is False, path
-    reader = LeRobotDataset("local/sim_test", root=root, video_backend="pyav")
-    assert all(reader[i]["observation.images.depth"].shape == (1, 32, 32) for i in range(reader.num_frames))
 
     # a different setting refuses to mix into the same dataset
     with pytest.raises(SystemExit, match="use another --root"):
