@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
 # Debian packages the Python wheels need at run time: libusb (Open3D), EGL/GL (MuJoCo offscreen
-# rendering), libgomp (OpenMP). Installs only what is missing; needs root (or sudo) to install.
+# rendering), libgomp (OpenMP), FFmpeg's shared libraries (torchcodec, LeRobot's video decoder: without
+# them LeRobot falls back to PyAV, whose keyframe seek loses frames at some episode boundaries of a long
+# depth video and stops lerobot-train with FrameTimestampError). Installs only what is missing; needs
+# root (or sudo) to install.
 set -euo pipefail
 need=()
 have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
@@ -8,6 +11,7 @@ have_lib "libusb-1.0.so.0" || need+=(libusb-1.0-0)
 have_lib "libEGL.so.1" || need+=(libegl1)
 have_lib "libGL.so.1" || need+=(libgl1)
 have_lib "libgomp.so.1" || need+=(libgomp1)
+have_lib "libavcodec.so" || need+=(ffmpeg)
 if [ ${#need[@]} -eq 0 ]; then
   exit 0
 fi
@@ -18,4 +22,4 @@ if [ "$(id -u)" -ne 0 ]; then
   sudo_cmd="sudo"
 fi
 $sudo_cmd apt-get update -qq
-DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq "${need[@]}" >/dev/null
+DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null

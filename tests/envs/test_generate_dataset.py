@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.datasets.video_utils import get_safe_default_video_backend
 
 from lerobot_mobilevla.cot import verify_completion
 from lerobot_mobilevla.envs.generate_dataset import generate, jobs, parse_tasks
@@ -48,6 +49,12 @@ def test_generate_then_resume_without_duplicates(tmp_path):
         assert ok, reason
     persistent = {r["style"] for r in first_episode[-1]["language_persistent"]}
     assert {"cot_episode", "cot_nav"} <= persistent
+
+    # LeRobot decodes with torchcodec (FFmpeg's libraries from scripts/install_system_deps.sh), not with the
+    # PyAV fallback whose keyframe seek loses frames at some episode boundaries of long depth videos
+    assert get_safe_default_video_backend() == "torchcodec", "FFmpeg shared libraries missing: run scripts/install_system_deps.sh"
+    reader = LeRobotDataset("local/sim_test", root=root, video_backend="torchcodec")
+    assert all(reader[i]["observation.images.depth"].shape == (1, 32, 32) for i in range(reader.num_frames))
 
     # a different setting refuses to mix into the same dataset
     with pytest.raises(SystemExit, match="use another --root"):
