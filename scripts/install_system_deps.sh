@@ -1,9 +1,8 @@
 #!/usr/bin/env bash
 # Debian packages the Python wheels need at run time: libusb (Open3D), EGL/GL (MuJoCo offscreen
-# rendering), libgomp (OpenMP), FFmpeg's shared libraries (torchcodec, LeRobot's video decoder: without
-# them LeRobot falls back to PyAV, whose keyframe seek loses frames at some episode boundaries of a long
-# depth video and stops lerobot-train with FrameTimestampError). Installs only what is missing; needs
-# root (or sudo) to install.
+# rendering), libgomp (OpenMP), FFmpeg's shared libraries (torchcodec, LeRobot's default video decoder;
+# without them LeRobot decodes RGB with PyAV too and warns at every start). Installs only what is
+# missing; needs root (or sudo) to install.
 set -euo pipefail
 need=()
 have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }

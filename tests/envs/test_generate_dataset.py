@@ -50,16 +50,24 @@ def test_generate_then_resume_without_duplicates(tmp_path):
     persistent = {r["style"] for r in first_episode[-1]["language_persistent"]}
     assert {"cot_episode", "cot_nav"} <= persistent
 
-    # LeRobot decodes with torchcodec (FFmpeg's libraries from scripts/install_system_deps.sh), not with the
-    # PyAV fallback whose keyframe seek loses frames at some episode boundaries of long depth videos
-    assert get_safe_default_video_backend() == "torchcodec", "FFmpeg shared libraries missing: run scripts/install_system_deps.sh"
-    reader = LeRobotDataset("local/sim_test", root=root, video_backend="torchcodec")
-    assert all(reader[i]["observation.images.depth"].shape == (1, 32, 32) for i in range(reader.num_frames))
-
     # a different setting refuses to mix into the same dataset
     with pytest.raises(SystemExit, match="use another --root"):
         generate(["go_to"], 1, root, "local/sim_test", seed=4, image_size=32, num_points=32, progress=False)
     assert json.loads((root / "meta" / "mobilevla_generator.json").read_text())["episodes"] == 2
+
+
+def test_one_video_file_per_episode_and_every_depth_frame_decodes(tmp_path):
+    """LeRobot decodes RGB with torchcodec (FFmpeg's libraries from scripts/install_system_deps.sh) and depth
+    with PyAV, whose keyframe seek must never cross an episode boundary: one video file per episode."""
+    root = tmp_path / "sim"
+    generate(["go_to", "crawl"], 1, root, "local/sim_files", seed=0, image_size=32, num_points=16, progress=False)
+    ds = LeRobotDataset("local/sim_files", root=root)
+    assert get_safe_default_video_backend() == "torchcodec", "FFmpeg shared libraries missing: run scripts/install_system_deps.sh"
+    for key in ("observation.images.rgb", "observation.images.depth"):
+        files = list(zip(ds.meta.episodes[f"videos/{key}/chunk_index"], ds.meta.episodes[f"videos/{key}/file_index"]))
+        assert len(set(files)) == ds.num_episodes == 2, key
+        assert all(t == 0.0 for t in ds.meta.episodes[f"videos/{key}/from_timestamp"]), key
+    assert all(ds[i]["observation.images.depth"].shape == (1, 32, 32) for i in range(ds.num_frames))
 
 
 def test_cli_reproducible_by_seed(tmp_path):
