@@ -1,0 +1,61 @@
+"""train.py end to end on a micro preset, the way `make demo` runs it: expert data, the two SFT phases
+through the real lerobot-train, GRPO, eval.py through the real lerobot-eval; then a second call that
+finds every stage finished and trains nothing again."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+MICRO_PRESET = {
+    "name": "micro",
+    "data": {"generate": {"task": "go_to,crawl", "episodes": 1, "seed": 0, "image_size": 32}},
+    "policy": {"type": "mobilevla_r1", "preset": "tiny", "device": "cpu"},
+    "sft": {"batch_size": 2, "log_freq": 1, "phases": [
+        {"name": "reasoning", "recipe": "mobilevla_cot_reasoning", "steps": 2},
+        {"name": "step", "recipe": "mobilevla_cot_step", "steps": 2},
+    ]},
+    "grpo": {"mode": "offline", "max_steps": 2, "num_generations": 2, "samples_per_step": 1,
+             "max_completion_length": 12, "save_steps": 1, "learning_rate": 1e-4},
+    "eval": {"episodes": 1, "vln_episodes": 0, "tasks": "go_to", "episode_length": 5, "videos": 0},
+}
+
+
+def run_train(preset: Path, out: Path, tmp_path: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1",
+           "HF_LEROBOT_HOME": str(tmp_path / "hf_lerobot"), "WANDB_MODE": "disabled"}
+    done = subprocess.run([sys.executable, str(ROOT / "train.py"), "--config", str(preset), "--output-dir", str(out)],
+                          capture_output=True, text=True, timeout=900, env=env, cwd=ROOT)
+    assert done.returncode == 0, f"train.py failed:\n{done.stdout[-4000:]}\n{done.stderr[-3000:]}"
+    return done
+
+
+@pytest.mark.e2e
+def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining(tmp_path):
+    preset = tmp_path / "micro.json"
+    preset.write_text(json.dumps(MICRO_PRESET))
+    out = tmp_path / "out"
+    first = run_train(preset, out, tmp_path)
+
+    for stage in ("data_stage", "sft/reasoning/stage", "sft/step/stage", "grpo/stage", "eval_stage"):
+        assert (out / stage / "stage_done.json").is_file(), stage
+    step = json.loads((out / "sft" / "step" / "stage" / "stage_done.json").read_text())
+    assert step["recipe"] == "mobilevla_cot_step" and step["steps"] == 2
+    # phase 2 starts from phase 1's checkpoint (the paper's cold start order)
+    assert f"--policy.path={out / 'sft' / 'reasoning' / 'checkpoints' / 'last' / 'pretrained_model'}" in first.stdout
+    grpo = out / "grpo" / "pretrained_model"
+    assert (grpo / "config.json").is_file() and (grpo / "model.safetensors").is_file()
+    summary = json.loads((out / "grpo" / "grpo_summary.json").read_text())
+    assert summary["steps"] == 2
+    results = (out / "eval" / "results.md").read_text()
+    assert "| sft |" in results and "| grpo |" in results and "| expert |" in results
+    assert "model output: <think>" in first.stdout or "model output:" in first.stdout  # decisions shown at the end
+
+    second = run_train(preset, out, tmp_path)
+    assert "lerobot-train" not in second.stdout and "lerobot_mobilevla.rl.stage" not in second.stdout
+    assert "final checkpoint" in second.stdout
