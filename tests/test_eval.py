@@ -7,7 +7,6 @@ from __future__ import annotations
 import csv
 import importlib.util
 import json
-import os
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ import pytest
 
 from lerobot_mobilevla import evaluation, metrics
 from lerobot_mobilevla.envs import MobileVLAEnv
+from cli_env import cli_env
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -218,8 +218,7 @@ def test_env_flags_from_checkpoint_configs(tmp_path):
 
 
 def run(cmd: list[str], tmp_path: Path, timeout: int = 300) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1",
-           "HF_LEROBOT_HOME": str(tmp_path / "hf_lerobot"), "WANDB_MODE": "disabled"}
+    env = cli_env(tmp_path)
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=tmp_path)
     assert done.returncode == 0, f"{cmd[:3]} failed:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
     return done

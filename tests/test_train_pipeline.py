@@ -3,12 +3,12 @@ through the real lerobot-train, GRPO, eval.py through the real lerobot-eval; the
 finds every stage finished and trains nothing again."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from cli_env import cli_env
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -27,8 +27,7 @@ MICRO_PRESET = {
 
 
 def run_train(preset: Path, out: Path, tmp_path: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1",
-           "HF_LEROBOT_HOME": str(tmp_path / "hf_lerobot"), "WANDB_MODE": "disabled"}
+    env = cli_env(tmp_path)
     done = subprocess.run([sys.executable, str(ROOT / "train.py"), "--config", str(preset), "--output-dir", str(out)],
                           capture_output=True, text=True, timeout=900, env=env, cwd=ROOT)
     assert done.returncode == 0, f"train.py failed:\n{done.stdout[-4000:]}\n{done.stderr[-3000:]}"

@@ -1,20 +1,19 @@
 """`lerobot-eval --env.type=mobilevla_quard` end to end with a real ACT checkpoint trained on our expert's data."""
 
 import json
-import os
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from cli_env import cli_env
 
 BIN = Path(sys.executable).parent
 
 
 def run(args, tmp_path, timeout=400):
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-           "HF_LEROBOT_HOME": str(tmp_path / "hf_lerobot"), "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled"}
+    env = cli_env(tmp_path)
     out = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env)
     assert out.returncode == 0, f"{args[0]} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
     return out

@@ -4,7 +4,6 @@ SFT checkpoint trained on it in process (LeRobot's factories, the policy's own f
 
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
 import sys
@@ -13,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from cli_env import cli_env
 
 REPO_ID = "local/grpo_stage"
 IMAGE_SIZE = 32
@@ -74,8 +74,7 @@ def train_sft(dataset_root: Path, out: Path, steps: int, lr: float = 3e-3, batch
 
 def run_stage_cli(args: list[str], tmp_path: Path, timeout: int = 240) -> subprocess.CompletedProcess:
     """`python -m lerobot_mobilevla.rl.stage ARGS` in a subprocess, offline."""
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(tmp_path / "hf_lerobot"), "OMP_NUM_THREADS": "1",
-           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    env = cli_env(tmp_path)
     return subprocess.run([sys.executable, "-m", "lerobot_mobilevla.rl.stage", *args], capture_output=True, text=True,
                           timeout=timeout, env=env)
 

@@ -5,7 +5,6 @@ the reward ablation is a flag; an interrupted run resumes; the format reward ris
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -24,6 +23,7 @@ from grpo_stage_helpers import (  # noqa: F401 (fixtures)
 from safetensors.torch import load_file
 
 from lerobot_mobilevla.rl.stage import parse_stage_config
+from cli_env import cli_env
 
 GRPO_SMALL = {"num_generations": 4, "samples_per_step": 2, "max_completion_length": 40, "learning_rate": 1e-2,
               "log_every": 0, "progress": False}
@@ -117,7 +117,7 @@ def test_offline_stage_writes_a_checkpoint_that_reloads_acts_and_keeps_the_sft_w
 
 def test_lerobot_eval_runs_the_grpo_checkpoint_in_the_mujoco_world(ablation_run, tmp_path):
     eval_dir = tmp_path / "eval"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(tmp_path / "hf"), "OMP_NUM_THREADS": "1"}
+    env = cli_env(tmp_path)
     done = subprocess.run(
         [str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={ablation_run / 'pretrained_model'}",
          "--policy.device=cpu", "--env.type=mobilevla_quard", "--env.task=go_to", f"--env.image_size={IMAGE_SIZE}",

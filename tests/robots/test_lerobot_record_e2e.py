@@ -5,7 +5,6 @@ keyboard teleoperator's keys."""
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +15,7 @@ import pytest
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 from lerobot_mobilevla.envs.world import STATE_NAMES
 from lerobot_mobilevla.robots.instruction import scene_instruction
+from cli_env import cli_env
 
 BIN = Path(sys.executable).parent
 SIZE, FPS, EPISODE_S = 32, 10, 1.5
@@ -23,8 +23,7 @@ pytestmark = pytest.mark.e2e
 
 
 def run_cli(args: list[str], tmp_path: Path, timeout: int = 300) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(tmp_path / "hf_lerobot"), "OMP_NUM_THREADS": "2",
-           "MUJOCO_GL": "egl"}
+    env = cli_env(tmp_path, threads=2)
     env.pop("DISPLAY", None)
     return subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env, stdin=subprocess.DEVNULL)
 
