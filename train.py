@@ -80,12 +80,22 @@ def run(cmd: list[str], log: Path) -> float:
     return time.perf_counter() - start
 
 
-def stage_data(preset: dict, out: Path) -> tuple[Path, str]:
+def data_location(preset: dict, out: Path) -> tuple[Path, str]:
+    """The run's training dataset: (root, repo_id), the preset's own dataset or `<out>/data`."""
     data = preset["data"]
     if "root" in data:  # an existing LeRobotDataset (converted or recorded)
         return Path(data["root"]), data["repo_id"]
-    root, repo_id = out / "data", data.get("repo_id", f"local/{preset.get('name', 'mobilevla')}_sim")
-    if finished(root.parent / "data_stage"):
+    return out / "data", data.get("repo_id", f"local/{preset.get('name', 'mobilevla')}_sim")
+
+
+def sft_checkpoint_dir(preset: dict, out: Path) -> Path:
+    """The last SFT phase's pretrained_model dir (what GRPO starts from)."""
+    return out / "sft" / preset["sft"]["phases"][-1]["name"] / "checkpoints" / "last" / "pretrained_model"
+
+
+def stage_data(preset: dict, out: Path) -> tuple[Path, str]:
+    root, repo_id = data_location(preset, out)
+    if "root" in preset["data"] or finished(root.parent / "data_stage"):
         return root, repo_id
     gen = data["generate"]
     cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", gen.get("task", "all"),
@@ -139,13 +149,17 @@ def stage_grpo(preset: dict, sft_checkpoint: Path, data_root: Path, repo_id: str
     grpo = preset.get("grpo")
     if not grpo:
         return sft_checkpoint
-    grpo_dir = out / "grpo"
+    return run_grpo(grpo, sft_checkpoint, data_root, repo_id, out / "grpo", out / "logs" / "grpo.log")
+
+
+def run_grpo(grpo: dict, sft_checkpoint: Path, data_root: Path, repo_id: str, grpo_dir: Path, log: Path) -> Path:
+    """One GRPO run (`grpo` = the preset's section) into `grpo_dir`, skipped when finished. -> its pretrained_model."""
     checkpoint = grpo_dir / "pretrained_model"
     if finished(grpo_dir / "stage"):
         return checkpoint
     cmd = [sys.executable, "-m", "lerobot_mobilevla.rl.stage", f"--policy-path={sft_checkpoint}", f"--dataset-root={data_root}",
            f"--repo-id={repo_id}", f"--output-dir={grpo_dir}", f"--config-json={json.dumps(grpo)}"]
-    wall = run(cmd, out / "logs" / "grpo.log")
+    wall = run(cmd, log)
     mark_finished(grpo_dir / "stage", {"checkpoint": str(checkpoint), "wall_s": wall})
     return checkpoint
 

@@ -16,28 +16,21 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-REWARDS = ("movement", "action", "format")
+
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+import train  # noqa: E402  (the run layout and the GRPO stage call live in train.py)
+from lerobot_mobilevla.evaluation import REWARDS  # noqa: E402
 
 
 def variant_name(subset: tuple[str, ...]) -> str:
     """The policy name `eval.py` reads the reward set from: grpo[movement,action], or grpo for all three."""
     return "grpo" if len(subset) == len(REWARDS) else f"grpo[{','.join(subset)}]"
-
-
-def train_variant(sft: Path, data: Path, repo_id: str, out: Path, config: dict) -> Path:
-    """GRPO with `config["rewards"]` from `sft` into `out` (skipped when finished). -> its pretrained_model."""
-    if not (out / "pretrained_model").is_dir() or not (out / "grpo_summary.json").is_file():
-        subprocess.run([sys.executable, "-m", "lerobot_mobilevla.rl.stage", f"--policy-path={sft}",
-                        f"--dataset-root={data}", f"--repo-id={repo_id}", f"--output-dir={out}",
-                        f"--config-json={json.dumps(config)}"], check=True)
-    return out / "pretrained_model"
 
 
 def reuse_main_runs(run_dir: Path, out: Path, names: list[str]) -> None:
@@ -63,11 +56,10 @@ def main() -> None:
     parser.add_argument("--train-only", action="store_true", help="train the variants, evaluate later (a second call)")
     parser.add_argument("--grpo-steps", type=int, default=None, help="override the preset's GRPO max_steps for every variant")
     args = parser.parse_args()
-    preset = json.loads(args.config.read_text())
+    preset = train.load_preset(args.config)
     run_dir = args.run_dir or Path("outputs") / preset.get("name", args.config.stem)
-    sft = run_dir / "sft" / preset["sft"]["phases"][-1]["name"] / "checkpoints" / "last" / "pretrained_model"
-    data = run_dir / "data"
-    repo_id = preset["data"].get("repo_id", f"local/{preset.get('name', 'mobilevla')}_sim")
+    sft = train.sft_checkpoint_dir(preset, run_dir)
+    data, repo_id = train.data_location(preset, run_dir)
     if not sft.is_dir():
         raise SystemExit(f"{sft}: no SFT checkpoint; run `python train.py --config {args.config}` first")
     settings = preset.get("eval", {})
@@ -78,12 +70,13 @@ def main() -> None:
     for size in (1, 2, 3):
         for subset in itertools.combinations(REWARDS, size):
             name = variant_name(subset)
-            main_grpo = run_dir / "grpo" / "pretrained_model"
-            if size == len(REWARDS) and args.grpo_steps is None and (run_dir / "grpo" / "stage" / "stage_done.json").is_file():
-                policies[name] = main_grpo
+            if size == len(REWARDS) and args.grpo_steps is None and train.finished(run_dir / "grpo" / "stage"):
+                policies[name] = run_dir / "grpo" / "pretrained_model"  # the run's own GRPO stage
                 continue
             config = {**preset["grpo"], "rewards": list(subset), **({"max_steps": args.grpo_steps} if args.grpo_steps else {})}
-            policies[name] = train_variant(sft, data, repo_id, run_dir / "ablation" / "_".join(subset), config)
+            variant = "_".join(subset)
+            policies[name] = train.run_grpo(config, sft, data, repo_id, run_dir / "ablation" / variant,
+                                            run_dir / "logs" / f"ablation_{variant}.log")
 
     if args.train_only:
         return
