@@ -1,4 +1,4 @@
-"""How the datasets this project writes lay out their videos (one home for it).
+"""How the expert datasets this project writes lay out their videos (one home for it).
 
 One video file per episode and camera. LeRobot 0.6.1 decodes depth videos with PyAV only (torchcodec is
 used for RGB), and PyAV seeks to the keyframe before the queried time: when that keyframe is the last
@@ -10,10 +10,6 @@ per episode no seek crosses an episode boundary.
 
 from __future__ import annotations
 
-#: passed to `LeRobotDataset.create`: any positive size below one episode's video starts a new file
+#: `LeRobotDataset.create(video_files_size_in_mb=...)`: any positive size below one episode's video starts a
+#: new file at every episode
 ONE_FILE_PER_EPISODE_MB = 1e-6
-
-
-def dataset_layout_kwargs() -> dict[str, float]:
-    """Keyword arguments for `LeRobotDataset.create` that give one video file per episode and camera."""
-    return {"video_files_size_in_mb": ONE_FILE_PER_EPISODE_MB}

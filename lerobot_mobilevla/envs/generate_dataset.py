@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from lerobot_mobilevla.cot import verify_completion
-from lerobot_mobilevla.data.video import dataset_layout_kwargs
+from lerobot_mobilevla.data.video import ONE_FILE_PER_EPISODE_MB
 
 from .cot_text import CoTRecorder
 from .gym_env import MobileVLAEnv
@@ -104,7 +104,7 @@ def generate(
         dataset = LeRobotDataset.resume(repo_id, root=root)
     else:
         dataset = LeRobotDataset.create(repo_id, fps=fps, features=features, root=root, robot_type="mobilevla_sim_go2", use_videos=True,
-                                         **dataset_layout_kwargs())
+                                         video_files_size_in_mb=ONE_FILE_PER_EPISODE_MB)
     done = dataset.meta.total_episodes
     # a resumed dataset already has language columns (written below); add_frame must be given them, and
     # LeRobot drops what it is given there: write_cot_rows fills them in for every episode at the end
