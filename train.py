@@ -97,7 +97,7 @@ def stage_data(preset: dict, out: Path) -> tuple[Path, str]:
     root, repo_id = data_location(preset, out)
     if "root" in preset["data"] or finished(root.parent / "data_stage"):
         return root, repo_id
-    gen = data["generate"]
+    gen = preset["data"]["generate"]
     cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", gen.get("task", "all"),
            "--episodes", str(gen["episodes"]), "--root", str(root), "--repo-id", repo_id, "--seed", str(gen.get("seed", 0)),
            "--image-size", str(gen.get("image_size", 128))]
