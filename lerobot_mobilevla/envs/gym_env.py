@@ -9,7 +9,8 @@ Observation (what LeRobot's `preprocess_observation` maps, see `configs.py`):
 Action: `[vx m/s, vy m/s, wz rad/s, action_id]`; action `stop` ends the episode (terminated), the task's
 time limit truncates it. `info["is_success"]` is the task's success at the end of an episode and False
 before; VLN episodes also report `info["vln_metrics"]` (NE, OS, SR, SPL, nDTW, SDTW) at the end.
-With `episode_log` set, each finished episode that was reset with an explicit seed appends one JSON line
+`snapshot()` / `restore(snapshot)` save and put back the exact state of an episode (no replay), for
+search and online RL from many starts. With `episode_log` set, each finished episode that was reset with an explicit seed appends one JSON line
 (`episode_record`) to that file, so the per-episode results survive `lerobot-eval`, which keeps only success.
 """
 
@@ -18,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -30,7 +32,7 @@ from .episode import Episode, segments_cross
 from .scene import occupancy_grid
 from .quard import TIME_LIMIT_S, check_task, make_quard_episode, quard_success
 from .vln import make_vln_episode
-from .world import STATE_NAMES, MobileVLAWorld, WorldConfig
+from .world import STATE_NAMES, MobileVLAWorld, WorldConfig, WorldSnapshot
 
 SUITES = ("quard", "vln")
 VLN_TIME_LIMIT_S = 60.0
@@ -43,6 +45,17 @@ def make_episode(suite: str, task: str, seed: int) -> Episode:
     if suite == "vln":
         return make_vln_episode(seed)
     raise ValueError(f"unknown suite {suite!r}; valid suites: {', '.join(SUITES)}")
+
+
+@dataclass(frozen=True)
+class EnvSnapshot:
+    """An episode's exact state: its seed (the scene), the world's state and the env's own bookkeeping."""
+
+    seed: int
+    world: WorldSnapshot
+    steps: int
+    crossed: bool
+    path: tuple[np.ndarray, ...]
 
 
 class MobileVLAEnv(gym.Env):
@@ -142,6 +155,23 @@ class MobileVLAEnv(gym.Env):
                 self._append_episode_record(info, called_stop)
         reward = 1.0 if info["is_success"] else 0.0
         return self._obs(obs), reward, terminated, truncated, info
+
+    def snapshot(self) -> EnvSnapshot:
+        """The current episode's state, for `restore` (also after episodes of other seeds ran)."""
+        if self.episode is None:
+            raise RuntimeError("call reset() before snapshot()")
+        return EnvSnapshot(int(self.episode.seed), self.world.snapshot(), self._steps, self._crossed,
+                           tuple(p.copy() for p in self._path))
+
+    def restore(self, snapshot: EnvSnapshot) -> dict:
+        """Go back to `snapshot` (resetting to its seed's scene first when another episode is loaded).
+        -> the observation there; stepping on is exactly as from the original state."""
+        if self.episode is None or int(self.episode.seed) != snapshot.seed:
+            self.reset(seed=snapshot.seed)
+        obs = self.world.restore(snapshot.world)
+        self._steps, self._crossed = snapshot.steps, snapshot.crossed
+        self._path = [p.copy() for p in snapshot.path]
+        return self._obs(obs)
 
     def render(self):
         """The last egocentric RGB frame (H, W, 3) uint8 (no extra render)."""

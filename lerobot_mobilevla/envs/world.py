@@ -7,6 +7,8 @@ Usable without gymnasium (the sim robot for lerobot-record and the scripted expe
     obs = world.step([0.5, 0.0, 0.0, 0])     # one control period (1 / fps seconds)
     obs["rgb"] (H, W, 3) uint8, obs["depth"] (H, W) float32 m, obs["points"] (N, 3) float32 m (robot frame),
     obs["state"] (5,) float32 = [vx m/s, vy m/s, wz rad/s, body_height m, carrying 0/1] (measured)
+    snap = world.snapshot()                  # the exact state of the loaded layout ...
+    obs = world.restore(snap)                # ... put back later (same layout), no replay
 
 Commands go through `cot.safe_command` first (non-finite -> stop, velocities clamped to the limits).
 Actions: `move` tracks the velocity; `stop` and the gestures (hello, stretch, jump, dance) stand still;
@@ -31,6 +33,19 @@ from .scene import Layout, build_model
 STATE_NAMES = ("vx", "vy", "wz", "body_height", "carrying")
 BACKENDS = ("kinematic", "go2")
 _MOVING_ACTIONS = ("move", "crawl")
+
+
+@dataclass(frozen=True)
+class WorldSnapshot:
+    """The exact state of a loaded world: MuJoCo's integration state (`mjSTATE_INTEGRATION`: time, qpos, qvel,
+    actuator and control values, the carry weld's on/off, warm start) plus what the world tracks itself."""
+
+    physics: np.ndarray
+    touched: frozenset[str]
+    command: np.ndarray
+
+
+_SNAPSHOT_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
 @dataclass(frozen=True)
@@ -126,6 +141,27 @@ class MobileVLAWorld:
             d.ctrl[self._act["awz"]] = wz
             mujoco.mj_step(m, d)
             self._record_contacts()
+        mujoco.mj_forward(m, d)  # positions of the new state (mj_step leaves them one substep behind qpos)
+        return self.observe()
+
+    def snapshot(self) -> WorldSnapshot:
+        """The current state, restorable with `restore` while the same layout is loaded."""
+        m, d = self._require()
+        physics = np.empty(mujoco.mj_stateSize(m, _SNAPSHOT_SPEC))
+        mujoco.mj_getState(m, d, physics, _SNAPSHOT_SPEC)
+        return WorldSnapshot(physics, frozenset(self.touched), self.command.copy())
+
+    def restore(self, snapshot: WorldSnapshot) -> dict[str, np.ndarray]:
+        """Put back a `snapshot` of the loaded layout; stepping on from it is exactly as from the original.
+        -> the observation there."""
+        m, d = self._require()
+        if snapshot.physics.shape != (mujoco.mj_stateSize(m, _SNAPSHOT_SPEC),):
+            raise ValueError(f"snapshot of {snapshot.physics.shape[0]} values does not fit the loaded layout "
+                             f"({mujoco.mj_stateSize(m, _SNAPSHOT_SPEC)}): load its layout first")
+        mujoco.mj_setState(m, d, snapshot.physics, _SNAPSHOT_SPEC)
+        mujoco.mj_forward(m, d)
+        self.touched = set(snapshot.touched)
+        self.command = snapshot.command.copy()
         return self.observe()
 
     def observe(self) -> dict[str, np.ndarray]:

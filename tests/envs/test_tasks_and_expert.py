@@ -90,3 +90,35 @@ def test_gym_env_is_deterministic_per_seed():
     for key in ("depth", "points", "agent_pos"):
         np.testing.assert_array_equal(oa[key], ob[key])
     a.close(), b.close()
+
+
+def _run(env, commands):
+    """Step `commands`; -> the last observation and the list of (reward, terminated, truncated, is_success)."""
+    signals = []
+    for cmd in commands:
+        obs, reward, terminated, truncated, info = env.step(np.array(cmd, dtype=np.float32))
+        signals.append((reward, terminated, truncated, info["is_success"]))
+    return obs, signals
+
+
+def test_snapshot_restore_is_exact_across_episodes_and_the_ball_release():
+    env = MobileVLAEnv(task="unload", image_size=32, episode_steps=12)
+    env.reset(seed=11)
+    at_snap, _ = _run(env, [[0.4, 0.0, 0.2, 0]] * 3)
+    snap = env.snapshot()
+    after = [[0.0, 0.0, 0.0, 3], [0.3, 0.1, -0.2, 0]] + [[0.5, 0.0, 0.0, 0]] * 7  # unload, then run into the limit
+    first_obs, first_signals = _run(env, after)
+    assert not env.world.carrying and first_signals[-1][2]  # the ball left, the time limit truncated
+    first_ball = env.world.ball_position
+    env.reset(seed=12)  # another scene in between: restore rebuilds the snapshot's own
+    restored = env.restore(snap)
+    assert env.episode.seed == 11 and env.world.carrying
+    for key in ("depth", "points", "agent_pos"):  # the observation of that moment, rendered again
+        np.testing.assert_array_equal(restored[key], at_snap[key])
+    again_obs, again_signals = _run(env, after)
+    assert again_signals == first_signals
+    np.testing.assert_array_equal(again_obs["pixels"]["rgb"], first_obs["pixels"]["rgb"])
+    for key in ("depth", "points", "agent_pos"):
+        np.testing.assert_array_equal(again_obs[key], first_obs[key])
+    np.testing.assert_array_equal(env.world.ball_position, first_ball)
+    env.close()

@@ -117,3 +117,11 @@ def test_config_errors_are_clear():
         CameraSpec(fovy_deg=200)
     with pytest.raises(RuntimeError, match="load"):
         MobileVLAWorld().step([0, 0, 0, 0])
+
+
+def test_snapshot_of_another_layout_is_refused(world):
+    world.load(wall_layout(with_ball=True))
+    snap = world.step([0.5, 0.0, 0.0, 0]) and world.snapshot()
+    world.load(wall_layout())
+    with pytest.raises(ValueError, match="does not fit the loaded layout"):
+        world.restore(snap)
