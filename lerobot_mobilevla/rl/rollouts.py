@@ -4,8 +4,8 @@ Design (short horizon, one decision per group member):
 
 1. A start = a seeded episode of `MobileVLAEnv` (`suite`, `task`) advanced along the scripted expert's own
    trajectory to a step k drawn uniformly from the expert's episode (so starts cover the whole task, the
-   states right before the expert stops included). The expert runs once per start; its first k commands
-   are kept to restore that state exactly (the world is deterministic).
+   states right before the expert stops included). The expert runs once per start; the env's snapshot at
+   step k restores that state exactly (`MobileVLAEnv.snapshot` / `restore`: no replay).
 2. The policy sees the start's observation (RGB, depth, points, state, instruction) through the
    checkpoint's preprocessor and samples N completions in ONE `generate` call (`grpo.generate_groups`).
 3. Each completion is parsed with the CoT contract (an unparsable one gives stop, as on the robot), the
@@ -32,13 +32,16 @@ import numpy as np
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.rewards import format_reward
 
+from lerobot_mobilevla.envs.gym_env import EnvSnapshot
+
 from .grpo import GRPOConfig, Groups, PromptBatch, generate_groups
 from .policy_bridge import observation_prompt_batch
 
 
 @dataclass
 class OnlineSettings:
-    """The online mode's world: `suite` "quard" (with a QUARD `task`) or "vln"; seconds = steps / fps."""
+    """The online mode's world: `suite` "quard" (with `task`: a QUARD task, several comma-separated, or "all"
+    for the six, taken in turn start by start) or "vln"; seconds = steps / fps."""
 
     suite: str = "quard"
     task: str = "go_to"
@@ -49,19 +52,36 @@ class OnlineSettings:
     def __post_init__(self) -> None:
         if self.hold_steps < 1:
             raise ValueError(f"online hold_steps={self.hold_steps}: expected >= 1")
+        if not self.tasks:  # also validates the task names
+            raise ValueError(f"online task={self.task!r}: expected a QUARD task, a comma-separated list or 'all'")
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        """The tasks the starts cycle through (("vln",) for the VLN suite)."""
+        from lerobot_mobilevla.envs.quard import QUARD_TASKS, check_task
+
+        if self.suite == "vln":
+            return ("vln",)
+        if self.task == "all":
+            return QUARD_TASKS
+        return tuple(check_task(t.strip()) for t in self.task.split(","))
 
 
 @dataclass
 class Start:
-    """A restorable start state: the episode seed and the expert commands that lead to it."""
+    """A restorable start state: the episode's snapshot at the expert's step `step`."""
 
-    seed: int
-    commands: list[np.ndarray] = field(repr=False)
+    snapshot: EnvSnapshot = field(repr=False)
     instruction: str = ""
+    task: str = "go_to"
+
+    @property
+    def seed(self) -> int:
+        return self.snapshot.seed
 
     @property
     def step(self) -> int:
-        return len(self.commands)
+        return self.snapshot.steps
 
 
 @dataclass
@@ -85,33 +105,37 @@ class RolloutWorld:
         size = settings.image_size or (int(rgb.shape[-1]) if rgb is not None else 128)
         points = features.get(policy.config.points_key)
         self.use_points = points is not None
-        self.env = MobileVLAEnv(suite=settings.suite, task=settings.task, image_size=size,
-                                num_points=int(points.shape[0]) if points is not None else 256, fps=int(policy.config.control_fps))
+        num_points = int(points.shape[0]) if points is not None else 256
+        self.envs = {task: MobileVLAEnv(suite=settings.suite, task=task if settings.suite == "quard" else "go_to", image_size=size,
+                                        num_points=num_points, fps=int(policy.config.control_fps))
+                     for task in settings.tasks}
+        self.env = self.envs[settings.tasks[0]]  # the env of the latest start made or restored
         self.rng = np.random.default_rng(settings.seed)
 
     # ------------------------------------------------------------------------------------------ starts
-    def make_start(self, seed: int) -> tuple[Start, dict]:
-        """Run the expert on episode `seed`, pick a step k uniformly. -> (start, the observation at k)."""
+    def make_start(self, seed: int, task: str | None = None) -> tuple[Start, dict]:
+        """Run the expert on episode `seed` of `task` (default: the first), pick a step k uniformly.
+        -> (start, the observation at k)."""
         from lerobot_mobilevla.envs import ScriptedExpert
 
+        task = task or self.settings.tasks[0]
+        self.env = self.envs[task]
         obs, _ = self.env.reset(seed=seed)
         expert = ScriptedExpert(self.env.episode, self.env.world)
-        observations, commands = [obs], []
+        observations, snapshots = [obs], [self.env.snapshot()]
         while True:
-            command = np.asarray(expert.act(), dtype=np.float32)
-            obs, _, terminated, truncated, _ = self.env.step(command)
-            commands.append(command)
+            obs, _, terminated, truncated, _ = self.env.step(np.asarray(expert.act(), dtype=np.float32))
             if terminated or truncated:
                 break
             observations.append(obs)
+            snapshots.append(self.env.snapshot())
         k = int(self.rng.integers(0, len(observations)))
-        return Start(seed, commands[:k], self.env.episode.instruction), observations[k]
+        return Start(snapshots[k], self.env.episode.instruction, task), observations[k]
 
     def restore(self, start: Start) -> None:
-        """Put the env back in the state of `start` (reset with its seed, replay its commands)."""
-        self.env.reset(seed=start.seed)
-        for command in start.commands:
-            self.env.step(command)
+        """Put the env back in the state of `start` (its snapshot; the scene is rebuilt only for a new seed)."""
+        self.env = self.envs[start.task]
+        self.env.restore(start.snapshot)
 
     def prompt_batch(self, starts: list[Start], observations: list[dict]) -> PromptBatch:
         """B env observations -> the policy's preprocessed inputs -> `PromptBatch` with a `start` column."""
@@ -132,10 +156,12 @@ class RolloutWorld:
         return observation_prompt_batch(self.policy, self.preprocessor(batch), {"start": starts})
 
     def start_source(self, samples_per_step: int, first_start: int = 0) -> Iterator[PromptBatch]:
-        """Endless `PromptBatch`es of `samples_per_step` fresh starts (episode seeds seed + i, i >= first_start)."""
+        """Endless `PromptBatch`es of `samples_per_step` fresh starts: start i (i >= first_start) is episode
+        seed + i of task i mod the number of tasks."""
+        tasks = self.settings.tasks
         i = first_start
         while True:
-            pairs = [self.make_start(self.settings.seed + i + j) for j in range(samples_per_step)]
+            pairs = [self.make_start(self.settings.seed + i + j, tasks[(i + j) % len(tasks)]) for j in range(samples_per_step)]
             i += samples_per_step
             yield self.prompt_batch([p[0] for p in pairs], [p[1] for p in pairs])
 
@@ -166,7 +192,8 @@ class RolloutWorld:
         return groups._replace(reward_columns=columns)
 
     def close(self) -> None:
-        self.env.close()
+        for env in self.envs.values():
+            env.close()
 
 
 def success_reward(prompts, completions, success, **_) -> list[float]:

@@ -15,7 +15,7 @@
   online: "success", "progress", "format" (default all).
 - `reward_weights`: `{name: weight}` (default 1 each).
 - `lora`: `{"r", "alpha", "dropout", "target_modules"}` of the NEW adapter (default r=16, alpha=32, 0.05).
-- `online`: `rollouts.OnlineSettings` fields (`suite`, `task`, `hold_steps`, `seed`).
+- `online`: `rollouts.OnlineSettings` fields (`suite`, `task`: a QUARD task, a comma-separated list or "all", `hold_steps`, `seed`).
 - `device`: where to train (default: the checkpoint's).
 
 Outputs in `--output-dir`: `pretrained_model/` (loadable by `lerobot-eval --policy.path` and

@@ -81,3 +81,23 @@ def test_stage_cli_online_mode_runs_and_saves(sft_checkpoint, tmp_path):
     summary = json.loads((out / "grpo_summary.json").read_text())
     assert summary["mode"] == "online" and summary["rewards_enabled"] == ["progress", "format"]
     assert (out / "pretrained_model" / "model.safetensors").is_file()
+
+
+def test_starts_take_the_tasks_in_turn_and_restore_their_own_scene(sft_checkpoint):
+    from lerobot_mobilevla.rl.policy_bridge import load_for_grpo
+
+    with pytest.raises(ValueError, match="valid tasks"):
+        OnlineSettings(task="go_to,swim")
+    policy, pre, _ = load_for_grpo(sft_checkpoint)
+    w = RolloutWorld(policy, pre, OnlineSettings(task="go_to,crawl", hold_steps=3, seed=3))
+    try:
+        starts = next(w.start_source(3)).reward_columns["start"]
+        assert [s.task for s in starts] == ["go_to", "crawl", "go_to"]
+        assert starts[1].instruction.startswith("crawl under the bar")
+        forward = cot.format_completion("", 0.6, 0.0, 0.2, "move")
+        first = w.rollout(starts[0], forward)
+        w.rollout(starts[1], forward)  # the other task's env and scene in between
+        assert w.rollout(starts[0], forward) == first
+        assert w.env is w.envs["go_to"] and w.env.episode.seed == starts[0].seed
+    finally:
+        w.close()
