@@ -139,20 +139,8 @@ class RolloutWorld:
 
     def prompt_batch(self, starts: list[Start], observations: list[dict]) -> PromptBatch:
         """B env observations -> the policy's preprocessed inputs -> `PromptBatch` with a `start` column."""
-        from lerobot.envs.utils import preprocess_observation
-
-        from lerobot_mobilevla.envs.configs import MobileVLADepthProcessorStep
-
-        stacked = {
-            "pixels": {"rgb": np.stack([o["pixels"]["rgb"] for o in observations])},
-            "depth": np.stack([o["depth"] for o in observations]).astype(np.float32),
-            "agent_pos": np.stack([o["agent_pos"] for o in observations]).astype(np.float32),
-        }
-        if self.use_points:
-            stacked["points"] = np.stack([o["points"] for o in observations]).astype(np.float32)
-        batch = preprocess_observation(stacked)
-        batch = MobileVLADepthProcessorStep(unit=self.policy.config.depth_unit).observation(batch)
-        batch["task"] = [s.instruction for s in starts]
+        batch = env_observations_to_batch(observations, [s.instruction for s in starts], self.policy.config.depth_unit,
+                                          self.use_points)
         return observation_prompt_batch(self.policy, self.preprocessor(batch), {"start": starts})
 
     def start_source(self, samples_per_step: int, first_start: int = 0) -> Iterator[PromptBatch]:
@@ -194,6 +182,25 @@ class RolloutWorld:
     def close(self) -> None:
         for env in self.envs.values():
             env.close()
+
+
+def env_observations_to_batch(observations: list[dict], instructions: list[str], depth_unit: str, use_points: bool) -> dict:
+    """B `MobileVLAEnv` observations + instructions -> the batch `lerobot-eval` would hand the policy's
+    preprocessor (LeRobot's `preprocess_observation`, then our env processor's depth step)."""
+    from lerobot.envs.utils import preprocess_observation
+
+    from lerobot_mobilevla.envs.configs import MobileVLADepthProcessorStep
+
+    stacked = {
+        "pixels": {"rgb": np.stack([o["pixels"]["rgb"] for o in observations])},
+        "depth": np.stack([o["depth"] for o in observations]).astype(np.float32),
+        "agent_pos": np.stack([o["agent_pos"] for o in observations]).astype(np.float32),
+    }
+    if use_points:
+        stacked["points"] = np.stack([o["points"] for o in observations]).astype(np.float32)
+    batch = MobileVLADepthProcessorStep(unit=depth_unit).observation(preprocess_observation(stacked))
+    batch["task"] = list(instructions)
+    return batch
 
 
 def success_reward(prompts, completions, success, **_) -> list[float]:

@@ -1,0 +1,80 @@
+"""Trace a mobilevla_r1 checkpoint through held-out episodes of our MuJoCo world, step by step.
+
+    MUJOCO_GL=egl python scripts/trace_episode.py --policy-path outputs/tiny_results/sft/step/checkpoints/last/pretrained_model \\
+        --task go_to --seeds 10000,10001,10002 [--every 10] [--n-action-steps 5] [--image-size 64]
+
+For each seed: the instruction, then every `--every` control steps the distance from the body to the
+episode's goal (m), the command executed `[vx m/s, vy m/s, wz rad/s, action_id]` and the reasoning the
+policy wrote for it; at the end the closest and the final distance, whether it called `stop`, and the
+task's success. The observations reach the policy as in `lerobot-eval` (LeRobot's preprocess, our env
+processor, the checkpoint's own pre/post-processors). Use it to see why an evaluation fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="\n".join(__doc__.splitlines()[2:]))
+    p.add_argument("--policy-path", type=Path, required=True, help="a mobilevla_r1 pretrained_model directory")
+    p.add_argument("--task", default="go_to", help="a QUARD task, or 'vln'")
+    p.add_argument("--seeds", default="10000", help="comma-separated episode seeds (eval.py uses 10000..)")
+    p.add_argument("--every", type=int, default=10, help="print every N control steps (and the last)")
+    p.add_argument("--n-action-steps", type=int, default=5, help="control steps a decision is held (eval.py's default 5)")
+    p.add_argument("--image-size", type=int, default=None, help="env image size (default: the checkpoint's RGB size)")
+    args = p.parse_args()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_mobilevla.envs import MobileVLAEnv
+    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+    from lerobot_mobilevla.rl.rollouts import env_observations_to_batch
+
+    if not (args.policy_path / "config.json").is_file():
+        raise SystemExit(f"--policy-path={args.policy_path}: not a pretrained_model directory (no config.json)")
+    policy = MobileVLAR1Policy.from_pretrained(args.policy_path)
+    policy.eval()
+    policy.config.n_action_steps = args.n_action_steps
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.policy_path))
+    features = policy.config.input_features
+    size = args.image_size or int(features[policy.config.resolved_rgb_key].shape[-1])
+    points = features.get(policy.config.points_key)
+    suite = "vln" if args.task == "vln" else "quard"
+    env = MobileVLAEnv(suite=suite, task=args.task if suite == "quard" else "go_to", image_size=size,
+                       num_points=int(points.shape[0]) if points is not None else 256, fps=int(policy.config.control_fps))
+    try:
+        for seed in (int(s) for s in args.seeds.split(",")):
+            obs, _ = env.reset(seed=seed)
+            policy.reset()
+            episode = env.episode
+            print(f"\nseed {seed}: {episode.instruction!r}; start {np.round(env.world.pose, 2).tolist()}, "
+                  f"goal {np.round(episode.goal_xy, 2).tolist()}")
+            closest, step = float("inf"), 0
+            while True:
+                batch = env_observations_to_batch([obs], [episode.instruction], policy.config.depth_unit, points is not None)
+                with torch.no_grad():
+                    command = post(policy.select_action(pre(batch)))[0].numpy()
+                obs, _, terminated, truncated, info = env.step(command)
+                distance = float(np.linalg.norm(env.world.pose[:2] - episode.goal_xy))
+                closest = min(closest, distance)
+                if step % args.every == 0 or terminated or truncated:
+                    print(f"  step {step:3d}  d={distance:5.2f} m  command={[round(float(x), 2) for x in command]}  "
+                          f"{policy.last_reasoning[0] if policy.last_reasoning else ''}")
+                step += 1
+                if terminated or truncated:
+                    break
+            print(f"  end after {step} steps: closest {closest:.2f} m, final {distance:.2f} m, "
+                  f"called stop: {terminated}, success: {bool(info['is_success'])}")
+    finally:
+        env.close()
+
+
+if __name__ == "__main__":
+    main()
