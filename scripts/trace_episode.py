@@ -33,9 +33,8 @@ def main() -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_mobilevla.envs import MobileVLAEnv
     from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
-    from lerobot_mobilevla.rl.rollouts import env_observations_to_batch
+    from lerobot_mobilevla.rl.rollouts import env_for_policy, env_observations_to_batch
 
     if not (args.policy_path / "config.json").is_file():
         raise SystemExit(f"--policy-path={args.policy_path}: not a pretrained_model directory (no config.json)")
@@ -43,12 +42,8 @@ def main() -> None:
     policy.eval()
     policy.config.n_action_steps = args.n_action_steps
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.policy_path))
-    features = policy.config.input_features
-    size = args.image_size or int(features[policy.config.resolved_rgb_key].shape[-1])
-    points = features.get(policy.config.points_key)
-    suite = "vln" if args.task == "vln" else "quard"
-    env = MobileVLAEnv(suite=suite, task=args.task if suite == "quard" else "go_to", image_size=size,
-                       num_points=int(points.shape[0]) if points is not None else 256, fps=int(policy.config.control_fps))
+    use_points = policy.config.has_points_input
+    env = env_for_policy(policy.config, "vln" if args.task == "vln" else "quard", args.task, args.image_size)
     try:
         for seed in (int(s) for s in args.seeds.split(",")):
             obs, _ = env.reset(seed=seed)
@@ -58,7 +53,7 @@ def main() -> None:
                   f"goal {np.round(episode.goal_xy, 2).tolist()}")
             closest, step = float("inf"), 0
             while True:
-                batch = env_observations_to_batch([obs], [episode.instruction], policy.config.depth_unit, points is not None)
+                batch = env_observations_to_batch([obs], [episode.instruction], policy.config.depth_unit, use_points)
                 with torch.no_grad():
                     command = post(policy.select_action(pre(batch)))[0].numpy()
                 obs, _, terminated, truncated, info = env.step(command)

@@ -10,7 +10,8 @@ Action: `[vx m/s, vy m/s, wz rad/s, action_id]`; action `stop` ends the episode 
 time limit truncates it. `info["is_success"]` is the task's success at the end of an episode and False
 before; VLN episodes also report `info["vln_metrics"]` (NE, OS, SR, SPL, nDTW, SDTW) at the end.
 `snapshot()` / `restore(snapshot)` save and put back the exact state of an episode (no replay), for
-search and online RL from many starts. With `episode_log` set, each finished episode that was reset with an explicit seed appends one JSON line
+search and online RL from many starts. With `episode_log` set, each finished episode that was reset with an
+explicit seed appends one JSON line
 (`episode_record`) to that file, so the per-episode results survive `lerobot-eval`, which keeps only success.
 """
 
@@ -160,8 +161,8 @@ class MobileVLAEnv(gym.Env):
         """The current episode's state, for `restore` (also after episodes of other seeds ran)."""
         if self.episode is None:
             raise RuntimeError("call reset() before snapshot()")
-        return EnvSnapshot(int(self.episode.seed), self.world.snapshot(), self._steps, self._crossed,
-                           tuple(p.copy() for p in self._path))
+        # the path's points are never changed in place: the snapshot can share them
+        return EnvSnapshot(int(self.episode.seed), self.world.snapshot(), self._steps, self._crossed, tuple(self._path))
 
     def restore(self, snapshot: EnvSnapshot) -> dict:
         """Go back to `snapshot` (resetting to its seed's scene first when another episode is loaded).
@@ -170,7 +171,7 @@ class MobileVLAEnv(gym.Env):
             self.reset(seed=snapshot.seed)
         obs = self.world.restore(snapshot.world)
         self._steps, self._crossed = snapshot.steps, snapshot.crossed
-        self._path = [p.copy() for p in snapshot.path]
+        self._path = list(snapshot.path)
         return self._obs(obs)
 
     def render(self):

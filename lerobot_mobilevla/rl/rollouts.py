@@ -25,17 +25,18 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.rewards import format_reward
 
-from lerobot_mobilevla.envs.gym_env import EnvSnapshot
-
 from .grpo import GRPOConfig, Groups, PromptBatch, generate_groups
 from .policy_bridge import observation_prompt_batch
+
+if TYPE_CHECKING:  # the envs (MuJoCo) load only when a RolloutWorld is made
+    from lerobot_mobilevla.envs.gym_env import EnvSnapshot, MobileVLAEnv
 
 
 @dataclass
@@ -97,18 +98,9 @@ class RolloutWorld:
     """The env, the starts and the rollouts of the online mode for one policy."""
 
     def __init__(self, policy: Any, preprocessor: Any, settings: OnlineSettings) -> None:
-        from lerobot_mobilevla.envs import MobileVLAEnv
-
         self.policy, self.preprocessor, self.settings = policy, preprocessor, settings
-        features = policy.config.input_features or {}
-        rgb = features.get(policy.config.resolved_rgb_key)
-        size = settings.image_size or (int(rgb.shape[-1]) if rgb is not None else 128)
-        points = features.get(policy.config.points_key)
-        self.use_points = points is not None
-        num_points = int(points.shape[0]) if points is not None else 256
-        self.envs = {task: MobileVLAEnv(suite=settings.suite, task=task if settings.suite == "quard" else "go_to", image_size=size,
-                                        num_points=num_points, fps=int(policy.config.control_fps))
-                     for task in settings.tasks}
+        self.use_points = policy.config.has_points_input
+        self.envs = {task: env_for_policy(policy.config, settings.suite, task, settings.image_size) for task in settings.tasks}
         self.env = self.envs[settings.tasks[0]]  # the env of the latest start made or restored
         self.rng = np.random.default_rng(settings.seed)
 
@@ -182,6 +174,18 @@ class RolloutWorld:
     def close(self) -> None:
         for env in self.envs.values():
             env.close()
+
+
+def env_for_policy(config: Any, suite: str, task: str, image_size: int | None = None) -> MobileVLAEnv:
+    """A `MobileVLAEnv` of `suite` / `task` ("vln" for the VLN suite) that renders what the policy with
+    `config` reads: its RGB size (unless `image_size`), its point count, its control rate."""
+    from lerobot_mobilevla.envs import MobileVLAEnv
+
+    features = config.input_features or {}
+    rgb = features.get(config.resolved_rgb_key)
+    points = features.get(config.points_key)
+    return MobileVLAEnv(suite=suite, task=task, image_size=image_size or (int(rgb.shape[-1]) if rgb is not None else 128),
+                        num_points=int(points.shape[0]) if points is not None else 256, fps=int(config.control_fps))
 
 
 def env_observations_to_batch(observations: list[dict], instructions: list[str], depth_unit: str, use_points: bool) -> dict:
