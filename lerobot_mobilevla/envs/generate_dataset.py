@@ -9,7 +9,9 @@ re-running with the same arguments (or more episodes) skips what is saved and ne
 CoT rows (step / episode / nav) are kept per episode under `meta/mobilevla_cot/` and written into the
 language columns with `write_cot_rows` at the end of every run.
 Features: RGB video, depth video ((H, W, 1) float32 metres, `is_depth_map` and the intrinsics in its
-info), points, state, action (CONTRACTS.md sections 2-3), task. fps 10.
+info), points, state, action (CONTRACTS.md sections 2-3), task, and the expert's privileged goal geometry
+`expert.goal` = [distance (m), bearing (rad, + = left)] (a training target only, never a policy input).
+fps 10.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 from pathlib import Path
 
 import numpy as np
@@ -28,11 +31,13 @@ from lerobot_mobilevla.data.video import ONE_FILE_PER_EPISODE_MB
 from .cot_text import CoTRecorder
 from .gym_env import MobileVLAEnv
 from .quard import QUARD_TASKS
-from .rollout import expert_rollout
+from .rollout import StepRecord, expert_rollout
 from .world import STATE_NAMES
 
 ALL_TASKS = (*QUARD_TASKS, "vln")
 ACTION_NAMES = ["x.vel", "y.vel", "theta.vel", "action_id"]
+GOAL_KEY = "expert.goal"
+GOAL_NAMES = ["goal_distance_m", "goal_bearing_rad"]
 GENERATOR_META = "meta/mobilevla_generator.json"
 COT_DIR = "meta/mobilevla_cot"
 
@@ -61,6 +66,7 @@ def dataset_features(env: MobileVLAEnv, use_depth: bool = True, use_points: bool
         "observation.points": {"dtype": "float32", "shape": (env.config.num_points, 3), "names": None},
         "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
         "action": {"dtype": "float32", "shape": (4,), "names": ACTION_NAMES},
+        GOAL_KEY: {"dtype": "float32", "shape": (len(GOAL_NAMES),), "names": GOAL_NAMES},
     }
     if not use_depth:
         del features["observation.images.depth"]
@@ -72,6 +78,20 @@ def dataset_features(env: MobileVLAEnv, use_depth: bool = True, use_points: bool
 def jobs(tasks: list[str], episodes: int, seed: int) -> list[tuple[str, int]]:
     """(task, episode seed) in dataset order: interleaved, so more episodes only appends."""
     return [(task, seed + k) for k in range(episodes) for task in tasks]
+
+
+def expert_frame(rec: StepRecord, task: str) -> dict:
+    """One dataset frame of an expert step (all of `dataset_features`' keys; drop the unused ones)."""
+    obs = rec.observation
+    return {
+        "observation.images.rgb": obs["pixels"]["rgb"],
+        "observation.images.depth": obs["depth"],
+        "observation.points": obs["points"],
+        "observation.state": obs["agent_pos"],
+        "action": rec.action,
+        GOAL_KEY: np.array([rec.facts["goal_distance"], math.radians(rec.facts["goal_bearing_deg"])], dtype=np.float32),
+        "task": task,
+    }
 
 
 def _check_resume(root: Path, settings: dict) -> None:
@@ -123,16 +143,7 @@ def generate(
             if recorder is None:  # the env has reset: its episode is this job's
                 assert env.episode is not None
                 recorder = CoTRecorder(env.episode, fps, cot_rng)
-            obs = rec.observation
-            frame = {
-                "observation.images.rgb": obs["pixels"]["rgb"],
-                "observation.images.depth": obs["depth"],
-                "observation.points": obs["points"],
-                "observation.state": obs["agent_pos"],
-                "action": rec.action,
-                "task": env.task_description,
-                **{k: None for k in language_keys},
-            }
+            frame = {**expert_frame(rec, env.task_description), **{k: None for k in language_keys}}
             dataset.add_frame({k: v for k, v in frame.items() if k in features or k == "task" or k in language_keys})
             recorder.add_step(n, rec.facts, rec.action)
             n += 1

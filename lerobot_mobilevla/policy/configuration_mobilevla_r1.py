@@ -34,6 +34,9 @@ class MobileVLAR1Config(PreTrainedConfig):
     tokenizer_name_or_path: str | None = None
     # Past RGB frames given to the model (NaVILA uses 8; the tiny preset 1). Frames are 1/fps apart.
     num_frames: int = 1
+    # RGB tokens per frame (a perfect square; the patch grid is average-pooled to it): None = the preset's
+    # (tiny: 4 of its 4x4 grid). Applied when the network is resolved from `preset`; a checkpoint keeps its own.
+    tokens_per_image: int | None = None
     # Load the real pretrained components named by the preset when training from scratch (needs network).
     init_from_pretrained_components: bool = False
 
@@ -67,6 +70,11 @@ class MobileVLAR1Config(PreTrainedConfig):
     # answer built from their `action` with an empty think.
     recipe: str = "mobilevla_cot"
     max_target_tokens: int = 160
+    # Auxiliary goal-geometry loss (ours, not the paper's): a small head on the LLM's last prompt state
+    # regresses the expert's goal distance and bearing (`goal_key`, [m, rad], written by our MuJoCo
+    # generator); the loss is CE + goal_loss_weight * MSE. 0 = off (no head; any dataset trains).
+    goal_loss_weight: float = 0.0
+    goal_key: str = "expert.goal"
 
     # --- Decoding and control ---------------------------------------------------------------------
     max_new_tokens: int = 160
@@ -122,11 +130,20 @@ class MobileVLAR1Config(PreTrainedConfig):
             raise ValueError(f"--policy.n_action_steps={self.n_action_steps}: expected at least 1")
         if "stop" not in self.actions:
             raise ValueError(f"--policy.actions={self.actions}: the vocabulary must contain 'stop' (the safe command)")
+        if self.goal_loss_weight < 0:
+            raise ValueError(f"--policy.goal_loss_weight={self.goal_loss_weight}: expected >= 0 (0 = off)")
         if self.model is None:
-            from lerobot_mobilevla.model.config import paper, tiny
+            from lerobot_mobilevla.model.config import MobileVLAModelConfig, paper, tiny
 
-            preset = {"tiny": tiny, "paper": paper}[self.preset]()
-            self.model = preset.to_dict()
+            preset = {"tiny": tiny, "paper": paper}[self.preset]().to_dict()
+            if self.tokens_per_image is not None:
+                preset = MobileVLAModelConfig.from_dict({**preset, "tokens_per_image": self.tokens_per_image}).to_dict()
+            self.model = preset
+        elif self.tokens_per_image is not None and self.model.get("tokens_per_image") != self.tokens_per_image:
+            raise ValueError(
+                f"--policy.tokens_per_image={self.tokens_per_image} differs from the network's "
+                f"tokens_per_image={self.model.get('tokens_per_image')} (fixed by the checkpoint or --policy.model)"
+            )
         if self.use_lora is None:
             self.use_lora = self.preset == "paper"
 

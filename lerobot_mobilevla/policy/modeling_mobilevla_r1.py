@@ -22,6 +22,7 @@ from torch import Tensor
 
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.data.cot_targets import CoTTargets
+from lerobot_mobilevla.data.frame_column import FrameColumn
 from lerobot_mobilevla.model.config import MobileVLAModelConfig
 from lerobot_mobilevla.model.lora import apply_lora
 from lerobot_mobilevla.model.vla import MobileVLAModel
@@ -30,6 +31,13 @@ from .configuration_mobilevla_r1 import MobileVLAR1Config
 
 IGNORE_INDEX = -100
 TOKENIZER_FILE = "tokenizer.json"
+GOAL_DISTANCE_SCALE_M = 5.0  # goal distances are regressed in units of 5 m (QUARD goals lie 2.5-6 m away)
+
+
+def goal_regression_target(goal: Tensor) -> Tensor:
+    """`(B, 2)` [distance m, bearing rad] -> `(B, 3)` [distance / 5 m, sin bearing, cos bearing] (no wrap jump)."""
+    distance, bearing = goal[:, 0], goal[:, 1]
+    return torch.stack([distance / GOAL_DISTANCE_SCALE_M, torch.sin(bearing), torch.cos(bearing)], dim=1)
 
 
 def _intrinsics_from_meta(dataset_meta: Any, depth_key: str | None) -> tuple[dict | None, list[float] | None]:
@@ -70,10 +78,18 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             apply_lora(self.model, {"enabled": True, "r": config.lora_r, "alpha": config.lora_alpha,
                                     "dropout": config.lora_dropout, "target_modules": tuple(config.lora_target_modules)})
         self.tokenizer = self._load_tokenizer(config.tokenizer_name_or_path)
+        # Auxiliary goal head: LLM last prompt state (B, D) -> goal_regression_target (B, 3); training only.
+        width = self.model.llm.config.hidden_size
+        self.goal_head = (
+            torch.nn.Sequential(torch.nn.Linear(width, width), torch.nn.GELU(), torch.nn.Linear(width, 3))
+            if config.goal_loss_weight > 0 else None
+        )
         self.use_depth = config.resolved_depth_key is not None
         self.use_points = config.has_points_input or self.use_depth
         # CoT targets of the training dataset, looked up by frame index (None outside training).
         self.cot_targets = CoTTargets.from_dataset_meta(dataset_meta, config.recipe) if dataset_meta is not None else None
+        # The goal loss's targets, by frame index (the processor drops non-observation columns).
+        self.goal_targets = FrameColumn.from_dataset_meta(dataset_meta, config.goal_key) if self.goal_head is not None else None
         self.last_reasoning: list[str] = []
         self.last_decisions: list[cot.ParsedCommand] = []
         self.reset()
@@ -208,7 +224,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
 
     # -------------------------------------------------------------------------------------- training
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        """Masked next-token CE on the target completion. -> (loss, logs)."""
+        """Masked next-token CE on the target completion (+ the weighted goal loss when on). -> (loss, logs)."""
         inputs = self.model_inputs(batch)
         b = inputs["pixel_values"].shape[0]
         tasks = self._tasks(batch, b)
@@ -225,8 +241,34 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             ids[i, : len(p) + len(t)] = torch.tensor(p + t)
             labels[i, len(p) : len(p) + len(t)] = torch.tensor(t)
             mask[i, : len(p) + len(t)] = 1
-        out = self.model(input_ids=ids.to(device), attention_mask=mask.to(device), labels=labels.to(device), **inputs)
-        return out.loss, {"loss": float(out.loss.detach()), "target_tokens": float((labels != IGNORE_INDEX).sum()) / b}
+        out = self.model(input_ids=ids.to(device), attention_mask=mask.to(device), labels=labels.to(device),
+                         output_hidden_states=self.goal_head is not None, **inputs)
+        logs = {"ce_loss": float(out.loss.detach()), "target_tokens": float((labels != IGNORE_INDEX).sum()) / b}
+        loss = out.loss
+        if self.goal_head is not None:
+            last_prompt = torch.tensor([len(p) - 1 for p, _ in rows], device=device)
+            goal_loss = self.goal_loss(out.hidden_states[-1][torch.arange(b, device=device), last_prompt], batch)
+            loss = loss + self.config.goal_loss_weight * goal_loss
+            logs["goal_loss"] = float(goal_loss.detach())
+        logs["loss"] = float(loss.detach())
+        return loss, logs
+
+    def goal_loss(self, prompt_state: Tensor, batch: dict[str, Any]) -> Tensor:
+        """MSE between the goal head on `prompt_state (B, D)` and the frames' goal (B, 2) [m, rad]: `batch[goal_key]`
+        when given, else the training dataset's column looked up by `batch["index"]`."""
+        goal = batch.get(self.config.goal_key)
+        if goal is None and self.goal_targets is not None and isinstance(batch.get("index"), Tensor):
+            goal = self.goal_targets.lookup(batch["index"])
+        if not isinstance(goal, Tensor) or goal.dim() != 2 or goal.shape[1] != 2:
+            got = tuple(goal.shape) if isinstance(goal, Tensor) else ("missing" if goal is None else type(goal).__name__)
+            raise ValueError(
+                f"--policy.goal_loss_weight={self.config.goal_loss_weight} needs batch['{self.config.goal_key}'] as (B, 2) "
+                f"[goal distance m, bearing rad] or a training dataset with that column (our MuJoCo generator writes it), got {got}; set --policy.goal_loss_weight=0 "
+                "for datasets without it"
+            )
+        assert self.goal_head is not None
+        predicted = self.goal_head(prompt_state.float())
+        return F.mse_loss(predicted, goal_regression_target(goal.float().to(predicted.device)))
 
     # ------------------------------------------------------------------------------------- inference
     @torch.no_grad()

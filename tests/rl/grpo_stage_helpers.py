@@ -24,17 +24,14 @@ def write_expert_dataset(root: Path, seeds: tuple[int, ...] = (0, 1), frames: in
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_mobilevla.envs import MobileVLAEnv, expert_rollout
-    from lerobot_mobilevla.envs.generate_dataset import dataset_features
+    from lerobot_mobilevla.envs.generate_dataset import dataset_features, expert_frame
 
     env = MobileVLAEnv(task=task, image_size=IMAGE_SIZE, num_points=NUM_POINTS)
     dataset = LeRobotDataset.create(REPO_ID, fps=10, features=dataset_features(env), root=root, use_videos=True)
     for seed in seeds:
         records = list(expert_rollout(env, seed))
         for rec in records[:frames] + records[-1:]:  # keep the final stop: both labels occur
-            obs = rec.observation
-            dataset.add_frame({"observation.images.rgb": obs["pixels"]["rgb"], "observation.images.depth": obs["depth"],
-                               "observation.points": obs["points"], "observation.state": obs["agent_pos"],
-                               "action": rec.action, "task": env.task_description})
+            dataset.add_frame(expert_frame(rec, env.task_description))
         dataset.save_episode()
     dataset.finalize()
     env.close()
