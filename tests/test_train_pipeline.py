@@ -15,7 +15,8 @@ ROOT = Path(__file__).resolve().parent.parent
 MICRO_PRESET = {
     "name": "micro",
     "data": {"generate": {"task": "go_to,crawl", "episodes": 1, "seed": 0, "image_size": 32}},
-    "policy": {"type": "mobilevla_r1", "preset": "tiny", "device": "cpu"},
+    # the goal loss on: its targets reach the policy through lerobot-train by frame index
+    "policy": {"type": "mobilevla_r1", "preset": "tiny", "device": "cpu", "goal_loss_weight": 0.5},
     "sft": {"batch_size": 2, "log_freq": 1, "phases": [
         {"name": "reasoning", "recipe": "mobilevla_cot_reasoning", "steps": 2},
         {"name": "step", "recipe": "mobilevla_cot_step", "steps": 2},
@@ -47,6 +48,7 @@ def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining(tmp_
     assert step["recipe"] == "mobilevla_cot_step" and step["steps"] == 2
     # phase 2 starts from phase 1's checkpoint (the paper's cold start order)
     assert f"--policy.path={out / 'sft' / 'reasoning' / 'checkpoints' / 'last' / 'pretrained_model'}" in first.stdout
+    assert "goal_loss:" in first.stdout  # lerobot-train's log line carries the auxiliary loss
     grpo = out / "grpo" / "pretrained_model"
     assert (grpo / "config.json").is_file() and (grpo / "model.safetensors").is_file()
     summary = json.loads((out / "grpo" / "grpo_summary.json").read_text())

@@ -75,6 +75,9 @@ class MobileVLAR1Config(PreTrainedConfig):
     # generator); the loss is CE + goal_loss_weight * MSE. 0 = off (no head; any dataset trains).
     goal_loss_weight: float = 0.0
     goal_key: str = "expert.goal"
+    # Which LLM state the head reads (transformers' hidden_states index: -1 = the last layer's output, -2 =
+    # the one before). A state below the top is what the later (reasoning) tokens attend to.
+    goal_head_layer: int = -1
 
     # --- Decoding and control ---------------------------------------------------------------------
     max_new_tokens: int = 160
@@ -143,6 +146,12 @@ class MobileVLAR1Config(PreTrainedConfig):
             raise ValueError(
                 f"--policy.tokens_per_image={self.tokens_per_image} differs from the network's "
                 f"tokens_per_image={self.model.get('tokens_per_image')} (fixed by the checkpoint or --policy.model)"
+            )
+        layers = int(self.model["llm"].get("num_hidden_layers", 0))
+        if not -(layers + 1) <= self.goal_head_layer <= layers:
+            raise ValueError(
+                f"--policy.goal_head_layer={self.goal_head_layer}: the LLM has {layers} layers, so expected "
+                f"{-(layers + 1)}..{layers} (an index into its hidden_states: 0 = embeddings, -1 = the last layer)"
             )
         if self.use_lora is None:
             self.use_lora = self.preset == "paper"

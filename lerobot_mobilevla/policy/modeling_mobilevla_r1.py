@@ -78,7 +78,8 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             apply_lora(self.model, {"enabled": True, "r": config.lora_r, "alpha": config.lora_alpha,
                                     "dropout": config.lora_dropout, "target_modules": tuple(config.lora_target_modules)})
         self.tokenizer = self._load_tokenizer(config.tokenizer_name_or_path)
-        # Auxiliary goal head: LLM last prompt state (B, D) -> goal_regression_target (B, 3); training only.
+        # Auxiliary goal head: the LLM's state (layer goal_head_layer) at the last prompt token (B, D) ->
+        # goal_regression_target (B, 3); training only.
         width = self.model.llm.config.hidden_size
         self.goal_head = (
             torch.nn.Sequential(torch.nn.Linear(width, width), torch.nn.GELU(), torch.nn.Linear(width, 3))
@@ -247,7 +248,8 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         loss = out.loss
         if self.goal_head is not None:
             last_prompt = torch.tensor([len(p) - 1 for p, _ in rows], device=device)
-            goal_loss = self.goal_loss(out.hidden_states[-1][torch.arange(b, device=device), last_prompt], batch)
+            state = out.hidden_states[self.config.goal_head_layer]
+            goal_loss = self.goal_loss(state[torch.arange(b, device=device), last_prompt], batch)
             loss = loss + self.config.goal_loss_weight * goal_loss
             logs["goal_loss"] = float(goal_loss.detach())
         logs["loss"] = float(loss.detach())

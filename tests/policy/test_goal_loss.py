@@ -78,6 +78,28 @@ def test_goal_loss_adds_to_the_ce_and_trains_the_head_and_the_llm():
         policy.forward(batch)
 
 
+def test_goal_head_layer_reads_a_lower_state_and_is_checked():
+    """With layer -2 the goal loss's gradient (weight 2 minus weight 1) is zero on the top layer, not below."""
+    torch.manual_seed(0)
+    cfg = make_config(goal_loss_weight=1.0, goal_head_layer=-2)
+    policy = MobileVLAR1Policy(cfg)
+    pre, _ = make_mobilevla_r1_pre_post_processors(cfg)
+    batch = pre(observation())
+    batch["action"] = torch.tensor([[0.5, 0, 0.2, 0], [0, 0, 0, 1]], dtype=torch.float32)
+    batch["expert.goal"] = torch.tensor([[3.0, 0.4], [1.0, -0.2]])
+    layers = policy.model.llm.model.layers
+    grads = []
+    for weight in (1.0, 2.0):
+        policy.zero_grad()
+        policy.config.goal_loss_weight = weight
+        policy.forward(batch)[0].backward()
+        grads.append([layers[i].mlp.down_proj.weight.grad.clone() for i in (0, -1)])
+    assert torch.allclose(grads[1][1], grads[0][1], atol=1e-7)  # top layer: CE only
+    assert not torch.allclose(grads[1][0], grads[0][0], atol=1e-7)  # first layer: CE + goal loss
+    with pytest.raises(ValueError, match=r"goal_head_layer=9: the LLM has 3 layers, so expected -4..3"):
+        make_config(goal_loss_weight=1.0, goal_head_layer=9)
+
+
 def test_off_by_default_no_head_and_plain_ce():
     policy = MobileVLAR1Policy(make_config())
     assert policy.goal_head is None
