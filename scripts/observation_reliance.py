@@ -1,0 +1,113 @@
+"""Does a mobilevla_r1 checkpoint act on what it sees? Its commands on dataset frames, with real and shuffled observations.
+
+    python scripts/observation_reliance.py --policy-path outputs/tiny_results/sft/step/checkpoints/last/pretrained_model \\
+        --dataset-root outputs/tiny_results/data --repo-id local/tiny_results_sim [--frames 128] [--seed 0] [--json out.json]
+
+Picks `--frames` random frames of the dataset (held-out episodes: generate some with `--seed 10000`), runs the
+policy's greedy decision on each (the command parsed from its own reasoning, as in `lerobot-eval`) and
+compares it with the frame's `action`, first with the frames' own observations, then with the
+observations (RGB, depth, points, state) permuted across the frames, the instructions kept. Printed per
+row: the target-text cross-entropy (when the dataset has CoT rows), the mean |error| of vx, vy (m/s) and
+wz (rad/s), the action-label accuracy, and how often the sign of wz agrees with the dataset's where
+|wz| > 0.2 rad/s; a last row gives the velocity error of the constant dataset-mean command. A command
+that depends on the observations is better with the real ones than with shuffled ones, and better than
+the constant; a policy that steers by the instruction alone is not. With a goal head
+(`--policy.goal_loss_weight`) and an `expert.goal` column, the head's MSE is printed too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+from pathlib import Path
+
+import numpy as np
+import torch
+
+TURNING_WZ = 0.2  # rad/s: frames turning at least this fast count for the wz sign agreement
+
+
+def command_errors(commands: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """`commands`, `truth` (N, 4) [vx, vy, wz, action_id] -> mean |error| per velocity, label accuracy, wz sign agreement."""
+    err = np.abs(commands[:, :3] - truth[:, :3]).mean(axis=0)
+    turning = np.abs(truth[:, 2]) > TURNING_WZ
+    sign = float((np.sign(commands[turning, 2]) == np.sign(truth[turning, 2])).mean()) if turning.any() else float("nan")
+    return {"vx_err": float(err[0]), "vy_err": float(err[1]), "wz_err": float(err[2]),
+            "action_acc": float((np.round(commands[:, 3]) == truth[:, 3]).mean()), "wz_sign_agreement": sign}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="\n".join(__doc__.splitlines()[2:]))
+    p.add_argument("--policy-path", type=Path, required=True, help="a mobilevla_r1 pretrained_model directory")
+    p.add_argument("--dataset-root", type=Path, required=True, help="a LeRobotDataset root with RGB (and depth / points)")
+    p.add_argument("--repo-id", required=True, help="its repo id")
+    p.add_argument("--frames", type=int, default=128, help="random frames to decide on")
+    p.add_argument("--batch-size", type=int, default=32, help="frames per generation batch")
+    p.add_argument("--seed", type=int, default=0, help="picks the frames and the permutation")
+    p.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = p.parse_args()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.collate import lerobot_collate_fn
+    from tqdm import tqdm
+
+    from lerobot_mobilevla import cot
+    from lerobot_mobilevla.data.cot_targets import CoTTargets
+    from lerobot_mobilevla.data.frame_column import FrameColumn
+    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+
+    if not (args.policy_path / "config.json").is_file():
+        raise SystemExit(f"--policy-path={args.policy_path}: not a pretrained_model directory (no config.json)")
+    if not (args.dataset_root / "meta" / "info.json").is_file():
+        raise SystemExit(f"--dataset-root={args.dataset_root}: not a LeRobotDataset (no meta/info.json)")
+    policy = MobileVLAR1Policy.from_pretrained(args.policy_path)
+    policy.eval()
+    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(args.policy_path))
+    meta = LeRobotDatasetMetadata(args.repo_id, root=args.dataset_root)
+    dataset = LeRobotDataset(args.repo_id, root=args.dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    policy.cot_targets = CoTTargets.from_dataset_meta(meta, policy.config.recipe)
+    if policy.goal_head is not None:
+        policy.goal_targets = FrameColumn.from_dataset_meta(meta, policy.config.goal_key)
+    n = min(args.frames, len(dataset))
+    picked = random.Random(args.seed).sample(range(len(dataset)), n)
+    frames = [dataset[i] for i in tqdm(picked, desc="frames", unit="frame")]
+    truth = torch.stack([f["action"] for f in frames]).float().numpy()
+    real = pre(lerobot_collate_fn(frames))
+    permutation = torch.randperm(n, generator=torch.Generator().manual_seed(args.seed + 1))
+    shuffled = {k: (v[permutation] if k.startswith("observation.") and isinstance(v, torch.Tensor) else v) for k, v in real.items()}
+
+    def rows_of(batch: dict, start: int, stop: int) -> dict:
+        return {k: (v[start:stop] if isinstance(v, torch.Tensor | list) else v) for k, v in batch.items()}
+
+    figures = {}
+    for name, batch in (("real observations", real), ("shuffled observations", shuffled)):
+        texts = []
+        for start in tqdm(range(0, n, args.batch_size), desc=name, unit="batch"):
+            texts += policy.generate_completions(rows_of(batch, start, start + args.batch_size))
+        commands = np.stack([cot.parse_completion(t, policy.config.actions, policy.config.limits).as_vector() for t in texts])
+        row = command_errors(commands, truth)
+        with torch.no_grad():
+            _, logs = policy.forward(batch)
+        row["ce_loss"] = logs.get("ce_loss", logs["loss"]) if policy.cot_targets is not None else float("nan")
+        if "goal_loss" in logs:
+            row["goal_mse"] = logs["goal_loss"]
+        figures[name] = row
+    constant = np.tile(truth.mean(axis=0), (n, 1))
+    figures["constant (dataset mean)"] = {k: v for k, v in command_errors(constant, truth).items() if k.endswith("_err")}
+
+    print(f"\n{n} frames of {args.dataset_root}; checkpoint {args.policy_path}")
+    columns = ["ce_loss", "vx_err", "vy_err", "wz_err", "action_acc", "wz_sign_agreement", "goal_mse"]
+    print("| inputs | " + " | ".join(columns) + " |\n|---|" + "---|" * len(columns))
+    for name, row in figures.items():
+        print(f"| {name} | " + " | ".join("-" if c not in row else f"{row[c]:.3f}" for c in columns) + " |")
+    if args.json is not None:
+        args.json.write_text(json.dumps({"frames": n, "figures": figures}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

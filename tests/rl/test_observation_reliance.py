@@ -1,0 +1,44 @@
+"""scripts/observation_reliance.py on a real checkpoint and a real expert dataset: the figures it prints
+are the ones its JSON holds, the constant row is the dataset-mean command's error computed here again."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cli_env import cli_env
+from grpo_stage_helpers import REPO_ID, expert_dataset, sft_checkpoint  # noqa: F401
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "observation_reliance.py"
+
+
+def test_observation_reliance_compares_real_shuffled_and_constant(sft_checkpoint, expert_dataset, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = tmp_path / "figures.json"
+    done = subprocess.run([sys.executable, str(SCRIPT), f"--policy-path={sft_checkpoint}", f"--dataset-root={expert_dataset}",
+                           f"--repo-id={REPO_ID}", "--frames=1000", "--batch-size=16", f"--json={out}"],
+                          capture_output=True, text=True, timeout=240, env=cli_env(tmp_path))
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(out.read_text())
+    dataset = LeRobotDataset(REPO_ID, root=expert_dataset)
+    assert result["frames"] == len(dataset)  # --frames larger than the dataset: all of its frames
+    figures = result["figures"]
+    for name in ("real observations", "shuffled observations"):
+        row = figures[name]
+        assert 0.0 <= row["action_acc"] <= 1.0 and all(np.isfinite(row[k]) for k in ("vx_err", "vy_err", "wz_err"))
+        assert f"| {name} | " in done.stdout and f"{row['wz_err']:.3f}" in done.stdout
+    actions = np.stack([dataset[i]["action"].numpy() for i in range(len(dataset))])
+    expected = np.abs(actions[:, :3] - actions[:, :3].mean(axis=0)).mean(axis=0)
+    constant = figures["constant (dataset mean)"]
+    assert [constant["vx_err"], constant["vy_err"], constant["wz_err"]] == pytest.approx(expected.tolist(), abs=1e-5)
+
+
+def test_observation_reliance_refuses_a_directory_that_is_no_checkpoint(expert_dataset, tmp_path):
+    done = subprocess.run([sys.executable, str(SCRIPT), f"--policy-path={tmp_path}", f"--dataset-root={expert_dataset}",
+                           f"--repo-id={REPO_ID}"], capture_output=True, text=True, timeout=120, env=cli_env(tmp_path))
+    assert done.returncode != 0 and "not a pretrained_model directory (no config.json)" in done.stderr
