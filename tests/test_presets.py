@@ -1,0 +1,40 @@
+"""Every shipped preset in policy_configs/ loads with train.py's loader and its policy section (with each
+SFT phase's own overrides) builds a valid MobileVLAR1Config, so a typo fails here and not an hour into a run."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PRESETS = sorted((ROOT / "policy_configs").glob("*.json"))
+
+
+def _train_module():
+    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_documented_presets_are_shipped():
+    assert {p.name for p in PRESETS} >= {"tiny.json", "tiny_results.json", "tiny_goal.json", "paper.json"}
+
+
+@pytest.mark.parametrize("path", PRESETS, ids=lambda p: p.name)
+def test_preset_loads_and_its_policy_config_is_valid(path):
+    from lerobot_mobilevla.cot import DEFAULT_ACTIONS
+    from lerobot_mobilevla.data.cot_targets import recipe_path
+    from lerobot_mobilevla.policy import MobileVLAR1Config
+
+    preset = _train_module().load_preset(path)
+    assert preset["sft"]["phases"], f"{path.name}: no SFT phase"
+    for phase in preset["sft"]["phases"]:
+        recipe_path(phase["recipe"])  # raises with the packaged recipes listed when unknown
+        flags = {k: v for k, v in {**preset["policy"], **phase.get("policy", {})}.items() if k != "type"}
+        flags["device"] = "cpu"  # the paper preset names cuda; the config itself is what is checked
+        cfg = MobileVLAR1Config(**flags)
+        assert cfg.model["tokens_per_image"] == flags.get("tokens_per_image", cfg.model["tokens_per_image"])
+        assert list(cfg.actions) == list(DEFAULT_ACTIONS)
