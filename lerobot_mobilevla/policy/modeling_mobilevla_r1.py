@@ -91,6 +91,12 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         self.cot_targets = CoTTargets.from_dataset_meta(dataset_meta, config.recipe) if dataset_meta is not None else None
         # The goal loss's targets, by frame index (the processor drops non-observation columns).
         self.goal_targets = FrameColumn.from_dataset_meta(dataset_meta, config.goal_key) if self.goal_head is not None else None
+        if self.goal_head is not None and dataset_meta is not None and self.goal_targets is None:
+            raise ValueError(
+                f"--policy.goal_loss_weight={config.goal_loss_weight} needs the training dataset's '{config.goal_key}' "
+                f"column ([goal distance m, bearing rad], written by lerobot_mobilevla.envs.generate_dataset); "
+                f"{getattr(dataset_meta, 'root', 'the dataset')} has none: set --policy.goal_loss_weight=0"
+            )
         self.last_reasoning: list[str] = []
         self.last_decisions: list[cot.ParsedCommand] = []
         self.reset()

@@ -100,6 +100,15 @@ def test_goal_head_layer_reads_a_lower_state_and_is_checked():
         make_config(goal_loss_weight=1.0, goal_head_layer=9)
 
 
+def test_a_training_dataset_without_the_goal_column_is_refused_at_once(cot_dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata("local/tiny", root=cot_dataset)
+    with pytest.raises(ValueError, match=rf"needs the training dataset's 'expert.goal' column.*{cot_dataset}.*goal_loss_weight=0"):
+        MobileVLAR1Policy(make_config(goal_loss_weight=1.0), dataset_meta=meta)
+    assert MobileVLAR1Policy(make_config(), dataset_meta=meta).goal_head is None  # off: any dataset trains
+
+
 def test_off_by_default_no_head_and_plain_ce():
     policy = MobileVLAR1Policy(make_config())
     assert policy.goal_head is None
