@@ -16,24 +16,14 @@ import time
 
 import numpy as np
 
-from lerobot_mobilevla.envs import QUARD_TASKS, MobileVLAEnv, ScriptedExpert
+from lerobot_mobilevla.envs import QUARD_TASKS, MobileVLAEnv, expert_rollout
 
 
 def expert_start(env: MobileVLAEnv, seed: int) -> tuple[list[np.ndarray], object, dict]:
     """-> (the commands to step k, the snapshot at k, the observation at k), k = 3/4 of the episode."""
-    obs, _ = env.reset(seed=seed)
-    expert = ScriptedExpert(env.episode, env.world)
-    commands, snapshots, observations = [], [env.snapshot()], [obs]
-    while True:
-        command = np.asarray(expert.act(), dtype=np.float32)
-        obs, _, terminated, truncated, _ = env.step(command)
-        commands.append(command)
-        if terminated or truncated:
-            break
-        snapshots.append(env.snapshot())
-        observations.append(obs)
-    k = (3 * len(observations)) // 4
-    return commands[:k], snapshots[k], observations[k]
+    records = list(expert_rollout(env, seed, with_snapshots=True))
+    k = (3 * len(records)) // 4
+    return [r.action for r in records[:k]], records[k].snapshot, records[k].observation
 
 
 def main() -> None:

@@ -108,21 +108,13 @@ class RolloutWorld:
     def make_start(self, seed: int, task: str | None = None) -> tuple[Start, dict]:
         """Run the expert on episode `seed` of `task` (default: the first), pick a step k uniformly.
         -> (start, the observation at k)."""
-        from lerobot_mobilevla.envs import ScriptedExpert
+        from lerobot_mobilevla.envs import expert_rollout
 
         task = task or self.settings.tasks[0]
         self.env = self.envs[task]
-        obs, _ = self.env.reset(seed=seed)
-        expert = ScriptedExpert(self.env.episode, self.env.world)
-        observations, snapshots = [obs], [self.env.snapshot()]
-        while True:
-            obs, _, terminated, truncated, _ = self.env.step(np.asarray(expert.act(), dtype=np.float32))
-            if terminated or truncated:
-                break
-            observations.append(obs)
-            snapshots.append(self.env.snapshot())
-        k = int(self.rng.integers(0, len(observations)))
-        return Start(snapshots[k], self.env.episode.instruction, task), observations[k]
+        records = list(expert_rollout(self.env, seed, with_snapshots=True))
+        k = int(self.rng.integers(0, len(records)))
+        return Start(records[k].snapshot, self.env.episode.instruction, task), records[k].observation
 
     def restore(self, start: Start) -> None:
         """Put the env back in the state of `start` (its snapshot; the scene is rebuilt only for a new seed)."""
