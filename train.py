@@ -219,12 +219,10 @@ def show_decisions(checkpoint: Path, data_root: Path, repo_id: str, count: int =
     """Reload the checkpoint offline and print a few decisions on dataset frames."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint
 
-    policy = MobileVLAR1Policy.from_pretrained(checkpoint)
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    policy, pre, post = load_checkpoint(checkpoint)
     dataset = LeRobotDataset(repo_id, root=data_root)
     starts = dataset.meta.episodes["dataset_from_index"]
     for i in range(min(count, len(starts))):

@@ -52,22 +52,21 @@ def main() -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-    from lerobot.policies.factory import make_pre_post_processors
     from lerobot.utils.collate import lerobot_collate_fn
     from tqdm import tqdm
 
     from lerobot_mobilevla import cot
     from lerobot_mobilevla.data.cot_targets import CoTTargets
     from lerobot_mobilevla.data.frame_column import FrameColumn
-    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint
 
-    if not (args.policy_path / "config.json").is_file():
-        raise SystemExit(f"--policy-path={args.policy_path}: not a pretrained_model directory (no config.json)")
+    try:
+        policy, pre, _ = load_checkpoint(args.policy_path)
+    except FileNotFoundError as exc:
+        raise SystemExit(f"--policy-path: {exc}") from exc
     if not (args.dataset_root / "meta" / "info.json").is_file():
         raise SystemExit(f"--dataset-root={args.dataset_root}: not a LeRobotDataset (no meta/info.json)")
-    policy = MobileVLAR1Policy.from_pretrained(args.policy_path)
     policy.eval()
-    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(args.policy_path))
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.dataset_root)
     dataset = LeRobotDataset(args.repo_id, root=args.dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
     policy.cot_targets = CoTTargets.from_dataset_meta(meta, policy.config.recipe)

@@ -31,17 +31,15 @@ def main() -> None:
     p.add_argument("--image-size", type=int, default=None, help="env image size (default: the checkpoint's RGB size)")
     args = p.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from lerobot.policies.factory import make_pre_post_processors
-
-    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint
     from lerobot_mobilevla.rl.rollouts import env_for_policy, env_observations_to_batch
 
-    if not (args.policy_path / "config.json").is_file():
-        raise SystemExit(f"--policy-path={args.policy_path}: not a pretrained_model directory (no config.json)")
-    policy = MobileVLAR1Policy.from_pretrained(args.policy_path)
+    try:
+        policy, pre, post = load_checkpoint(args.policy_path)
+    except FileNotFoundError as exc:
+        raise SystemExit(f"--policy-path: {exc}") from exc
     policy.eval()
     policy.config.n_action_steps = args.n_action_steps
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.policy_path))
     use_points = policy.config.has_points_input
     env = env_for_policy(policy.config, "vln" if args.task == "vln" else "quard", args.task, args.image_size)
     try:

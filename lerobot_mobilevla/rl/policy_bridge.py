@@ -1,5 +1,7 @@
 """What the GRPO loop (`grpo.py`) needs from a `MobileVLAR1Policy` checkpoint, and back.
 
+- `load_checkpoint(path, device)`: a `pretrained_model` directory -> (policy, preprocessor, postprocessor),
+  offline (also what the scripts and train.py use to look at a checkpoint).
 - `load_for_grpo(path, lora)`: the SFT checkpoint with a NEW LoRA adapter on its LLM (an adapter it already
   had is merged into the base weights first), only the adapter trainable, so that "adapter disabled" is
   exactly the SFT model (the GRPO reference, no second copy). The policy config records `use_lora` and the
@@ -33,6 +35,27 @@ DEFAULT_LORA = {"r": 16, "alpha": 32, "dropout": 0.05}  # the paper's LoRA (sect
 LORA_KEYS = ("r", "alpha", "dropout", "target_modules")
 
 
+def load_checkpoint(policy_path: str | Path, device: str | None = None) -> tuple[Any, Any, Any]:
+    """A mobilevla_r1 `pretrained_model` directory -> `(policy, preprocessor, postprocessor)`, offline, on
+    `device` (default: the checkpoint's). FileNotFoundError naming the missing file when it is no checkpoint."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+
+    path = Path(policy_path)
+    for name in ("config.json", "model.safetensors"):
+        if not (path / name).is_file():
+            raise FileNotFoundError(f"{path}: not a pretrained_model directory (no {name})")
+    policy = MobileVLAR1Policy.from_pretrained(path)
+    if device is not None:
+        policy.config.device = device
+        policy.to(device)
+    preprocessor, postprocessor = make_pre_post_processors(
+        policy.config, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": str(policy.config.device)}}
+    )
+    return policy, preprocessor, postprocessor
+
+
 def load_for_grpo(
     policy_path: str | Path, lora: dict | None = None, device: str | None = None, fresh_adapter: bool = True
 ) -> tuple[Any, Any, Any]:
@@ -42,30 +65,16 @@ def load_for_grpo(
     (target modules: the policy config's). fresh_adapter=False keeps the checkpoint's adapter as it is (to
     resume a GRPO run from its own checkpoint). The policy is in train mode with only the adapter trainable.
     """
-    from lerobot.policies.factory import make_pre_post_processors
     from peft import PeftModel
 
-    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
-
-    path = Path(policy_path)
-    if not (path / "config.json").is_file() or not (path / "model.safetensors").is_file():
-        raise FileNotFoundError(
-            f"--policy-path={path}: not a LeRobot pretrained_model directory (needs config.json and model.safetensors)"
-        )
     settings = dict(DEFAULT_LORA, **(lora or {}))
     unknown = sorted(set(settings) - set(LORA_KEYS))
     if unknown:
         raise ValueError(f"grpo 'lora' settings: unknown keys {unknown}; expected some of {list(LORA_KEYS)}")
-    policy = MobileVLAR1Policy.from_pretrained(path)
-    if device is not None:
-        policy.config.device = device
-        policy.to(device)
-    preprocessor, postprocessor = make_pre_post_processors(
-        policy.config, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": str(policy.config.device)}}
-    )
+    policy, preprocessor, postprocessor = load_checkpoint(policy_path, device)
     if not fresh_adapter:
         if not isinstance(policy.model.llm, PeftModel):
-            raise ValueError(f"{path}: has no LoRA adapter to resume from (config use_lora={policy.config.use_lora})")
+            raise ValueError(f"{policy_path}: has no LoRA adapter to resume from (config use_lora={policy.config.use_lora})")
         freeze_all_but_adapters(policy.model)
         policy.train()
         return policy, preprocessor, postprocessor
