@@ -15,7 +15,7 @@ last checkpoint) and each checkpoint kept under `<output-dir>/`:
 3. `grpo/`: GRPO on step-level frames with the movement, action and format rewards
    (`lerobot_mobilevla.rl`), started from the SFT checkpoint.
 4. `baselines/<name>/`: LeRobot policies (ACT) trained on the RGB-only copy of the same data with the
-   same number of steps and batch size.
+   same number of steps and batch size (or the steps a preset gives the baseline, to match CPU time).
 5. `eval/`: `eval.py` over the task suite on held-out seeds: the paper's tables for our world
    (Markdown, CSV, PNG) and a few videos; printed at the end.
 
@@ -166,7 +166,8 @@ def run_grpo(grpo: dict, sft_checkpoint: Path, data_root: Path, repo_id: str, gr
 
 def stage_baselines(preset: dict, out: Path) -> dict[str, Path]:
     """LeRobot baselines (e.g. ACT) trained on the RGB-only copy of the same expert data with the same
-    budget as SFT (LeRobot's image policies take 3-channel cameras only). -> name -> pretrained_model dir."""
+    budget as SFT (LeRobot's image policies take 3-channel cameras only): SFT's steps and batch, or the
+    baseline's own `"steps"` where the preset matches CPU time instead. -> name -> pretrained_model dir."""
     baselines = preset.get("baselines") or {}
     if not baselines:
         return {}
@@ -179,9 +180,11 @@ def stage_baselines(preset: dict, out: Path) -> dict[str, Path]:
         wall = run(cmd, out / "logs" / "data_rgb.log")
         mark_finished(out / "data_rgb_stage", {"root": str(rgb_root), "wall_s": wall})
     sft = preset["sft"]
-    steps = sum(phase["steps"] for phase in sft["phases"])
+    sft_steps = sum(phase["steps"] for phase in sft["phases"])
     checkpoints = {}
-    for name, policy in baselines.items():
+    for name, baseline in baselines.items():
+        policy = {key: value for key, value in baseline.items() if key != "steps"}
+        steps = int(baseline.get("steps", sft_steps))  # a preset may match the CPU time instead of the steps
         run_dir = out / "baselines" / name
         checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
         checkpoints[name] = checkpoint

@@ -1,6 +1,6 @@
 """train.py end to end on a micro preset, the way `make demo` runs it: expert data, the two SFT phases
-through the real lerobot-train, GRPO, eval.py through the real lerobot-eval; then a second call that
-finds every stage finished and trains nothing again."""
+through the real lerobot-train, GRPO, LeRobot's ACT on the RGB-only copy of the data, eval.py through the
+real lerobot-eval; then a second call that finds every stage finished and trains nothing again."""
 
 import json
 import subprocess
@@ -23,6 +23,9 @@ MICRO_PRESET = {
     ]},
     "grpo": {"mode": "offline", "max_steps": 2, "num_generations": 2, "samples_per_step": 1,
              "max_completion_length": 12, "save_steps": 1, "learning_rate": 1e-4},
+    # the baseline's own step count (a preset matching CPU time rather than steps) overrides SFT's 2 + 2
+    "baselines": {"act": {"type": "act", "device": "cpu", "pretrained_backbone_weights": "null", "chunk_size": 5,
+                          "n_action_steps": 5, "steps": 1}},
     "eval": {"episodes": 1, "vln_episodes": 0, "tasks": "go_to", "episode_length": 5, "videos": 0},
 }
 
@@ -42,7 +45,8 @@ def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining(tmp_
     out = tmp_path / "out"
     first = run_train(preset, out, tmp_path)
 
-    for stage in ("data_stage", "sft/reasoning/stage", "sft/step/stage", "grpo/stage", "eval_stage"):
+    for stage in ("data_stage", "sft/reasoning/stage", "sft/step/stage", "grpo/stage", "data_rgb_stage",
+                  "baselines/act/stage", "eval_stage"):
         assert (out / stage / "stage_done.json").is_file(), stage
     step = json.loads((out / "sft" / "step" / "stage" / "stage_done.json").read_text())
     assert step["recipe"] == "mobilevla_cot_step" and step["steps"] == 2
@@ -54,7 +58,11 @@ def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining(tmp_
     summary = json.loads((out / "grpo" / "grpo_summary.json").read_text())
     assert summary["steps"] == 2
     results = (out / "eval" / "results.md").read_text()
-    assert "| sft |" in results and "| grpo |" in results and "| expert |" in results
+    assert "| sft |" in results and "| grpo |" in results and "| act |" in results and "| expert |" in results
+    act = json.loads((out / "baselines" / "act" / "stage" / "stage_done.json").read_text())
+    act_config = json.loads((Path(act["checkpoint"]) / "train_config.json").read_text())
+    assert act["steps"] == 1 and act_config["steps"] == 1 and act_config["policy"]["type"] == "act"
+    assert "observation.images.rgb" in json.loads((Path(act["checkpoint"]) / "config.json").read_text())["input_features"]
     assert "model output: <think>" in first.stdout or "model output:" in first.stdout  # decisions shown at the end
 
     second = run_train(preset, out, tmp_path)
