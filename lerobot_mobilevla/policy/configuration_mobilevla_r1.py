@@ -9,7 +9,9 @@ Anything V2, LoRA r=16) for users who are online. The resolved network is cached
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
+from typing import Any
 
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
@@ -19,6 +21,22 @@ from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits
 PRESETS = ("tiny", "paper")
 ACTION_DIM = 4  # [vx, vy, wz, action_id]: docs/CONTRACTS.md section 2
 
+
+
+_EXPONENT_FLOAT = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)[eE][+-]?\d+")
+
+
+def exponent_strings_to_floats(value: Any) -> Any:
+    """`--policy.model` given as JSON on the command line reaches us through draccus's YAML 1.1 reader,
+    which reads a number like `1e-06` (no dot in the mantissa) as the string "1e-06"; the network's
+    configs then refuse it. Such strings, at any depth, become floats again; everything else is kept."""
+    if isinstance(value, dict):
+        return {key: exponent_strings_to_floats(item) for key, item in value.items()}
+    if isinstance(value, list):
+        return [exponent_strings_to_floats(item) for item in value]
+    if isinstance(value, str) and _EXPONENT_FLOAT.fullmatch(value):
+        return float(value)
+    return value
 
 @PreTrainedConfig.register_subclass("mobilevla_r1")
 @dataclass
@@ -142,7 +160,9 @@ class MobileVLAR1Config(PreTrainedConfig):
             if self.tokens_per_image is not None:
                 preset = MobileVLAModelConfig.from_dict({**preset, "tokens_per_image": self.tokens_per_image}).to_dict()
             self.model = preset
-        elif self.tokens_per_image is not None and self.model.get("tokens_per_image") != self.tokens_per_image:
+        else:
+            self.model = exponent_strings_to_floats(self.model)
+        if self.tokens_per_image is not None and self.model.get("tokens_per_image") != self.tokens_per_image:
             raise ValueError(
                 f"--policy.tokens_per_image={self.tokens_per_image} differs from the network's "
                 f"tokens_per_image={self.model.get('tokens_per_image')} (fixed by the checkpoint or --policy.model)"
