@@ -130,6 +130,49 @@ class MobileVLAModelConfig:
         return cls(**data)
 
 
+def _override_leaves(overrides: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """(dotted path, value) for every non-dict value of a nested `overrides` dict."""
+    leaves = []
+    for key, value in overrides.items():
+        path = f"{prefix}{key}"
+        leaves += _override_leaves(value, f"{path}.") if isinstance(value, dict) else [(path, value)]
+    return leaves
+
+
+def _network_value(network: dict[str, Any], path: str) -> Any:
+    """The value at dotted `path` of a network dict; a key it lacks raises a ValueError naming the path."""
+    node: Any = network
+    for depth, key in enumerate(path.split(".")):
+        if not isinstance(node, dict) or key not in node:
+            where = ".".join(path.split(".")[:depth]) or "the network"
+            known = sorted(node) if isinstance(node, dict) else []
+            raise ValueError(f"network override {path!r}: {where} has no field {key!r}; expected one of {known}")
+        node = node[key]
+    return node
+
+
+def network_override_differences(network: dict[str, Any], overrides: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """(dotted path, override value, network value) wherever `overrides` is not what `network` (a
+    `MobileVLAModelConfig.to_dict()`) already holds; a path the network lacks raises a ValueError naming it."""
+    return [(path, value, current) for path, value in _override_leaves(overrides)
+            if (current := _network_value(network, path)) != value]
+
+
+def merge_network_overrides(network: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """`network` with a partial `overrides` dict merged in and validated: a nested dict merges into the
+    sub-config of the same name (e.g. {"vision": {"hidden_size": 128}, "tokens_per_image": 16} changes two
+    fields and keeps the rest of the preset). Paths the network lacks raise a ValueError naming them."""
+    merged = json.loads(json.dumps(network))
+    for path, value in _override_leaves(overrides):
+        _network_value(merged, path)  # a path the network lacks raises here
+        *parents, last = path.split(".")
+        node = merged
+        for key in parents:
+            node = node[key]
+        node[last] = value
+    return MobileVLAModelConfig.from_dict(merged).to_dict()
+
+
 def tiny() -> MobileVLAModelConfig:
     """About a million parameters; random init; 64x64 RGB (patch 16), 64x64 depth (patch 8), 2-layer towers,
     a 3-layer Llama with hidden 128 over the shipped tiny tokenizer (3 layers: a 64-token decision in

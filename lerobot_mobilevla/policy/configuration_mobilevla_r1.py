@@ -21,8 +21,6 @@ from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits
 PRESETS = ("tiny", "paper")
 ACTION_DIM = 4  # [vx, vy, wz, action_id]: docs/CONTRACTS.md section 2
 
-
-
 _EXPONENT_FLOAT = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)[eE][+-]?\d+")
 
 
@@ -38,6 +36,7 @@ def exponent_strings_to_floats(value: Any) -> Any:
         return float(value)
     return value
 
+
 @PreTrainedConfig.register_subclass("mobilevla_r1")
 @dataclass
 class MobileVLAR1Config(PreTrainedConfig):
@@ -47,6 +46,10 @@ class MobileVLAR1Config(PreTrainedConfig):
     # Resolved `MobileVLAModelConfig.to_dict()`; filled from `preset` when empty. Cached so that a
     # checkpoint rebuilds without the network.
     model: dict | None = None
+    # Part of the network to change from the preset's, merged in when `model` is resolved from `preset`:
+    # e.g. '{"vision": {"hidden_size": 128, "num_hidden_layers": 3}}' (nested dicts merge into the sub-config
+    # of the same name; unknown fields raise). With `model` given (a checkpoint), it must already hold them.
+    model_overrides: dict | None = None
     # Tokenizer: None = the shipped tiny tokenizer (tiny preset) or the preset's hub id; a checkpoint
     # directory's own tokenizer files always win when loading with `from_pretrained`.
     tokenizer_name_or_path: str | None = None
@@ -153,19 +156,20 @@ class MobileVLAR1Config(PreTrainedConfig):
             raise ValueError(f"--policy.actions={self.actions}: the vocabulary must contain 'stop' (the safe command)")
         if self.goal_loss_weight < 0:
             raise ValueError(f"--policy.goal_loss_weight={self.goal_loss_weight}: expected >= 0 (0 = off)")
-        if self.model is None:
-            from lerobot_mobilevla.model.config import MobileVLAModelConfig, paper, tiny
+        from lerobot_mobilevla.model.config import merge_network_overrides, network_override_differences, paper, tiny
 
-            preset = {"tiny": tiny, "paper": paper}[self.preset]().to_dict()
-            if self.tokens_per_image is not None:
-                preset = MobileVLAModelConfig.from_dict({**preset, "tokens_per_image": self.tokens_per_image}).to_dict()
-            self.model = preset
+        overrides = exponent_strings_to_floats(dict(self.model_overrides or {}))
+        if self.tokens_per_image is not None:
+            overrides["tokens_per_image"] = self.tokens_per_image
+        if self.model is None:
+            self.model = merge_network_overrides({"tiny": tiny, "paper": paper}[self.preset]().to_dict(), overrides)
         else:
             self.model = exponent_strings_to_floats(self.model)
-        if self.tokens_per_image is not None and self.model.get("tokens_per_image") != self.tokens_per_image:
+        for path, wanted, current in network_override_differences(self.model, overrides):
+            flag = "tokens_per_image" if path == "tokens_per_image" else f"model_overrides {path}"
             raise ValueError(
-                f"--policy.tokens_per_image={self.tokens_per_image} differs from the network's "
-                f"tokens_per_image={self.model.get('tokens_per_image')} (fixed by the checkpoint or --policy.model)"
+                f"--policy.{flag}={wanted} differs from the network's {path}={current} "
+                "(fixed by the checkpoint or --policy.model)"
             )
         layers = int(self.model["llm"].get("num_hidden_layers", 0))
         if not -(layers + 1) <= self.goal_head_layer <= layers:

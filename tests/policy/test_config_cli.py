@@ -1,9 +1,11 @@
 """`--policy.model` given as JSON on the command line: draccus (LeRobot's CLI parser) reads it as YAML 1.1,
-where `1e-06` (no dot) is a string; the config turns such strings back into numbers, so the network builds."""
+where `1e-06` (no dot) is a string; the config turns such strings back into numbers, so the network builds.
+`--policy.model_overrides`: a partial network dict merged onto the preset's, checked against a checkpoint's."""
 
 import json
 
 import draccus
+import pytest
 from test_policy_inputs import make_config
 
 from lerobot_mobilevla.model.config import tiny
@@ -27,3 +29,26 @@ def test_a_network_dict_from_the_command_line_builds_with_its_numbers():
 def test_only_exponent_strings_change():
     raw = {"a": "1e-06", "b": ["2.5E3", "x1e5", "text", ".5e1"], "c": {"d": "1e", "e": 3, "f": "-4e+2"}}
     assert exponent_strings_to_floats(raw) == {"a": 1e-06, "b": [2500.0, "x1e5", "text", 5.0], "c": {"d": "1e", "e": 3, "f": -400.0}}
+
+
+def test_a_partial_network_override_from_the_command_line_changes_only_its_fields():
+    flag = json.dumps({"vision": {"patch_size": 8, "hidden_size": 32, "intermediate_size": 64, "layer_norm_eps": 1e-06}})
+    cfg = draccus.parse(config_class=MobileVLAR1Config, args=[f"--model_overrides={flag}", "--device=cpu"])
+    expected = tiny().to_dict()
+    expected["vision"].update(patch_size=8, hidden_size=32, intermediate_size=64)
+    assert cfg.model == expected  # the rest of the preset kept, the exponent read back as a number
+    policy = MobileVLAR1Policy(make_config(model_overrides=cfg.model_overrides, tokens_per_image=16))
+    assert policy.model.vision_tower.hidden_size == 32 and policy.prompt_text("go").count("<image>") == 16
+    # A checkpoint's network (model given) must already hold the overrides: the same ones pass, others are named.
+    assert make_config(model=policy.config.model, model_overrides=cfg.model_overrides).model == policy.config.model
+    with pytest.raises(ValueError, match=r"model_overrides vision.hidden_size=48 differs from the network's vision.hidden_size=32"):
+        make_config(model=policy.config.model, model_overrides={"vision": {"hidden_size": 48}})
+
+
+def test_an_unknown_override_field_names_its_path_and_the_known_fields():
+    with pytest.raises(ValueError, match=r"network override 'vision.hiden_size': vision has no field 'hiden_size'; expected one of \[.*'hidden_size'"):
+        make_config(model_overrides={"vision": {"hiden_size": 128}})
+    with pytest.raises(ValueError, match=r"network override 'visio.hidden_size': the network has no field 'visio'"):
+        make_config(model_overrides={"visio": {"hidden_size": 128}})
+    with pytest.raises(ValueError, match="tokens_per_image must be a positive perfect square"):
+        make_config(model_overrides={"tokens_per_image": 5})  # the merged network is validated as a whole
