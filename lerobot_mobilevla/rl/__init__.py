@@ -6,5 +6,7 @@
   rewards bound to the policy's vocabulary, `pretrained_model` checkpoints).
 - `rollouts`: the online mode (groups of MuJoCo rollouts from one seeded start), plugged in through
   `train_grpo(..., generate_fn=...)`.
+- `visited`: the visited mode (prompts at the states the current policy reaches in the MuJoCo world, each
+  labelled with the scripted expert's command there; the paper's rewards), a `PromptSource`.
 - `stage`: the command `python -m lerobot_mobilevla.rl.stage` that `train.py` runs as stage 2.
 """

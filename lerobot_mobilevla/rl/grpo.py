@@ -27,7 +27,8 @@ Loss reduction (`loss_type`, TRL's definitions, single process):
 
 Modes. Offline (the paper's): a `PromptSource` yields `PromptBatch`es (model inputs + prompt texts + ground
 truth columns for the rewards), e.g. `FramePromptSource` over a LeRobotDataset with the policy's
-`frames -> PromptBatch` function. Online (MuJoCo rollouts, not built yet): pass another `generate_fn` to
+`frames -> PromptBatch` function, or `visited.VisitedStateSource` (the states the policy itself reaches,
+labelled by the expert). Online (MuJoCo rollouts, `rollouts.py`): pass another `generate_fn` to
 `train_grpo` that returns `Groups` whose `reward_columns` carry what the episodes measured (success,
 progress, ...) per completion; the reward functions then read those columns. Nothing else changes.
 """

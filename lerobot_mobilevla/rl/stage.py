@@ -8,19 +8,23 @@
 `samples_per_step`, `max_steps`, `max_completion_length`, `temperature`, `beta`, `epsilon`,
 `learning_rate`, `num_iterations`, `save_steps`, `seed`, ...) plus these stage keys:
 
-- `mode`: "offline" (the paper's: prompts and ground truth from the dataset's step-level frames) or
-  "online" (rollouts in the MuJoCo world, `lerobot_mobilevla.rl.rollouts`); `--mode` overrides it.
+- `mode`: "offline" (the paper's: prompts and ground truth from the dataset's step-level frames),
+  "online" (rollouts in the MuJoCo world, `lerobot_mobilevla.rl.rollouts`) or "visited" (the states the
+  current policy visits in the MuJoCo world, labelled by the scripted expert: `lerobot_mobilevla.rl.visited`);
+  `--mode` overrides it.
 - `rewards`: the reward functions that count (the ablation switch). Every function of the mode is still
-  computed and logged; the others are switched off. Offline: "movement", "action", "format" (default all);
-  online: "success", "progress", "format" (default all).
+  computed and logged; the others are switched off. Offline and visited: "movement", "action", "format"
+  (default all); online: "success", "progress", "format" (default all).
 - `reward_weights`: `{name: weight}` (default 1 each).
 - `lora`: `{"r", "alpha", "dropout", "target_modules"}` of the NEW adapter (default r=16, alpha=32, 0.05).
-- `online`: `rollouts.OnlineSettings` fields (`suite`, `task`: a QUARD task, a comma-separated list or "all", `hold_steps`, `seed`).
+- `online`: `rollouts.OnlineSettings` fields (`suite`, `task`: a QUARD task, a comma-separated list or "all", `hold_steps`, `seed`);
+  in visited mode also `max_decisions` and `starts_per_episode` (`visited.VisitedSettings`).
 - `device`: where to train (default: the checkpoint's).
 
 Outputs in `--output-dir`: `pretrained_model/` (loadable by `lerobot-eval --policy.path` and
 `MobileVLAR1Policy.from_pretrained`), `grpo_log.jsonl` (one line per step), `grpo_progress.json` (the last
-saved step), `grpo_summary.json` (steps, first/last mean of each reward component, wall time, peak RSS).
+saved step), `grpo_summary.json` (steps, first/last mean of each reward component, wall time, peak RSS);
+visited mode also `visited_rounds.jsonl` (per round of the policy's own episodes: decisions, stops, successes).
 Resume: with `save_steps`, an interrupted run restarts from its last saved step (same config), the adapter
 reloaded from `pretrained_model/`, the optimiser's moments restarted. A finished run is not rerun.
 """
@@ -40,14 +44,15 @@ from typing import Any
 
 from .grpo import GRPOConfig, config_to_dict
 
-MODES = ("offline", "online")
+MODES = ("offline", "online", "visited")
 STAGE_KEYS = ("mode", "rewards", "reward_weights", "lora", "online", "device")
 LOG_NAME, PROGRESS_NAME, SUMMARY_NAME, CHECKPOINT_NAME = "grpo_log.jsonl", "grpo_progress.json", "grpo_summary.json", "pretrained_model"
+VISITED_LOG_NAME = "visited_rounds.jsonl"  # visited mode: one line per round of the policy's own episodes
 
 
 def reward_names_for(mode: str) -> tuple[str, ...]:
     """Every reward function a mode computes, in log order."""
-    if mode == "offline":
+    if mode in ("offline", "visited"):
         from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
     else:
         from .rollouts import ONLINE_REWARD_FUNCTIONS as REWARD_FUNCTIONS
@@ -157,8 +162,9 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
     if last_step >= cfg.max_steps:
         print(f"GRPO stage already finished ({last_step} steps) in {out}; nothing to do")
         return json.loads((out / SUMMARY_NAME).read_text())
-    if last_step == 0 and (out / LOG_NAME).is_file():
-        (out / LOG_NAME).unlink()  # a run that never saved starts over
+    if last_step == 0:  # a run that never saved starts over
+        for name in (LOG_NAME, VISITED_LOG_NAME):
+            (out / name).unlink(missing_ok=True)
     if last_step:
         print(f"resuming GRPO after step {last_step} from {checkpoint}")
         policy, pre, post = load_for_grpo(checkpoint, settings.lora, settings.device, fresh_adapter=False)
@@ -177,6 +183,16 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
         meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
         dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
         source = FramePromptSource(dataset, frames_to_prompt_batch(policy, pre), cfg.samples_per_step, seed=cfg.seed)
+        rewards = bound_rewards(REWARD_FUNCTIONS, settings.reward_names, policy)
+        generate_fn = None
+    elif settings.mode == "visited":
+        from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
+
+        from .visited import VisitedSettings, VisitedStateSource
+
+        world_settings = VisitedSettings(**{**settings.online, "seed": settings.online.get("seed", cfg.seed)})
+        source = VisitedStateSource(policy, pre, world_settings, cfg.samples_per_step, first_round=last_step,
+                                    log_path=out / VISITED_LOG_NAME)
         rewards = bound_rewards(REWARD_FUNCTIONS, settings.reward_names, policy)
         generate_fn = None
     else:

@@ -1,0 +1,178 @@
+"""GRPO prompts from the states the CURRENT policy visits, labelled by the privileged expert (ours, beyond
+the paper; DAgger's state distribution, Ross et al. 2011), rewarded by the paper's three offline rewards.
+
+Why: offline GRPO scores completions on the expert's own frames, where the goal is mostly ahead and the
+body on the planned path. In closed loop the policy drifts into states the expert never visits (the goal
+far to one side, the stop point passed, a wall close by); the offline rewards never see them, and a
+policy that hedges (wz = 0) on expert frames loses nothing there. Here the prompts are those states.
+
+One round (B = `samples_per_step` slots; start i of round r is episode `seed + r * B + i` of task
+`tasks[(r * B + i) mod len(tasks)]`):
+
+1. Each slot's episode is run by the policy itself: a greedy decision (its own decoding settings, one
+   batched `generate` for all slots still running) held for `hold_steps` control steps, until the episode
+   ends (a `stop`, the time limit) or `max_decisions` decisions.
+2. The scripted expert runs beside it: `ScriptedExpert.act()` at every control step keeps its stage machine
+   in step with the world (a stage ends when the body reaches its target, whoever drove it there). At each
+   decision the expert re-plans its A* path from where the body is; its command there is the ground truth
+   (`velocity` [vx, vy, wz] m/s, m/s, rad/s and `action` label: the columns of `lerobot_mobilevla.rewards`).
+3. `starts_per_episode` of each episode's decision states, drawn at random, become prompts, shuffled
+   across slots; B per GRPO step, so one round feeds about `starts_per_episode` steps. The next round runs
+   the policy as it is then.
+
+`VisitedStateSource(policy, preprocessor, settings, samples_per_step, log_path=...)` is the `PromptSource`;
+the group generation and the rewards are the offline mode's (`grpo.generate_groups`, `REWARD_FUNCTIONS`).
+Each round appends one JSON line to `log_path`: its episodes, decisions, the policy's stops and successes
+(the closed-loop record of the policy as it trains) and the expert's stop labels.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lerobot_mobilevla import cot
+
+from .grpo import PromptBatch
+from .policy_bridge import observation_prompt_batch
+from .rollouts import OnlineSettings, env_for_policy, env_observations_to_batch
+
+
+@dataclass
+class VisitedSettings(OnlineSettings):
+    """The online world's settings (`suite`, `task`, `hold_steps`, `seed`, `image_size`) plus how many
+    decisions an episode runs at most and how many of its decision states become prompts."""
+
+    max_decisions: int = 60  # 60 decisions x 5 steps = 30 s at 10 fps, the longest QUARD time limit
+    starts_per_episode: int = 8
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.max_decisions < 1:
+            raise ValueError(f"online max_decisions={self.max_decisions}: expected >= 1")
+        if self.starts_per_episode < 1:
+            raise ValueError(f"online starts_per_episode={self.starts_per_episode}: expected >= 1")
+
+
+@dataclass
+class VisitedState:
+    """A decision state of the policy's own episode and the expert's command there."""
+
+    observation: dict
+    instruction: str
+    expert_command: np.ndarray  # (4,) [vx, vy, wz, action_id], within the policy's limits
+    task: str
+    seed: int
+    decision: int  # index of the decision in its episode
+
+
+class VisitedStateSource:
+    """Endless `PromptBatch`es of `samples_per_step` states the policy visits (see the module docstring)."""
+
+    def __init__(self, policy: Any, preprocessor: Any, settings: VisitedSettings, samples_per_step: int,
+                 first_round: int = 0, log_path: str | Path | None = None) -> None:
+        self.policy, self.preprocessor, self.settings = policy, preprocessor, settings
+        self.samples_per_step = samples_per_step
+        self.use_points = policy.config.has_points_input
+        self.rng = np.random.default_rng(settings.seed + first_round)
+        self.round = first_round
+        self.envs: dict[tuple[str, int], Any] = {}
+        self.rounds_log: list[dict] = []  # per round: episodes, decisions, policy stops and successes, expert stops
+        self.log_path = Path(log_path) if log_path is not None else None
+
+    def env(self, task: str, copy: int) -> Any:
+        """The `copy`-th env of `task` (several slots of one round may share a task)."""
+        key = (task, copy)
+        if key not in self.envs:
+            self.envs[key] = env_for_policy(self.policy.config, self.settings.suite, task, self.settings.image_size)
+        return self.envs[key]
+
+    @torch.no_grad()
+    def decide(self, observations: list[dict], instructions: list[str]) -> np.ndarray:
+        """The policy's greedy commands for B env observations -> (B, 4), parsed and clamped by the CoT contract."""
+        batch = env_observations_to_batch(observations, instructions, self.policy.config.depth_unit, self.use_points)
+        was_training = self.policy.training
+        try:
+            commands = self.policy.predict_action_chunk(self.preprocessor(batch))[:, 0]
+        finally:
+            self.policy.train(was_training)
+        return commands.cpu().numpy()
+
+    def run_round(self) -> list[VisitedState]:
+        """Run one episode per slot with the current policy (lockstep), the expert beside it -> the
+        `starts_per_episode` states drawn from each episode."""
+        from lerobot_mobilevla.envs.expert import ScriptedExpert
+
+        s, b, tasks = self.settings, self.samples_per_step, self.settings.tasks
+        indices = [self.round * b + i for i in range(b)]
+        slot_tasks = [tasks[i % len(tasks)] for i in indices]
+        envs = [self.env(task, slot_tasks[:j].count(task)) for j, task in enumerate(slot_tasks)]
+        observations = [env.reset(seed=s.seed + i)[0] for env, i in zip(envs, indices)]
+        experts = [ScriptedExpert(env.episode, env.world) for env in envs]
+        running = [True] * b
+        visited: list[list[VisitedState]] = [[] for _ in range(b)]
+        policy_stops = successes = 0
+        for decision in range(s.max_decisions):
+            live = [j for j in range(b) if running[j]]
+            if not live:
+                break
+            labels = {}
+            for j in live:
+                experts[j].path = None  # re-plan from where the policy has taken the body
+                labels[j] = cot.safe_command(experts[j].act().tolist(), self.policy.config.actions, self.policy.config.limits)
+                visited[j].append(VisitedState(observations[j], envs[j].episode.instruction, np.asarray(labels[j]),
+                                               slot_tasks[j], s.seed + indices[j], decision))
+            commands = self.decide([observations[j] for j in live], [envs[j].episode.instruction for j in live])
+            for j, command in zip(live, commands):
+                for step in range(s.hold_steps):
+                    if step:
+                        experts[j].act()  # keeps the expert's stages in step with the world
+                    observations[j], _, terminated, truncated, info = envs[j].step(command)
+                    if terminated or truncated:
+                        running[j] = False
+                        policy_stops += int(terminated)
+                        successes += int(bool(info.get("is_success", False)))
+                        break
+        self.round += 1
+        stop_id = self.policy.config.actions.index("stop")
+        self.rounds_log.append({
+            "round": self.round, "episodes": b, "decisions": sum(len(v) for v in visited),
+            "expert_stops": sum(int(round(state.expert_command[3])) == stop_id for v in visited for state in v),
+            "policy_stops": policy_stops, "successes": successes,
+        })
+        if self.log_path is not None:
+            with self.log_path.open("a") as f:
+                f.write(json.dumps(self.rounds_log[-1]) + "\n")
+        drawn = []
+        for states in visited:
+            k = min(s.starts_per_episode, len(states))
+            drawn += [states[i] for i in self.rng.choice(len(states), size=k, replace=False)]
+        self.rng.shuffle(drawn)
+        return drawn
+
+    def prompt_batch(self, states: list[VisitedState]) -> PromptBatch:
+        """States -> the policy's preprocessed inputs -> `PromptBatch` with the paper's reward columns."""
+        batch = env_observations_to_batch([v.observation for v in states], [v.instruction for v in states],
+                                          self.policy.config.depth_unit, self.use_points)
+        actions = self.policy.config.actions
+        columns = {"velocity": [[float(x) for x in v.expert_command[:3]] for v in states],
+                   "action": [cot.action_label(v.expert_command[3], actions) for v in states]}
+        return observation_prompt_batch(self.policy, self.preprocessor(batch), columns)
+
+    def __iter__(self) -> Iterator[PromptBatch]:
+        pool: list[VisitedState] = []
+        while True:
+            while len(pool) < self.samples_per_step:
+                pool += self.run_round()
+            batch, pool = pool[: self.samples_per_step], pool[self.samples_per_step:]
+            yield self.prompt_batch(batch)
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()

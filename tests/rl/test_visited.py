@@ -1,0 +1,86 @@
+"""Visited-state GRPO: prompts at the states the policy itself reaches in the real MuJoCo world, each
+labelled with the scripted expert's command there, scored by the paper's rewards; `--mode visited` runs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from grpo_stage_helpers import expert_dataset, run_stage_cli, sft_checkpoint, torch_threads  # noqa: F401
+
+from lerobot_mobilevla.rl.visited import VisitedSettings, VisitedStateSource
+
+
+@pytest.fixture
+def source(sft_checkpoint):
+    from lerobot_mobilevla.rl.policy_bridge import load_for_grpo
+
+    policy, pre, _ = load_for_grpo(sft_checkpoint)
+    settings = VisitedSettings(task="go_to,crawl,go_to", hold_steps=3, seed=7, max_decisions=4, starts_per_episode=4)
+    s = VisitedStateSource(policy, pre, settings, samples_per_step=3)
+    yield s
+    s.close()
+
+
+def test_a_round_runs_the_policy_and_labels_its_states_with_the_expert(source):
+    from lerobot_mobilevla.envs import expert_rollout
+
+    with torch_threads(1):
+        states = source.run_round()
+    log = source.rounds_log[-1]
+    assert log["episodes"] == 3 and 3 <= log["decisions"] <= 12
+    # each slot: its own task and seed; every decision state drawn (starts_per_episode = max_decisions),
+    # consecutive from the episode's start
+    by_seed = {}
+    for state in states:
+        by_seed.setdefault(state.seed, []).append(state)
+    assert sorted(by_seed) == [7, 8, 9] and len(states) == log["decisions"]
+    assert {s.task for s in by_seed[7]} == {"go_to"} and {s.task for s in by_seed[8]} == {"crawl"}
+    for group in by_seed.values():
+        assert sorted(s.decision for s in group) == list(range(len(group)))
+    # two go_to slots in one round ran in two envs of their own
+    assert ("go_to", 0) in source.envs and ("go_to", 1) in source.envs
+    # at decision 0 the body is where the episode starts, so the label is the expert's own first command
+    first = next(expert_rollout(source.env("go_to", 0), 7))
+    start = next(s for s in by_seed[7] if s.decision == 0)
+    np.testing.assert_allclose(start.expert_command, first.action, atol=1e-6)
+    np.testing.assert_array_equal(start.observation["pixels"]["rgb"], first.observation["pixels"]["rgb"])
+    # an episode shorter than max_decisions ended: by the policy's stop or its time limit
+    assert log["policy_stops"] <= sum(len(g) < 4 for g in by_seed.values())
+    # the prompts carry the paper's reward columns
+    batch = source.prompt_batch(states[:2])
+    assert batch.model_inputs["input_ids"].shape[0] == 2
+    assert [len(v) for v in batch.reward_columns["velocity"]] == [3, 3]
+    assert all(label in source.policy.config.actions for label in batch.reward_columns["action"])
+
+
+def test_settings_are_checked():
+    with pytest.raises(ValueError, match="max_decisions=0"):
+        VisitedSettings(max_decisions=0)
+    with pytest.raises(ValueError, match="starts_per_episode=0"):
+        VisitedSettings(starts_per_episode=0)
+    with pytest.raises(ValueError, match="valid tasks"):
+        VisitedSettings(task="go_to,swim")
+
+
+def test_stage_cli_visited_mode_runs_and_saves(sft_checkpoint, tmp_path):
+    out = tmp_path / "visited"
+    config = {"num_generations": 3, "samples_per_step": 2, "max_steps": 2, "max_completion_length": 40,
+              "learning_rate": 1e-3, "log_every": 0, "progress": False,
+              "online": {"task": "go_to", "hold_steps": 3, "max_decisions": 3, "starts_per_episode": 1}}
+    done = run_stage_cli([f"--policy-path={sft_checkpoint}", f"--output-dir={out}", "--mode=visited",
+                          f"--config-json={json.dumps(config)}"], tmp_path)
+    assert done.returncode == 0, done.stderr[-4000:]
+    records = [json.loads(line) for line in (out / "grpo_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2]
+    for r in records:
+        parts = [r[f"rewards/{name}_reward"] for name in ("movement", "action", "format")]
+        assert -1.0 <= parts[0] <= 1.0 and 0.0 <= parts[1] <= 1.0 and 0.0 <= parts[2] <= 1.0
+        assert r["reward"] == pytest.approx(sum(parts), abs=1e-5)
+    summary = json.loads((out / "grpo_summary.json").read_text())
+    assert summary["mode"] == "visited" and summary["rewards_enabled"] == ["movement", "action", "format"]
+    assert (out / "pretrained_model" / "model.safetensors").is_file()
+    rounds = [json.loads(line) for line in (out / "visited_rounds.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rounds] == [1, 2]  # one state per episode and 2 per step: a round per step
+    assert all(r["episodes"] == 2 and 2 <= r["decisions"] <= 6 and 0 <= r["successes"] <= r["episodes"] for r in rounds)
