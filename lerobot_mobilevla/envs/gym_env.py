@@ -157,6 +157,12 @@ class MobileVLAEnv(gym.Env):
         reward = 1.0 if info["is_success"] else 0.0
         return self._obs(obs), reward, terminated, truncated, info
 
+    def success_if_stopped(self) -> bool:
+        """Whether calling `stop` now would end the episode as a success (the task's own check, read only)."""
+        if self.episode is None:
+            raise RuntimeError("call reset() before success_if_stopped()")
+        return bool(self._final_info(True)["is_success"])
+
     def snapshot(self) -> EnvSnapshot:
         """The current episode's state, for `restore` (also after episodes of other seeds ran)."""
         if self.episode is None:

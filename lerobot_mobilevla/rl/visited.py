@@ -15,7 +15,9 @@ One round (B = `samples_per_step` slots; start i of round r is episode `seed + r
 2. The scripted expert runs beside it: `ScriptedExpert.act()` at every control step keeps its stage machine
    in step with the world (a stage ends when the body reaches its target, whoever drove it there). At each
    decision the expert re-plans its A* path from where the body is; its command there is the ground truth
-   (`velocity` [vx, vy, wz] m/s, m/s, rad/s and `action` label: the columns of `lerobot_mobilevla.rewards`).
+   (`velocity` [vx, vy, wz] m/s, m/s, rad/s and `action` label: the columns of `lerobot_mobilevla.rewards`),
+   except where stopping now would already succeed (`MobileVLAEnv.success_if_stopped`: the task's own
+   check, looser than the expert's 0.15 m arrival), which is labelled `stop` (`expert_label`).
 3. `starts_per_episode` of each episode's decision states, drawn at random, become prompts, shuffled
    across slots; B per GRPO step, so one round feeds about `starts_per_episode` steps. The next round runs
    the policy as it is then.
@@ -72,6 +74,16 @@ class VisitedState:
     decision: int  # index of the decision in its episode
 
 
+def expert_label(env: Any, expert: Any, actions: list[str], limits: Any) -> np.ndarray:
+    """The ground-truth command at the env's current state -> (4,) [vx, vy, wz, action_id]: `stop` where
+    stopping now succeeds, else the expert's command after re-planning from where the body is."""
+    if env.success_if_stopped():
+        expert.act()  # the expert's stage machine still sees this step
+        return np.array(cot.stop_command(actions).as_vector(), dtype=np.float32)
+    expert.path = None  # re-plan from where the policy has taken the body
+    return np.asarray(cot.safe_command(expert.act().tolist(), actions, limits), dtype=np.float32)
+
+
 class VisitedStateSource:
     """Endless `PromptBatch`es of `samples_per_step` states the policy visits (see the module docstring)."""
 
@@ -122,11 +134,9 @@ class VisitedStateSource:
             live = [j for j in range(b) if running[j]]
             if not live:
                 break
-            labels = {}
             for j in live:
-                experts[j].path = None  # re-plan from where the policy has taken the body
-                labels[j] = cot.safe_command(experts[j].act().tolist(), self.policy.config.actions, self.policy.config.limits)
-                visited[j].append(VisitedState(observations[j], envs[j].episode.instruction, np.asarray(labels[j]),
+                label = expert_label(envs[j], experts[j], self.policy.config.actions, self.policy.config.limits)
+                visited[j].append(VisitedState(observations[j], envs[j].episode.instruction, label,
                                                slot_tasks[j], s.seed + indices[j], decision))
             commands = self.decide([observations[j] for j in live], [envs[j].episode.instruction for j in live])
             for j, command in zip(live, commands):

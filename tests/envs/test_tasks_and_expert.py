@@ -122,3 +122,18 @@ def test_snapshot_restore_is_exact_across_episodes_and_the_ball_release():
         np.testing.assert_array_equal(again_obs[key], first_obs[key])
     np.testing.assert_array_equal(env.world.ball_position, first_ball)
     env.close()
+
+
+@pytest.mark.parametrize("task", ["go_to", "distinguish"])
+def test_success_if_stopped_reads_the_task_check_without_ending_the_episode(task):
+    env = MobileVLAEnv(task=task, image_size=32)
+    records = list(expert_rollout(env, 3, with_snapshots=True))
+    assert records[-1].info["is_success"]  # the expert's own stop succeeded
+    env.restore(records[0].snapshot)
+    assert not env.success_if_stopped()  # at the start: stopping fails
+    env.restore(records[-1].snapshot)
+    steps = env._steps
+    assert env.success_if_stopped() and env._steps == steps  # where the expert stopped: it succeeds, nothing stepped
+    _, _, terminated, _, info = env.step(records[-1].action)
+    assert terminated and info["is_success"]
+    env.close()

@@ -55,6 +55,27 @@ def test_a_round_runs_the_policy_and_labels_its_states_with_the_expert(source):
     assert all(label in source.policy.config.actions for label in batch.reward_columns["action"])
 
 
+def test_the_label_is_stop_where_stopping_succeeds_else_the_replanned_expert(source):
+    from lerobot_mobilevla.envs import expert_rollout
+    from lerobot_mobilevla.envs.expert import ScriptedExpert
+    from lerobot_mobilevla.rl.visited import expert_label
+
+    env = source.env("go_to", 0)
+    records = list(expert_rollout(env, 4, with_snapshots=True))
+    actions, limits = source.policy.config.actions, source.policy.config.limits
+    stop_id = actions.index("stop")
+    # the last frames before the expert's own stop: stopping there already succeeds -> stop
+    env.restore(records[-2].snapshot)
+    assert env.success_if_stopped()
+    label = expert_label(env, ScriptedExpert(env.episode, env.world), actions, limits)
+    assert label.tolist() == [0.0, 0.0, 0.0, float(stop_id)]
+    # at the start: the expert's own first command
+    env.restore(records[0].snapshot)
+    label = expert_label(env, ScriptedExpert(env.episode, env.world), actions, limits)
+    np.testing.assert_allclose(label, records[0].action, atol=1e-6)
+    assert int(label[3]) != stop_id
+
+
 def test_settings_are_checked():
     with pytest.raises(ValueError, match="max_decisions=0"):
         VisitedSettings(max_decisions=0)
