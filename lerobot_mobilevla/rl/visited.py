@@ -51,7 +51,7 @@ class VisitedSettings(OnlineSettings):
     """The online world's settings (`suite`, `task`, `hold_steps`, `seed`, `image_size`) plus how many
     decisions an episode runs at most and how many of its decision states become prompts."""
 
-    max_decisions: int = 60  # 60 decisions x 5 steps = 30 s at 10 fps, the longest QUARD time limit
+    max_decisions: int = 60  # x 5 steps = 30 s at 10 fps: past every QUARD time limit (20 s at most); VLN (60 s) needs 120
     starts_per_episode: int = 8
 
     def __post_init__(self) -> None:
