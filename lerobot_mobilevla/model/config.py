@@ -165,11 +165,8 @@ def merge_network_overrides(network: dict[str, Any], overrides: dict[str, Any]) 
     merged = json.loads(json.dumps(network))
     for path, value in _override_leaves(overrides):
         _network_value(merged, path)  # a path the network lacks raises here
-        *parents, last = path.split(".")
-        node = merged
-        for key in parents:
-            node = node[key]
-        node[last] = value
+        parent, _, last = path.rpartition(".")
+        (_network_value(merged, parent) if parent else merged)[last] = value
     return MobileVLAModelConfig.from_dict(merged).to_dict()
 
 

@@ -50,13 +50,21 @@ LOG_NAME, PROGRESS_NAME, SUMMARY_NAME, CHECKPOINT_NAME = "grpo_log.jsonl", "grpo
 VISITED_LOG_NAME = "visited_rounds.jsonl"  # visited mode: one line per round of the policy's own episodes
 
 
+def reward_functions_for(mode: str) -> dict:
+    """The reward functions a mode computes, by name in log order: the paper's three where the ground truth is
+    an expert command (offline frames, visited states); success, progress and format online."""
+    if mode == "online":
+        from .rollouts import ONLINE_REWARD_FUNCTIONS
+
+        return ONLINE_REWARD_FUNCTIONS
+    from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
+
+    return REWARD_FUNCTIONS
+
+
 def reward_names_for(mode: str) -> tuple[str, ...]:
     """Every reward function a mode computes, in log order."""
-    if mode in ("offline", "visited"):
-        from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
-    else:
-        from .rollouts import ONLINE_REWARD_FUNCTIONS as REWARD_FUNCTIONS
-    return tuple(REWARD_FUNCTIONS)
+    return tuple(reward_functions_for(mode))
 
 
 @dataclasses.dataclass
@@ -171,37 +179,31 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
     else:
         policy, pre, post = load_for_grpo(policy_path, settings.lora, settings.device)
     cfg = dataclasses.replace(cfg, log_path=out / LOG_NAME, seed=cfg.seed + last_step)
+    world_fields = {"seed": cfg.seed, **settings.online}  # the MuJoCo world's settings (online, visited)
 
     if settings.mode == "offline":
         from lerobot.datasets.factory import resolve_delta_timestamps
         from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-
-        from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
 
         if dataset_root is None or repo_id is None:
             raise SystemExit("--mode offline needs --dataset-root and --repo-id (the LeRobotDataset of step-level frames)")
         meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
         dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
         source = FramePromptSource(dataset, frames_to_prompt_batch(policy, pre), cfg.samples_per_step, seed=cfg.seed)
-        rewards = bound_rewards(REWARD_FUNCTIONS, settings.reward_names, policy)
         generate_fn = None
     elif settings.mode == "visited":
-        from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
-
         from .visited import VisitedSettings, VisitedStateSource
 
-        world_settings = VisitedSettings(**{**settings.online, "seed": settings.online.get("seed", cfg.seed)})
-        source = VisitedStateSource(policy, pre, world_settings, cfg.samples_per_step, first_round=last_step,
+        source = VisitedStateSource(policy, pre, VisitedSettings(**world_fields), cfg.samples_per_step, first_round=last_step,
                                     log_path=out / VISITED_LOG_NAME)
-        rewards = bound_rewards(REWARD_FUNCTIONS, settings.reward_names, policy)
         generate_fn = None
     else:
-        from .rollouts import ONLINE_REWARD_FUNCTIONS, OnlineSettings, RolloutWorld
+        from .rollouts import OnlineSettings, RolloutWorld
 
-        world = RolloutWorld(policy, pre, OnlineSettings(**{**settings.online, "seed": settings.online.get("seed", cfg.seed)}))
+        world = RolloutWorld(policy, pre, OnlineSettings(**world_fields))
         source = world.start_source(cfg.samples_per_step, first_start=last_step * cfg.samples_per_step)
-        rewards = bound_rewards(ONLINE_REWARD_FUNCTIONS, settings.reward_names, policy)
         generate_fn = world.generate_fn
+    rewards = bound_rewards(reward_functions_for(settings.mode), settings.reward_names, policy)
 
     def save(step: int) -> None:
         save_checkpoint(policy, pre, post, checkpoint)
