@@ -266,3 +266,24 @@ def test_eval_py_end_to_end_on_a_tiny_checkpoint(tmp_path):
     time.sleep(0.01)
     run(cmd, tmp_path)
     assert (runs / "sft" / "go_to" / "eval_info.json").stat().st_mtime_ns == stamp
+
+
+def test_pool_eval_pools_seed_sets_weighted_by_episodes(tmp_path):
+    header = "policy,table,metric,value,episodes\n"
+    first = tmp_path / "s10000.csv"
+    first.write_text(header + "sft,quard,Go to,0.25,8\nsft,quard,Crawl,0.50,8\nsft,quard,Average,0.375,8\n"
+                     "grpo,quard,Go to,1.0,8\ngrpo,quard,Crawl,0.0,8\nsft,vln,NE,7.0,4\n")
+    second = tmp_path / "s20000.csv"
+    second.write_text(header + "sft,quard,Go to,0.75,24\nsft,quard,Crawl,0.0,24\n")
+    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "pool_eval.py"), str(first), str(second)],
+                          capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "| policy | Go to | Crawl | **Average** | seed sets |" in done.stdout
+    # sft: Go to (0.25 * 8 + 0.75 * 24) / 32 = 0.625, Crawl 4 / 32 = 0.125, average 0.375; grpo found once
+    assert "| sft | 0.625 | 0.125 | **0.375** | 2 |" in done.stdout
+    assert "| grpo | 1.000 | 0.000 | **0.500** | 1 |" in done.stdout
+    bad = tmp_path / "bad.csv"
+    bad.write_text("policy,table,metric\nsft,quard,Go to\n")
+    refused = subprocess.run([sys.executable, str(ROOT / "scripts" / "pool_eval.py"), str(bad)],
+                             capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
+    assert refused.returncode != 0 and f"{bad}: no 'value' column" in refused.stderr

@@ -1,0 +1,79 @@
+"""Pool `eval.py` results over several held-out seed sets: the QUARD success per task and the average,
+weighted by each run's episode count, one row per policy name found in every results.csv given.
+
+    python scripts/pool_eval.py outputs/vit_sft_eval/results.csv outputs/vit_sft_s20000_eval/results.csv ...
+
+`eval.py` writes `results.csv` rows `policy,table,metric,value,episodes` (episodes: of the whole QUARD
+table, tasks x episodes per task). Prints a Markdown table: per task the pooled success, then the average
+over tasks, then the number of seed sets each policy was found in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from collections import defaultdict
+from pathlib import Path
+
+from lerobot_mobilevla.evaluation import QUARD_COLUMNS
+
+TASK_ORDER = tuple(c for c in QUARD_COLUMNS if c != "Average")  # the paper's task columns
+
+
+def read_quard_rows(path: Path) -> list[dict]:
+    """The `quard` rows of one results.csv; ValueError naming the file and the missing column."""
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    for column in ("policy", "table", "metric", "value", "episodes"):
+        if rows and column not in rows[0]:
+            raise ValueError(f"{path}: no {column!r} column (expected eval.py's results.csv: policy,table,metric,value,episodes)")
+    return [row for row in rows if row["table"] == "quard"]
+
+
+def pool(paths: list[Path]) -> tuple[dict[str, dict[str, float]], dict[str, int]]:
+    """-> ({policy: {task: pooled success}}, {policy: seed sets found in}); success weighted by episodes."""
+    successes: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
+    episodes: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
+    found: dict[str, int] = defaultdict(int)
+    for path in paths:
+        seen = set()
+        for row in read_quard_rows(path):
+            if row["metric"] == "Average":
+                continue
+            n = float(row["episodes"])
+            successes[row["policy"]][row["metric"]] += float(row["value"]) * n
+            episodes[row["policy"]][row["metric"]] += n
+            seen.add(row["policy"])
+        for policy in seen:
+            found[policy] += 1
+    pooled = {policy: {task: successes[policy][task] / episodes[policy][task] for task in successes[policy]}
+              for policy in successes}
+    return pooled, dict(found)
+
+
+def markdown(pooled: dict[str, dict[str, float]], found: dict[str, int]) -> str:
+    tasks = [t for t in TASK_ORDER if any(t in row for row in pooled.values())]
+    lines = ["| policy | " + " | ".join(tasks) + " | **Average** | seed sets |", "|---" * (len(tasks) + 3) + "|"]
+    for policy, row in pooled.items():
+        average = sum(row[t] for t in tasks) / len(tasks)
+        lines.append(f"| {policy} | " + " | ".join(f"{row[t]:.3f}" for t in tasks) + f" | **{average:.3f}** | {found[policy]} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="\n".join(__doc__.splitlines()[2:]))
+    parser.add_argument("results", nargs="+", type=Path, help="eval.py results.csv files (one per seed set)")
+    args = parser.parse_args(argv)
+    for path in args.results:
+        if not path.is_file():
+            raise SystemExit(f"{path}: no such results.csv")
+    try:
+        pooled, found = pool(args.results)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    print(markdown(pooled, found))
+
+
+if __name__ == "__main__":
+    main()
