@@ -163,6 +163,17 @@ class MobileVLAEnv(gym.Env):
             raise RuntimeError("call reset() before success_if_stopped()")
         return bool(self._final_info(True)["is_success"])
 
+    def target_in_view(self) -> bool:
+        """Whether the episode's target (its landmark; the goal point where it has none) lies within the
+        camera's horizontal field of view from the current pose (square frames: horizontal = vertical fovy)."""
+        if self.episode is None:
+            raise RuntimeError("call reset() before target_in_view()")
+        target = self.episode.landmarks.get(self.episode.target_phrase, self.episode.goal_xy)
+        x, y, yaw = self.world.pose
+        bearing = math.atan2(float(target[1]) - y, float(target[0]) - x) - yaw
+        bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
+        return abs(bearing) <= math.radians(self.config.camera.fovy_deg) / 2
+
     def snapshot(self) -> EnvSnapshot:
         """The current episode's state, for `restore` (also after episodes of other seeds ran)."""
         if self.episode is None:

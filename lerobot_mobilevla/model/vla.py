@@ -162,6 +162,11 @@ class MobileVLAModel(nn.Module):
                 getattr(self, name).train(False)
         return self
 
+    def unfreeze(self) -> None:
+        """Every part trainable (GRPO with `trainable="all"`): the freeze flags of the towers and the LLM cleared."""
+        self._frozen = dict.fromkeys(self._frozen, False)
+        self.requires_grad_(True)
+
     # ------------------------------------------------------------------------------------ save / load
     def save_pretrained(self, directory: str | Path) -> None:
         """Write `mobilevla_model.json` (config + the applied LoRA settings or null) and `model.safetensors`."""

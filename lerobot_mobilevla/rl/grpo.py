@@ -176,6 +176,23 @@ class FramePromptSource:
             yield self.to_batch([self.dataset[i] for i in picked])
 
 
+class InterleavedSource:
+    """Endless `PromptBatch`es taken from several `PromptSource`s in turn (step 1 from the first, step 2 from
+    the second, ...): e.g. the offline frames and the visited states, so that every other GRPO step is
+    anchored on the expert's own frames."""
+
+    def __init__(self, *sources: PromptSource) -> None:
+        if len(sources) < 2:
+            raise ValueError(f"InterleavedSource: expected at least 2 sources, got {len(sources)}")
+        self.sources = sources
+
+    def __iter__(self) -> Iterator[PromptBatch]:
+        iterators = [iter(source) for source in self.sources]
+        while True:
+            for iterator in iterators:
+                yield next(iterator)
+
+
 def text_prompt_batcher(
     tokenizer: Any, prompt_key: str = "prompt", add_special_tokens: bool = False
 ) -> Callable[[list[dict]], PromptBatch]:
@@ -360,10 +377,11 @@ class Reference:
     A model with `disable_adapter()` (peft, or `MobileVLAModel` with LoRA): the same weights with the
     adapter disabled, no second copy; then every trainable parameter must belong to the adapter
     (otherwise updates would leak into the reference: see `freeze_all_but_adapters`).
-    Any other model: a deep copy, frozen, made at construction (before any update).
+    Any other model: a deep copy, frozen, made at construction (before any update), or `frozen` when given
+    (the SFT model itself, for a run resumed from its own checkpoint).
     """
 
-    def __init__(self, model: nn.Module) -> None:
+    def __init__(self, model: nn.Module, frozen: nn.Module | None = None) -> None:
         names = [name for name, _ in model.named_parameters()]
         has_adapter = any(marker in name for name in names for marker in ADAPTER_PARAM_MARKERS)
         self.uses_adapter = hasattr(model, "disable_adapter") and has_adapter
@@ -379,7 +397,10 @@ class Reference:
                     f"parameters are outside the adapter (e.g. {leaking[:3]}); their updates would change the "
                     "reference too. Freeze them (grpo.freeze_all_but_adapters(model)) or train without LoRA."
                 )
-        self.frozen = None if self.uses_adapter else copy.deepcopy(model).requires_grad_(False)
+        if self.uses_adapter:
+            self.frozen = None
+        else:
+            self.frozen = (copy.deepcopy(model) if frozen is None else frozen).requires_grad_(False)
 
     def context(self, model: nn.Module) -> tuple[nn.Module, contextlib.AbstractContextManager]:
         """`(module to call, context to call it in)` that computes the reference's outputs."""
@@ -507,6 +528,7 @@ def train_grpo(
     save_fn: Callable[[int], None] | None = None,
     generate_fn: Callable[[nn.Module, Any, PromptBatch, GRPOConfig], Groups] = generate_groups,
     first_step: int = 1,
+    reference_model: nn.Module | None = None,
 ) -> list[dict[str, float]]:
     """Run GRPO steps `first_step..cfg.max_steps` on `model` in place; returns the per-step logs (also JSONL / stdout).
 
@@ -515,7 +537,8 @@ def train_grpo(
     LeRobot `pretrained_model` directory). generate_fn: the group sampler (the hook for online rollouts).
     Seeds torch's global RNG with `cfg.seed`; the learning rate is constant (the paper names no schedule).
     first_step > 1 continues a run that saved after step `first_step - 1` (the caller restores the weights
-    and passes a fresh `cfg.seed`; the optimiser's moments restart).
+    and passes a fresh `cfg.seed`; the optimiser's moments restart). reference_model: pi_ref for a model
+    without adapter (default: a frozen copy of `model` as it is now; a resumed run passes the SFT model).
     """
     if not 1 <= first_step <= cfg.max_steps:
         raise ValueError(f"train_grpo: first_step={first_step}, expected 1 <= first_step <= max_steps={cfg.max_steps}")
@@ -530,7 +553,7 @@ def train_grpo(
     optimizer = torch.optim.AdamW(
         params, lr=cfg.learning_rate, betas=cfg.adam_betas, weight_decay=cfg.weight_decay
     )
-    reference = Reference(model) if cfg.beta != 0.0 else None
+    reference = Reference(model, reference_model) if cfg.beta != 0.0 else None
     keep_logits = _accepts_logits_to_keep(model)
     log_file = _open_log(cfg.log_path)
     batches = iter(prompt_source)

@@ -10,21 +10,25 @@
 
 - `mode`: "offline" (the paper's: prompts and ground truth from the dataset's step-level frames),
   "online" (rollouts in the MuJoCo world, `lerobot_mobilevla.rl.rollouts`) or "visited" (the states the
-  current policy visits in the MuJoCo world, labelled by the scripted expert: `lerobot_mobilevla.rl.visited`);
-  `--mode` overrides it.
+  current policy visits in the MuJoCo world, labelled by the scripted expert: `lerobot_mobilevla.rl.visited`)
+  or "mixed" (offline and visited steps in turn: odd steps the dataset's frames, even steps the visited
+  states; needs the dataset as offline does); `--mode` overrides it.
 - `rewards`: the reward functions that count (the ablation switch). Every function of the mode is still
   computed and logged; the others are switched off. Offline and visited: "movement", "action", "format"
-  (default all); online: "success", "progress", "format" (default all).
+  and mixed: "movement", "action", "format" (default all); online: "success", "progress", "format" (default all).
 - `reward_weights`: `{name: weight}` (default 1 each).
 - `lora`: `{"r", "alpha", "dropout", "target_modules"}` of the NEW adapter (default r=16, alpha=32, 0.05).
+- `trainable`: "adapter" (default, the paper's: only a new LoRA adapter on the LLM; the reference is the model
+  with it disabled) or "all" (every weight, the RGB / depth / point towers and the projector too; the
+  reference is a frozen copy of the SFT model, also on resume).
 - `online`: `rollouts.OnlineSettings` fields (`suite`, `task`: a QUARD task, a comma-separated list or "all", `hold_steps`, `seed`);
-  in visited mode also `max_decisions` and `starts_per_episode` (`visited.VisitedSettings`).
+  in visited and mixed mode also `max_decisions` and `starts_per_episode` (`visited.VisitedSettings`).
 - `device`: where to train (default: the checkpoint's).
 
 Outputs in `--output-dir`: `pretrained_model/` (loadable by `lerobot-eval --policy.path` and
 `MobileVLAR1Policy.from_pretrained`), `grpo_log.jsonl` (one line per step), `grpo_progress.json` (the last
 saved step), `grpo_summary.json` (steps, first/last mean of each reward component, wall time, peak RSS);
-visited mode also `visited_rounds.jsonl` (per round of the policy's own episodes: decisions, stops, successes).
+visited and mixed mode also `visited_rounds.jsonl` (per round of the policy's own episodes: decisions, stops, successes).
 Resume: with `save_steps`, an interrupted run restarts from its last saved step (same config), the adapter
 reloaded from `pretrained_model/`, the optimiser's moments restarted. A finished run is not rerun.
 """
@@ -44,8 +48,8 @@ from typing import Any
 
 from .grpo import GRPOConfig, config_to_dict
 
-MODES = ("offline", "online", "visited")
-STAGE_KEYS = ("mode", "rewards", "reward_weights", "lora", "online", "device")
+MODES = ("offline", "online", "visited", "mixed")
+STAGE_KEYS = ("mode", "rewards", "reward_weights", "lora", "trainable", "online", "device")
 LOG_NAME, PROGRESS_NAME, SUMMARY_NAME, CHECKPOINT_NAME = "grpo_log.jsonl", "grpo_progress.json", "grpo_summary.json", "pretrained_model"
 VISITED_LOG_NAME = "visited_rounds.jsonl"  # visited mode: one line per round of the policy's own episodes
 
@@ -77,6 +81,7 @@ class StageSettings:
     lora: dict
     online: dict
     device: str | None
+    trainable: str = "adapter"
 
 
 def parse_stage_config(raw: dict[str, Any], mode: str | None = None) -> StageSettings:
@@ -100,6 +105,11 @@ def parse_stage_config(raw: dict[str, Any], mode: str | None = None) -> StageSet
     for key in ("lora", "online"):
         if not isinstance(raw.get(key, {}), dict):
             raise ValueError(f"--config-json {key}={raw[key]!r}: expected a JSON object")
+    from .policy_bridge import TRAINABLE
+
+    trainable = raw.get("trainable", "adapter")
+    if trainable not in TRAINABLE:
+        raise ValueError(f"--config-json trainable={trainable!r}: expected one of {list(TRAINABLE)}")
     if "reward_switches" in raw:
         raise ValueError("--config-json reward_switches: give the enabled rewards by name in 'rewards' instead")
     fields = {k: v for k, v in raw.items() if k in grpo_fields and k not in STAGE_KEYS}
@@ -110,7 +120,7 @@ def parse_stage_config(raw: dict[str, Any], mode: str | None = None) -> StageSet
         reward_weights=[float(weights.get(name, 1.0)) for name in names],
         reward_switches=[name in enabled for name in names],
     )
-    return StageSettings(mode, grpo, names, dict(raw.get("lora", {})), dict(raw.get("online", {})), raw.get("device"))
+    return StageSettings(mode, grpo, names, dict(raw.get("lora", {})), dict(raw.get("online", {})), raw.get("device"), trainable)
 
 
 def fingerprint(settings: StageSettings, policy_path: str, dataset_root: str | None) -> str:
@@ -118,6 +128,8 @@ def fingerprint(settings: StageSettings, policy_path: str, dataset_root: str | N
     payload = {"grpo": {k: v for k, v in config_to_dict(settings.grpo).items() if k not in ("log_path", "progress", "log_every")},
                "mode": settings.mode, "lora": settings.lora, "online": settings.online,
                "policy": str(Path(policy_path).resolve()), "dataset": dataset_root}
+    if settings.trainable != "adapter":  # keeps the identity of the runs made before the key existed
+        payload["trainable"] = settings.trainable
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -150,8 +162,8 @@ def summarize(log_path: Path, reward_names: tuple[str, ...], wall_s: float) -> d
 def run_stage(policy_path: str, output_dir: str, settings: StageSettings, dataset_root: str | None = None,
               repo_id: str | None = None) -> dict[str, Any]:
     """Train, save and summarise one GRPO stage. -> the summary dict (also `grpo_summary.json`)."""
-    from .grpo import FramePromptSource, train_grpo
-    from .policy_bridge import bound_rewards, frames_to_prompt_batch, load_for_grpo, save_checkpoint
+    from .grpo import FramePromptSource, InterleavedSource, train_grpo
+    from .policy_bridge import bound_rewards, frames_to_prompt_batch, load_checkpoint, load_for_grpo, save_checkpoint
 
     start = time.perf_counter()
     out = Path(output_dir)
@@ -173,30 +185,41 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
     if last_step == 0:  # a run that never saved starts over
         for name in (LOG_NAME, VISITED_LOG_NAME):
             (out / name).unlink(missing_ok=True)
+    reference_model = None  # trainable "adapter": the adapter disabled; "all": a frozen copy made by train_grpo
     if last_step:
         print(f"resuming GRPO after step {last_step} from {checkpoint}")
-        policy, pre, post = load_for_grpo(checkpoint, settings.lora, settings.device, fresh_adapter=False)
+        policy, pre, post = load_for_grpo(checkpoint, settings.lora, settings.device, fresh_adapter=False,
+                                          trainable=settings.trainable)
+        if settings.trainable == "all":  # pi_ref stays the SFT model, not the checkpoint resumed from
+            reference_model = load_checkpoint(policy_path, settings.device)[0].model
     else:
-        policy, pre, post = load_for_grpo(policy_path, settings.lora, settings.device)
+        policy, pre, post = load_for_grpo(policy_path, settings.lora, settings.device, trainable=settings.trainable)
     cfg = dataclasses.replace(cfg, log_path=out / LOG_NAME, seed=cfg.seed + last_step)
     world_fields = {"seed": cfg.seed, **settings.online}  # the MuJoCo world's settings (online, visited)
 
-    if settings.mode == "offline":
+    def offline_source() -> FramePromptSource:
         from lerobot.datasets.factory import resolve_delta_timestamps
         from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
         if dataset_root is None or repo_id is None:
-            raise SystemExit("--mode offline needs --dataset-root and --repo-id (the LeRobotDataset of step-level frames)")
+            raise SystemExit(f"--mode {settings.mode} needs --dataset-root and --repo-id (the LeRobotDataset of step-level frames)")
         meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
         dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
-        source = FramePromptSource(dataset, frames_to_prompt_batch(policy, pre), cfg.samples_per_step, seed=cfg.seed)
-        generate_fn = None
-    elif settings.mode == "visited":
+        return FramePromptSource(dataset, frames_to_prompt_batch(policy, pre), cfg.samples_per_step, seed=cfg.seed)
+
+    def visited_source() -> Any:
         from .visited import VisitedSettings, VisitedStateSource
 
-        source = VisitedStateSource(policy, pre, VisitedSettings(**world_fields), cfg.samples_per_step, first_round=last_step,
-                                    log_path=out / VISITED_LOG_NAME)
-        generate_fn = None
+        return VisitedStateSource(policy, pre, VisitedSettings(**world_fields), cfg.samples_per_step, first_round=last_step,
+                                  log_path=out / VISITED_LOG_NAME)
+
+    generate_fn = None
+    if settings.mode == "offline":
+        source = offline_source()
+    elif settings.mode == "visited":
+        source = visited_source()
+    elif settings.mode == "mixed":
+        source = InterleavedSource(offline_source(), visited_source())
     else:
         from .rollouts import OnlineSettings, RolloutWorld
 
@@ -210,7 +233,8 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
         progress_path.write_text(json.dumps({"run": run_id, "step": step, "max_steps": cfg.max_steps}))
 
     kwargs = {} if generate_fn is None else {"generate_fn": generate_fn}
-    train_grpo(policy.model, policy.tokenizer, source, rewards, cfg, save_fn=save, first_step=last_step + 1, **kwargs)
+    train_grpo(policy.model, policy.tokenizer, source, rewards, cfg, save_fn=save, first_step=last_step + 1,
+               reference_model=reference_model, **kwargs)
     summary = summarize(out / LOG_NAME, settings.reward_names, time.perf_counter() - start)
     summary.update(mode=settings.mode, checkpoint=str(checkpoint), config=config_to_dict(settings.grpo),
                    rewards_enabled=[n for n, on in zip(settings.reward_names, settings.grpo.reward_switches) if on])

@@ -25,7 +25,9 @@ One round (B = `samples_per_step` slots; start i of round r is episode `seed + r
 `VisitedStateSource(policy, preprocessor, settings, samples_per_step, log_path=...)` is the `PromptSource`;
 the group generation and the rewards are the offline mode's (`grpo.generate_groups`, `REWARD_FUNCTIONS`).
 Each round appends one JSON line to `log_path`: its episodes, decisions, the policy's stops and successes
-(the closed-loop record of the policy as it trains) and the expert's stop labels.
+(the closed-loop record of the policy as it trains), the expert's stop labels, and the decision states
+whose target lies outside the camera's view (`MobileVLAEnv.target_in_view`): there the one frame the policy
+reads cannot say which way to turn, so the expert's label is not learnable from it.
 """
 
 from __future__ import annotations
@@ -72,6 +74,8 @@ class VisitedState:
     task: str
     seed: int
     decision: int  # index of the decision in its episode
+    target_in_view: bool = True  # the target within the camera's field of view (`MobileVLAEnv.target_in_view`)
+    policy_command: np.ndarray | None = None  # (4,) the greedy command the policy sent from this state
 
 
 def expert_label(env: Any, expert: Any, actions: list[str], limits: Any) -> np.ndarray:
@@ -129,17 +133,20 @@ class VisitedStateSource:
         experts = [ScriptedExpert(env.episode, env.world) for env in envs]
         running = [True] * b
         visited: list[list[VisitedState]] = [[] for _ in range(b)]
-        policy_stops = successes = 0
+        policy_stops = successes = out_of_view = 0
         for decision in range(s.max_decisions):
             live = [j for j in range(b) if running[j]]
             if not live:
                 break
             for j in live:
+                in_view = envs[j].target_in_view()
+                out_of_view += int(not in_view)
                 label = expert_label(envs[j], experts[j], self.policy.config.actions, self.policy.config.limits)
                 visited[j].append(VisitedState(observations[j], envs[j].episode.instruction, label,
-                                               slot_tasks[j], s.seed + indices[j], decision))
+                                               slot_tasks[j], s.seed + indices[j], decision, in_view))
             commands = self.decide([observations[j] for j in live], [envs[j].episode.instruction for j in live])
             for j, command in zip(live, commands):
+                visited[j][-1].policy_command = command
                 for step in range(s.hold_steps):
                     if step:
                         experts[j].act()  # keeps the expert's stages in step with the world
@@ -155,6 +162,7 @@ class VisitedStateSource:
             "round": self.round, "episodes": b, "decisions": sum(len(v) for v in visited),
             "expert_stops": sum(int(round(state.expert_command[3])) == stop_id for v in visited for state in v),
             "policy_stops": policy_stops, "successes": successes,
+            "target_out_of_view": out_of_view,  # decision states whose target the single frame cannot show
         })
         if self.log_path is not None:
             with self.log_path.open("a") as f:

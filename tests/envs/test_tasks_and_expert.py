@@ -137,3 +137,16 @@ def test_success_if_stopped_reads_the_task_check_without_ending_the_episode(task
     _, _, terminated, _, info = env.step(records[-1].action)
     assert terminated and info["is_success"]
     env.close()
+
+
+def test_target_in_view_follows_the_camera_field_of_view():
+    env = MobileVLAEnv(task="distinguish", image_size=32)
+    records = list(expert_rollout(env, 3, with_snapshots=True))
+    env.restore(records[-1].snapshot)
+    assert env.target_in_view()  # the expert ends facing the target box
+    for _ in range(20):  # turn left in place at 1 rad/s for 2 s: about 115 degrees, past the 45 degree half view
+        env.step(np.array([0.0, 0.0, 1.0, 0.0], dtype=np.float32))
+    assert not env.target_in_view()
+    env.close()
+    with pytest.raises(RuntimeError, match="reset"):
+        MobileVLAEnv(task="go_to", image_size=32).target_in_view()

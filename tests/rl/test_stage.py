@@ -208,6 +208,7 @@ def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is
         ({"reward_weights": {"format": "high"}}, "reward_weights"),
         ({"mode": "simulated"}, "mode='simulated'"),
         ({"num_generations": 1}, "num_generations=1"),
+        ({"trainable": "towers"}, "trainable='towers'"),
     ],
 )
 def test_bad_config_is_refused_naming_the_key(config, message):
@@ -235,3 +236,28 @@ def test_format_reward_rises_on_a_little_sft_trained_checkpoint(sft_checkpoint, 
     after = format_rate(out / "pretrained_model", expert_dataset, fresh_adapter=False)
     assert 0.2 < before < 0.8, before  # a learnable starting point
     assert after > before + 0.05, (before, after)
+
+
+def test_trainable_all_updates_the_towers_too_and_resumes_against_the_sft_reference(sft_checkpoint, expert_dataset, tmp_path):
+    from lerobot_mobilevla.rl.grpo import Reference
+    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint, load_for_grpo
+
+    out = tmp_path / "grpo_all"
+    config = {**GRPO_SMALL, "max_steps": 2, "save_steps": 1, "trainable": "all", "learning_rate": 1e-3}
+    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    sft = load_file(sft_checkpoint / "model.safetensors")
+    grpo = load_file(out / "pretrained_model" / "model.safetensors")
+    assert set(grpo) == set(sft)  # no adapter: the SFT layout, so it reloads as the SFT policy does
+    changed = {key.split(".")[1] for key in sft if key.startswith("model.") and not torch.equal(sft[key], grpo[key])}
+    assert {"vision_tower", "llm"} <= changed, changed  # the RGB tower is trained, not only the LLM
+    policy, _, _ = load_checkpoint(out / "pretrained_model")
+    assert not policy.config.use_lora
+    # resuming: the checkpoint is what trains, the SFT model stays the reference
+    resumed, _, _ = load_for_grpo(out / "pretrained_model", trainable="all")
+    assert all(p.requires_grad for p in resumed.model.parameters())
+    reference = Reference(resumed.model, load_checkpoint(sft_checkpoint)[0].model)
+    ref_module, _ = reference.context(resumed.model)
+    ref_weights = {f"model.{k}": v for k, v in ref_module.state_dict().items()}
+    assert all(torch.equal(ref_weights[key], sft[key]) for key in sft if key in ref_weights)
+    assert not any(p.requires_grad for p in ref_module.parameters())

@@ -1,5 +1,6 @@
 """Visited-state GRPO: prompts at the states the policy itself reaches in the real MuJoCo world, each
-labelled with the scripted expert's command there, scored by the paper's rewards; `--mode visited` runs."""
+labelled with the scripted expert's command there, scored by the paper's rewards; `--mode visited` and
+`--mode mixed` (offline and visited steps in turn) run."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import json
 
 import numpy as np
 import pytest
-from grpo_stage_helpers import expert_dataset, run_stage_cli, sft_checkpoint, torch_threads  # noqa: F401
+from grpo_stage_helpers import REPO_ID, expert_dataset, run_stage_cli, sft_checkpoint, torch_threads  # noqa: F401
 
 from lerobot_mobilevla.rl.visited import VisitedSettings, VisitedStateSource
 
@@ -30,6 +31,7 @@ def test_a_round_runs_the_policy_and_labels_its_states_with_the_expert(source):
         states = source.run_round()
     log = source.rounds_log[-1]
     assert log["episodes"] == 3 and 3 <= log["decisions"] <= 12
+    assert 0 <= log["target_out_of_view"] <= log["decisions"]
     # each slot: its own task and seed; every decision state drawn (starts_per_episode = max_decisions),
     # consecutive from the episode's start
     by_seed = {}
@@ -105,3 +107,94 @@ def test_stage_cli_visited_mode_runs_and_saves(sft_checkpoint, tmp_path):
     rounds = [json.loads(line) for line in (out / "visited_rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rounds] == [1, 2]  # one state per episode and 2 per step: a round per step
     assert all(r["episodes"] == 2 and 2 <= r["decisions"] <= 6 and 0 <= r["successes"] <= r["episodes"] for r in rounds)
+
+
+def test_interleaved_source_takes_the_sources_in_turn():
+    from lerobot_mobilevla.rl.grpo import InterleavedSource
+
+    def counting(name):
+        def batches():
+            k = 0
+            while True:
+                k += 1
+                yield f"{name}{k}"
+        return batches()
+
+    taken = iter(InterleavedSource(counting("offline"), counting("visited")))
+    assert [next(taken) for _ in range(5)] == ["offline1", "visited1", "offline2", "visited2", "offline3"]
+    with pytest.raises(ValueError, match="at least 2 sources"):
+        InterleavedSource(counting("offline"))
+
+
+def test_stage_cli_mixed_mode_takes_offline_and_visited_steps_in_turn(sft_checkpoint, expert_dataset, tmp_path):
+    out = tmp_path / "mixed"
+    config = {"num_generations": 3, "samples_per_step": 2, "max_steps": 3, "max_completion_length": 40,
+              "learning_rate": 1e-3, "log_every": 0, "progress": False,
+              "online": {"task": "go_to", "hold_steps": 3, "max_decisions": 3, "starts_per_episode": 1}}
+    args = [f"--policy-path={sft_checkpoint}", f"--output-dir={out}", "--mode=mixed", f"--config-json={json.dumps(config)}"]
+    refused = run_stage_cli(args, tmp_path)
+    assert refused.returncode != 0 and "--mode mixed needs --dataset-root and --repo-id" in refused.stderr
+    done = run_stage_cli([*args, f"--dataset-root={expert_dataset}", f"--repo-id={REPO_ID}"], tmp_path)
+    assert done.returncode == 0, done.stderr[-4000:]
+    assert [json.loads(line)["step"] for line in (out / "grpo_log.jsonl").read_text().splitlines()] == [1, 2, 3]
+    # steps 1 and 3 from the dataset's frames, step 2 from one round of the policy's own episodes
+    rounds = [json.loads(line) for line in (out / "visited_rounds.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rounds] == [1] and rounds[0]["episodes"] == 2
+    summary = json.loads((out / "grpo_summary.json").read_text())
+    assert summary["mode"] == "mixed" and summary["steps"] == 3
+    assert (out / "pretrained_model" / "model.safetensors").is_file()
+
+
+def _load_script(name: str):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_visited_diagnosis_splits_the_movement_reward_by_whether_the_target_is_in_view():
+    from lerobot_mobilevla.rl.visited import VisitedState
+
+    diagnosis = _load_script("visited_diagnosis")
+
+    def state(task, in_view, policy, expert):
+        return VisitedState({}, "go", np.array(expert, dtype=np.float32), task, 0, 0, in_view, np.array(policy, dtype=np.float32))
+
+    table = diagnosis.summarize([
+        state("go_to", True, [0.5, 0, 0.2, 0], [0.5, 0, 0.2, 0]),  # the same command: R_m 1, action agrees
+        state("go_to", False, [0.0, 0, 1.0, 0], [0.0, 0, -1.0, 0]),  # turning the wrong way: R_m -1
+        state("crawl", True, [0.3, 0, 0, 2], [0.0, 0, 0, 1]),  # moving where the expert stops: R_m 0, action wrong
+    ])
+    assert table["go_to"] == {"decisions": 2, "out_of_view": 0.5, "movement_in_view": 1.0, "movement_out_of_view": -1.0,
+                              "action_agrees": 1.0}
+    assert table["crawl"]["movement_out_of_view"] is None and table["crawl"]["action_agrees"] == 0.0
+    assert table["all"]["decisions"] == 3 and table["all"]["movement_in_view"] == pytest.approx(0.5)
+    assert "| go_to | 2 | 0.50 | 1.00 | -1.00 | 1.00 |" in diagnosis.markdown(table)
+
+
+def test_visited_diagnosis_cli_on_a_checkpoint(sft_checkpoint, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from cli_env import cli_env
+
+    out = tmp_path / "diagnosis.json"
+    script = Path(__file__).resolve().parents[2] / "scripts" / "visited_diagnosis.py"
+    done = subprocess.run([sys.executable, str(script), f"--policy-path={sft_checkpoint}", "--rounds=1", "--episodes-per-round=2",
+                           "--max-decisions=3", "--hold-steps=3", "--task=go_to,crawl", f"--json={out}"],
+                          capture_output=True, text=True, env=cli_env(tmp_path), timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(out.read_text())
+    table = result["table"]
+    assert set(table) == {"go_to", "crawl", "all"} and result["episodes"] == 2
+    assert table["all"]["decisions"] == table["go_to"]["decisions"] + table["crawl"]["decisions"]
+    assert 2 <= table["all"]["decisions"] <= 6 and 0.0 <= table["all"]["out_of_view"] <= 1.0
+    assert "| all |" in done.stdout
+    bad = subprocess.run([sys.executable, str(script), f"--policy-path={tmp_path}"], capture_output=True, text=True,
+                         env=cli_env(tmp_path), timeout=300)
+    assert bad.returncode != 0 and "not a pretrained_model directory" in bad.stderr
