@@ -10,7 +10,9 @@ every decision state, `stop` where stopping would succeed) and keeps every decis
 total: decision states, the share whose target lies outside the camera's field of view, the paper's
 movement reward R_m (cosine of the policy's and the expert's [vx, vy, wz]) with the target in view and
 out of view, and how often the discrete action agrees. Nothing is trained. Seeds: episode `seed + k` of
-task `k mod 6` (held out from the training data when `--seed` is, e.g. eval.py's 10000).
+task `k mod 6` (held out from the training data when `--seed` is, e.g. eval.py's 10000). The last line
+compares the scripted expert's own episodes of the same seeds: the share of its control steps (the state
+after each) whose target is out of view, i.e. how rare such states are in the data the policy learned from.
 """
 
 from __future__ import annotations
@@ -47,6 +49,24 @@ def summarize(states: list) -> dict[str, dict[str, float | int | None]]:
         table[task] = {"decisions": len(group), "out_of_view": len(out_view) / len(group), "movement_in_view": mean(in_view),
                        "movement_out_of_view": mean(out_view), "action_agrees": mean([float(a) for a in action])}
     return table
+
+
+def expert_out_of_view_share(policy_config, suite: str, tasks: tuple[str, ...], seeds: list[int]) -> float:
+    """The scripted expert's own episodes of `tasks[k % len(tasks)]`, seed `seeds[k]`, in the env the policy
+    reads -> the share of its control steps after which the target is outside the camera's view."""
+    from lerobot_mobilevla.envs import expert_rollout
+    from lerobot_mobilevla.rl.rollouts import env_for_policy
+
+    envs = {task: env_for_policy(policy_config, suite, task) for task in tasks}
+    out = total = 0
+    for k, seed in enumerate(seeds):
+        env = envs[tasks[k % len(tasks)]]
+        for _ in expert_rollout(env, seed):
+            out += int(not env.target_in_view())
+            total += 1
+    for env in envs.values():
+        env.close()
+    return out / max(total, 1)
 
 
 def markdown(table: dict[str, dict]) -> str:
@@ -97,12 +117,14 @@ def main(argv: list[str] | None = None) -> None:
     table = summarize(states)
     successes = sum(r["successes"] for r in source.rounds_log)
     episodes = sum(r["episodes"] for r in source.rounds_log)
+    expert_share = expert_out_of_view_share(policy.config, settings.suite, settings.tasks, [args.seed + k for k in range(episodes)])
     print(markdown(table))
-    print(f"\n{successes} of {episodes} episodes succeeded ({args.policy_path})")
+    print(f"\n{successes} of {episodes} episodes succeeded ({args.policy_path}); the expert's own episodes of the same "
+          f"seeds have the target out of view after {expert_share:.2f} of their control steps")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"policy": str(args.policy_path), "episodes": episodes, "successes": successes,
-                                         "table": table}, indent=2))
+                                         "expert_out_of_view": expert_share, "table": table}, indent=2))
 
 
 if __name__ == "__main__":

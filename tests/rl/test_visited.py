@@ -194,7 +194,7 @@ def test_visited_diagnosis_cli_on_a_checkpoint(sft_checkpoint, tmp_path):
     assert set(table) == {"go_to", "crawl", "all"} and result["episodes"] == 2
     assert table["all"]["decisions"] == table["go_to"]["decisions"] + table["crawl"]["decisions"]
     assert 2 <= table["all"]["decisions"] <= 6 and 0.0 <= table["all"]["out_of_view"] <= 1.0
-    assert "| all |" in done.stdout
+    assert "| all |" in done.stdout and 0.0 <= result["expert_out_of_view"] <= 1.0
     bad = subprocess.run([sys.executable, str(script), f"--policy-path={tmp_path}"], capture_output=True, text=True,
                          env=cli_env(tmp_path), timeout=300)
     assert bad.returncode != 0 and "not a pretrained_model directory" in bad.stderr
