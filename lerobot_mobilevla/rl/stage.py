@@ -22,7 +22,7 @@
   with it disabled) or "all" (every weight, the RGB / depth / point towers and the projector too; the
   reference is a frozen copy of the SFT model, also on resume).
 - `online`: `rollouts.OnlineSettings` fields (`suite`, `task`: a QUARD task, a comma-separated list or "all", `hold_steps`, `seed`);
-  in visited and mixed mode also `max_decisions` and `starts_per_episode` (`visited.VisitedSettings`).
+  in visited and mixed mode also `max_decisions`, `starts_per_episode` and `only_target_in_view` (`visited.VisitedSettings`).
 - `device`: where to train (default: the checkpoint's).
 
 Outputs in `--output-dir`: `pretrained_model/` (loadable by `lerobot-eval --policy.path` and

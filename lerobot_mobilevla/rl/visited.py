@@ -18,9 +18,9 @@ One round (B = `samples_per_step` slots; start i of round r is episode `seed + r
    (`velocity` [vx, vy, wz] m/s, m/s, rad/s and `action` label: the columns of `lerobot_mobilevla.rewards`),
    except where stopping now would already succeed (`MobileVLAEnv.success_if_stopped`: the task's own
    check, looser than the expert's 0.15 m arrival), which is labelled `stop` (`expert_label`).
-3. `starts_per_episode` of each episode's decision states, drawn at random, become prompts, shuffled
-   across slots; B per GRPO step, so one round feeds about `starts_per_episode` steps. The next round runs
-   the policy as it is then.
+3. `starts_per_episode` of each episode's decision states, drawn at random (with `only_target_in_view`,
+   among those whose frame shows the target), become prompts, shuffled across slots; B per GRPO step, so
+   one round feeds about `starts_per_episode` steps. The next round runs the policy as it is then.
 
 `VisitedStateSource(policy, preprocessor, settings, samples_per_step, log_path=...)` is the `PromptSource`;
 the group generation and the rewards are the offline mode's (`grpo.generate_groups`, `REWARD_FUNCTIONS`).
@@ -55,6 +55,7 @@ class VisitedSettings(OnlineSettings):
 
     max_decisions: int = 60  # x 5 steps = 30 s at 10 fps: past every QUARD time limit (20 s at most); VLN (60 s) needs 120
     starts_per_episode: int = 8
+    only_target_in_view: bool = False  # draw prompts only from states whose frame shows the target
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -169,6 +170,8 @@ class VisitedStateSource:
                 f.write(json.dumps(self.rounds_log[-1]) + "\n")
         drawn = []
         for states in visited:
+            if s.only_target_in_view:  # out of view, one frame cannot tell which way the expert turns
+                states = [state for state in states if state.target_in_view]
             k = min(s.starts_per_episode, len(states))
             drawn += [states[i] for i in self.rng.choice(len(states), size=k, replace=False)]
         self.rng.shuffle(drawn)

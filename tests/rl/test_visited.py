@@ -198,3 +198,20 @@ def test_visited_diagnosis_cli_on_a_checkpoint(sft_checkpoint, tmp_path):
     bad = subprocess.run([sys.executable, str(script), f"--policy-path={tmp_path}"], capture_output=True, text=True,
                          env=cli_env(tmp_path), timeout=300)
     assert bad.returncode != 0 and "not a pretrained_model directory" in bad.stderr
+
+
+def test_only_target_in_view_draws_prompts_where_the_frame_shows_the_target(sft_checkpoint):
+    from lerobot_mobilevla.rl.policy_bridge import load_for_grpo
+
+    policy, pre, _ = load_for_grpo(sft_checkpoint)
+    # go_to seed 10001 starts with its target outside the 90-degree view
+    settings = VisitedSettings(task="go_to,unload", hold_steps=3, seed=10001, max_decisions=6, starts_per_episode=6,
+                               only_target_in_view=True)
+    source = VisitedStateSource(policy, pre, settings, samples_per_step=2)
+    with torch_threads(1):
+        states = source.run_round()
+    source.close()
+    log = source.rounds_log[-1]
+    assert all(state.target_in_view for state in states)
+    assert log["target_out_of_view"] > 0, log  # the filter had something to leave out
+    assert len(states) == log["decisions"] - log["target_out_of_view"]  # every in-view state drawn, no other
