@@ -9,13 +9,13 @@
 `learning_rate`, `num_iterations`, `save_steps`, `seed`, ...) plus these stage keys:
 
 - `mode`: "offline" (the paper's: prompts and ground truth from the dataset's step-level frames),
-  "online" (rollouts in the MuJoCo world, `lerobot_mobilevla.rl.rollouts`) or "visited" (the states the
+  "online" (rollouts in the MuJoCo world, `lerobot_mobilevla.rl.rollouts`), "visited" (the states the
   current policy visits in the MuJoCo world, labelled by the scripted expert: `lerobot_mobilevla.rl.visited`)
   or "mixed" (offline and visited steps in turn: odd steps the dataset's frames, even steps the visited
   states; needs the dataset as offline does); `--mode` overrides it.
 - `rewards`: the reward functions that count (the ablation switch). Every function of the mode is still
-  computed and logged; the others are switched off. Offline and visited: "movement", "action", "format"
-  and mixed: "movement", "action", "format" (default all); online: "success", "progress", "format" (default all).
+  computed and logged; the others are switched off. Offline, visited and mixed: "movement", "action",
+  "format" (default all); online: "success", "progress", "format" (default all).
 - `reward_weights`: `{name: weight}` (default 1 each).
 - `lora`: `{"r", "alpha", "dropout", "target_modules"}` of the NEW adapter (default r=16, alpha=32, 0.05).
 - `trainable`: "adapter" (default, the paper's: only a new LoRA adapter on the LLM; the reference is the model
@@ -28,9 +28,11 @@
 Outputs in `--output-dir`: `pretrained_model/` (loadable by `lerobot-eval --policy.path` and
 `MobileVLAR1Policy.from_pretrained`), `grpo_log.jsonl` (one line per step), `grpo_progress.json` (the last
 saved step), `grpo_summary.json` (steps, first/last mean of each reward component, wall time, peak RSS);
-visited and mixed mode also `visited_rounds.jsonl` (per round of the policy's own episodes: decisions, stops, successes).
+visited and mixed mode also `visited_rounds.jsonl` (per round of the policy's own episodes: decisions, stops,
+successes, states with the target out of view).
 Resume: with `save_steps`, an interrupted run restarts from its last saved step (same config), the adapter
-reloaded from `pretrained_model/`, the optimiser's moments restarted. A finished run is not rerun.
+(with `"trainable": "all"`, every weight) reloaded from `pretrained_model/`, the optimiser's moments
+restarted. A finished run is not rerun.
 """
 
 from __future__ import annotations
