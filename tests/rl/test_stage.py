@@ -239,7 +239,6 @@ def test_format_reward_rises_on_a_little_sft_trained_checkpoint(sft_checkpoint, 
 
 
 def test_trainable_all_updates_the_towers_too_and_resumes_against_the_sft_reference(sft_checkpoint, expert_dataset, tmp_path):
-    from lerobot_mobilevla.rl.grpo import Reference
     from lerobot_mobilevla.rl.policy_bridge import load_checkpoint, load_for_grpo
 
     out = tmp_path / "grpo_all"
@@ -253,11 +252,14 @@ def test_trainable_all_updates_the_towers_too_and_resumes_against_the_sft_refere
     assert {"vision_tower", "llm"} <= changed, changed  # the RGB tower is trained, not only the LLM
     policy, _, _ = load_checkpoint(out / "pretrained_model")
     assert not policy.config.use_lora
-    # resuming: the checkpoint is what trains, the SFT model stays the reference
     resumed, _, _ = load_for_grpo(out / "pretrained_model", trainable="all")
     assert all(p.requires_grad for p in resumed.model.parameters())
-    reference = Reference(resumed.model, load_checkpoint(sft_checkpoint)[0].model)
-    ref_module, _ = reference.context(resumed.model)
-    ref_weights = {f"model.{k}": v for k, v in ref_module.state_dict().items()}
-    assert all(torch.equal(ref_weights[key], sft[key]) for key in sft if key in ref_weights)
-    assert not any(p.requires_grad for p in ref_module.parameters())
+    # resuming through the CLI: the checkpoint trains on, the SFT model stays the reference. At step 1 the
+    # policy is the SFT model (KL exactly 0); the resumed step starts from the trained weights, so its KL
+    # against the SFT reference is > 0 (against the checkpoint itself it would be 0)
+    assert log_records(out)[0]["kl"] == 0.0
+    progress = json.loads((out / "grpo_progress.json").read_text())
+    (out / "grpo_progress.json").write_text(json.dumps({**progress, "step": 1}))
+    again = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path)
+    assert again.returncode == 0 and "resuming GRPO after step 1" in again.stdout, again.stderr[-3000:]
+    assert log_records(out)[-1]["step"] == 2 and log_records(out)[-1]["kl"] > 1e-6
