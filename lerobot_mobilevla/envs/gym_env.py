@@ -30,6 +30,7 @@ from lerobot_mobilevla.cot import safe_command
 
 from .camera import CameraSpec
 from .episode import Episode, segments_cross
+from .expert import wrap_angle
 from .scene import occupancy_grid
 from .quard import TIME_LIMIT_S, check_task, make_quard_episode, quard_success
 from .vln import make_vln_episode
@@ -170,8 +171,7 @@ class MobileVLAEnv(gym.Env):
             raise RuntimeError("call reset() before target_in_view()")
         target = self.episode.landmarks.get(self.episode.target_phrase, self.episode.goal_xy)
         x, y, yaw = self.world.pose
-        bearing = math.atan2(float(target[1]) - y, float(target[0]) - x) - yaw
-        bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
+        bearing = wrap_angle(math.atan2(float(target[1]) - y, float(target[0]) - x) - yaw)
         return abs(bearing) <= math.radians(self.config.camera.fovy_deg) / 2
 
     def snapshot(self) -> EnvSnapshot:
