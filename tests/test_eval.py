@@ -5,7 +5,6 @@ checkpoint -> env flags rule, and one real end-to-end run (generate data, lerobo
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import subprocess
 import sys
@@ -17,18 +16,14 @@ import pytest
 
 from lerobot_mobilevla import evaluation, metrics
 from lerobot_mobilevla.envs import MobileVLAEnv
-from cli_env import cli_env
+from cli_env import cli_env, load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
 
 def load_eval_script():
-    spec = importlib.util.spec_from_file_location("eval_script", ROOT / "eval.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_script(ROOT / "eval.py", "eval_script")
 
 
 def write_eval_info(run: Path, successes: list[bool], group: str = "mobilevla_quard") -> None:

@@ -3,20 +3,17 @@ SFT phase's own overrides) builds a valid MobileVLAR1Config, so a typo fails her
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
+from cli_env import load_script
 
 ROOT = Path(__file__).resolve().parent.parent
 PRESETS = sorted((ROOT / "policy_configs").glob("*.json"))
 
 
 def _train_module():
-    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(ROOT / "train.py", "train_script")
 
 
 def test_the_documented_presets_are_shipped():

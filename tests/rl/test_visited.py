@@ -145,21 +145,14 @@ def test_stage_cli_mixed_mode_takes_offline_and_visited_steps_in_turn(sft_checkp
     assert (out / "pretrained_model" / "model.safetensors").is_file()
 
 
-def _load_script(name: str):
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[2] / "scripts" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_visited_diagnosis_splits_the_movement_reward_by_whether_the_target_is_in_view():
     from lerobot_mobilevla.rl.visited import VisitedState
 
-    diagnosis = _load_script("visited_diagnosis")
+    from pathlib import Path
+
+    from cli_env import load_script
+
+    diagnosis = load_script(Path(__file__).resolve().parents[2] / "scripts" / "visited_diagnosis.py", "visited_diagnosis")
 
     def state(task, in_view, policy, expert):
         return VisitedState({}, "go", np.array(expert, dtype=np.float32), task, 0, 0, in_view, np.array(policy, dtype=np.float32))
