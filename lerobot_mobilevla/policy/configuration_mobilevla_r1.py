@@ -53,8 +53,13 @@ class MobileVLAR1Config(PreTrainedConfig):
     # Tokenizer: None = the shipped tiny tokenizer (tiny preset) or the preset's hub id; a checkpoint
     # directory's own tokenizer files always win when loading with `from_pretrained`.
     tokenizer_name_or_path: str | None = None
-    # Past RGB frames given to the model (NaVILA uses 8; the tiny preset 1). Frames are 1/fps apart.
+    # RGB frames given to the model, the current one last (NaVILA uses 8; the tiny preset 1): the policy's
+    # memory of where things were. Training reads them from the dataset (LeRobot's delta timestamps);
+    # `select_action` keeps them itself. At an episode's start the first frame stands in for older ones.
     num_frames: int = 1
+    # Control steps (dataset frames) between those frames: num_frames=3, frame_stride=10 at 10 fps shows the
+    # model the frames of 2 s ago, 1 s ago and now.
+    frame_stride: int = 1
     # RGB tokens per frame (a perfect square; the patch grid is average-pooled to it): None = the preset's
     # (tiny: 4 of its 4x4 grid). Applied when the network is resolved from `preset`; a checkpoint keeps its own.
     tokens_per_image: int | None = None
@@ -150,6 +155,8 @@ class MobileVLAR1Config(PreTrainedConfig):
             raise ValueError(f"--policy.depth_unit={self.depth_unit!r}: expected 'mm' or 'm'")
         if self.num_frames < 1:
             raise ValueError(f"--policy.num_frames={self.num_frames}: expected at least 1")
+        if self.frame_stride < 1:
+            raise ValueError(f"--policy.frame_stride={self.frame_stride}: expected at least 1 (control steps between frames)")
         if self.n_action_steps < 1:
             raise ValueError(f"--policy.n_action_steps={self.n_action_steps}: expected at least 1")
         if "stop" not in self.actions:
@@ -187,8 +194,11 @@ class MobileVLAR1Config(PreTrainedConfig):
 
     @property
     def observation_delta_indices(self) -> list[int] | None:
-        # Past RGB frames: t-(T-1) ... t (LeRobot applies the same offsets to every observation key).
-        return list(range(1 - self.num_frames, 1)) if self.num_frames > 1 else None
+        # RGB frames t-(T-1)s ... t-s, t (LeRobot applies the same offsets to every observation key; the
+        # policy reads only the last one of depth, points and state).
+        if self.num_frames == 1:
+            return None
+        return list(range(-(self.num_frames - 1) * self.frame_stride, 1, self.frame_stride))
 
     @property
     def action_delta_indices(self) -> None:

@@ -4,7 +4,8 @@ Training (`forward`): next-token cross-entropy on the assistant's `<think>...</t
 only (prompt tokens masked). Inference (`select_action`): build the prompt, generate (greedy, KV cache),
 parse with the CoT contract, return `(B, 4)` `[vx, vy, wz, action_id]`; a decision is held for
 `n_action_steps` control steps or the duration a NaVILA primitive carries. The last reasoning texts are
-kept in `last_reasoning` for logging.
+kept in `last_reasoning` for logging. With `num_frames > 1` the past RGB frames come from the dataset in
+training and from `FrameHistory` in `select_action`.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from lerobot_mobilevla.model.lora import apply_lora
 from lerobot_mobilevla.model.vla import MobileVLAModel
 
 from .configuration_mobilevla_r1 import MobileVLAR1Config
+from .frame_history import FrameHistory
 
 IGNORE_INDEX = -100
 TOKENIZER_FILE = "tokenizer.json"
@@ -134,9 +136,10 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         return [p for p in self.parameters() if p.requires_grad]
 
     def reset(self) -> None:
-        """Forget held commands (call at every episode start)."""
+        """Forget held commands and past frames (call at every episode start)."""
         self._held: Tensor | None = None
         self._remaining: Tensor | None = None
+        self._history = FrameHistory(self.config.num_frames, self.config.frame_stride)
 
     # ---------------------------------------------------------------------------------------- inputs
     def _tasks(self, batch: dict[str, Any], batch_size: int) -> list[str]:
@@ -180,6 +183,8 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             points = batch.get(self.config.points_key)
             if isinstance(points, Tensor) and points.dim() == 2:  # one unbatched (N, 3) cloud
                 points = points.unsqueeze(0)
+            if isinstance(points, Tensor) and points.dim() == 4:  # (B, T, N, 3) with past frames: the current one
+                points = points[:, -1]
             if not isinstance(points, Tensor) or points.dim() != 3 or points.shape[-1] != 3:
                 raise ValueError(f"'{self.config.points_key}': expected (B, N, 3) metres, got {None if points is None else tuple(points.shape)}")
             points = torch.nan_to_num(points.float(), nan=0.0, posinf=0.0, neginf=0.0)
@@ -316,10 +321,15 @@ class MobileVLAR1Policy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
-        """The command to run now -> (B, 4); a new decision only where the held one has run out."""
+        """The command to run now -> (B, 4); a new decision only where the held one has run out. With
+        `num_frames > 1`, each call's RGB frame (B, 3, H, W) joins the episode's history, which is what the
+        model reads."""
         self.eval()
-        device = batch[self.config.resolved_rgb_key].device
-        b = batch[self.config.resolved_rgb_key].shape[0]
+        rgb_key = self.config.resolved_rgb_key
+        device = batch[rgb_key].device
+        b = batch[rgb_key].shape[0]
+        if self.config.num_frames > 1 and batch[rgb_key].dim() == 4:
+            batch = {**batch, rgb_key: self._history.push(batch[rgb_key])}
         if self._held is None or self._held.shape[0] != b:
             self._held = torch.zeros(b, 4)
             self._remaining = torch.zeros(b, dtype=torch.long)

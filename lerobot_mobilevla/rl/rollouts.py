@@ -98,6 +98,7 @@ class RolloutWorld:
     """The env, the starts and the rollouts of the online mode for one policy."""
 
     def __init__(self, policy: Any, preprocessor: Any, settings: OnlineSettings) -> None:
+        require_one_frame(policy.config)
         self.policy, self.preprocessor, self.settings = policy, preprocessor, settings
         self.use_points = policy.config.has_points_input
         self.envs = {task: env_for_policy(policy.config, settings.suite, task, settings.image_size) for task in settings.tasks}
@@ -166,6 +167,15 @@ class RolloutWorld:
     def close(self) -> None:
         for env in self.envs.values():
             env.close()
+
+
+def require_one_frame(config: Any) -> None:
+    """Refuse a policy that reads past frames: the online and visited modes hand it one frame per state."""
+    if config.num_frames > 1:
+        raise ValueError(
+            f"reads {config.num_frames} past frames (num_frames), but the online and visited states hold one; "
+            "use --mode offline (the dataset's frames carry the history)"
+        )
 
 
 def env_for_policy(config: Any, suite: str, task: str, image_size: int | None = None) -> MobileVLAEnv:

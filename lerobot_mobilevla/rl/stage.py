@@ -161,6 +161,16 @@ def summarize(log_path: Path, reward_names: tuple[str, ...], wall_s: float) -> d
     }
 
 
+def policy_dataset(policy_config: Any, repo_id: str, root: str | Path) -> Any:
+    """The LeRobotDataset at `root` as `lerobot-train` reads it for this policy: with its delta timestamps,
+    so that a policy with past frames (`num_frames > 1`) gets (T, C, H, W) RGB per frame."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    return LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(policy_config, meta))
+
+
 def run_stage(policy_path: str, output_dir: str, settings: StageSettings, dataset_root: str | None = None,
               repo_id: str | None = None) -> dict[str, Any]:
     """Train, save and summarise one GRPO stage. -> the summary dict (also `grpo_summary.json`)."""
@@ -196,17 +206,20 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
             reference_model = load_checkpoint(policy_path, settings.device)[0].model
     else:
         policy, pre, post = load_for_grpo(policy_path, settings.lora, settings.device, trainable=settings.trainable)
+    if settings.mode != "offline":
+        from .rollouts import require_one_frame
+
+        try:
+            require_one_frame(policy.config)
+        except ValueError as exc:
+            raise SystemExit(f"--mode {settings.mode}: {policy_path} {exc}") from exc
     cfg = dataclasses.replace(cfg, log_path=out / LOG_NAME, seed=cfg.seed + last_step)
     world_fields = {"seed": cfg.seed, **settings.online}  # the MuJoCo world's settings (online, visited)
 
     def offline_source() -> FramePromptSource:
-        from lerobot.datasets.factory import resolve_delta_timestamps
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-
         if dataset_root is None or repo_id is None:
             raise SystemExit(f"--mode {settings.mode} needs --dataset-root and --repo-id (the LeRobotDataset of step-level frames)")
-        meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
-        dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+        dataset = policy_dataset(policy.config, repo_id, dataset_root)
         return FramePromptSource(dataset, frames_to_prompt_batch(policy, pre), cfg.samples_per_step, seed=cfg.seed)
 
     def visited_source() -> Any:

@@ -45,7 +45,7 @@ from lerobot_mobilevla import cot
 
 from .grpo import PromptBatch
 from .policy_bridge import observation_prompt_batch
-from .rollouts import OnlineSettings, env_for_policy, env_observations_to_batch
+from .rollouts import OnlineSettings, env_for_policy, env_observations_to_batch, require_one_frame
 
 
 @dataclass
@@ -94,6 +94,7 @@ class VisitedStateSource:
 
     def __init__(self, policy: Any, preprocessor: Any, settings: VisitedSettings, samples_per_step: int,
                  first_round: int = 0, log_path: str | Path | None = None) -> None:
+        require_one_frame(policy.config)
         self.policy, self.preprocessor, self.settings = policy, preprocessor, settings
         self.samples_per_step = samples_per_step
         self.use_points = policy.config.has_points_input

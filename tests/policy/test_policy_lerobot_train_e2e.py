@@ -69,6 +69,35 @@ def test_train_with_cot_rows_loss_falls_checkpoint_reloads(cot_dataset, tmp_path
     assert len(reasoning) == 1 and isinstance(reasoning[0], str)
 
 
+def test_train_with_past_frames_and_act_on_an_episode_in_closed_loop(cot_dataset, tmp_path, monkeypatch):
+    """`--policy.num_frames=2 --policy.frame_stride=2`: lerobot-train reads the past frames through its delta
+    timestamps; the reloaded checkpoint keeps its own history when stepped frame by frame."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+
+    out = tmp_path / "run"
+    done = train(cot_dataset, out, tmp_path, steps=4, extra=("--policy.num_frames=2", "--policy.frame_stride=2"))
+    assert done.returncode == 0, done.stderr[-4000:]
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    policy = MobileVLAR1Policy.from_pretrained(checkpoint)
+    assert (policy.config.num_frames, policy.config.frame_stride) == (2, 2)
+    assert policy.config.observation_delta_indices == [-2, 0]
+    assert policy.prompt_text("go").count("<image>") == 2 * policy.model.config.tokens_per_image
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    dataset = LeRobotDataset("local/tiny", root=cot_dataset)
+    policy.config.max_new_tokens = 16
+    policy.reset()
+    for i in range(4):  # the first episode, one control step at a time
+        sample = dataset[i]
+        obs = {k: v for k, v in sample.items() if k.startswith("observation.")}
+        action = post(policy.select_action({**pre(obs), "task": [sample["task"]]}))
+        assert action.shape == (1, 4) and torch.isfinite(action).all()
+    assert len(policy._history.frames) == 3  # (2 - 1) * 2 + 1 frames kept
+
+
 def test_train_without_cot_rows_uses_canonical_answers(plain_dataset, tmp_path):
     out = tmp_path / "run"
     done = train(plain_dataset, out, tmp_path, steps=10)

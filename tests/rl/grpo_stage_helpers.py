@@ -42,15 +42,15 @@ def train_sft(dataset_root: Path, out: Path, steps: int, lr: float = 3e-3, batch
               **config: object) -> Path:
     """A tiny `mobilevla_r1` (`config`: MobileVLAR1Config overrides) trained `steps` steps (AdamW) -> its
     `pretrained_model` directory."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from lerobot.utils.collate import lerobot_collate_fn
 
     from lerobot_mobilevla.policy.configuration_mobilevla_r1 import MobileVLAR1Config
+    from lerobot_mobilevla.rl.stage import policy_dataset
 
     torch.manual_seed(seed)
-    dataset = LeRobotDataset(REPO_ID, root=dataset_root)
     cfg = MobileVLAR1Config(device="cpu", push_to_hub=False, **config)
+    dataset = policy_dataset(cfg, REPO_ID, dataset_root)  # with past frames when num_frames > 1
     policy = make_policy(cfg, ds_meta=dataset.meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
     optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=lr)

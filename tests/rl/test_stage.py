@@ -263,3 +263,29 @@ def test_trainable_all_updates_the_towers_too_and_resumes_against_the_sft_refere
     again = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path)
     assert again.returncode == 0 and "resuming GRPO after step 1" in again.stdout, again.stderr[-3000:]
     assert log_records(out)[-1]["step"] == 2 and log_records(out)[-1]["kl"] > 1e-6
+
+
+def test_a_policy_with_past_frames_gets_the_datasets_history_offline_and_is_refused_visited_states(expert_dataset, tmp_path):
+    from grpo_stage_helpers import train_sft
+
+    from lerobot_mobilevla.rl.policy_bridge import frames_to_prompt_batch, load_for_grpo
+    from lerobot_mobilevla.rl.stage import policy_dataset
+
+    with torch_threads(1):
+        checkpoint = train_sft(expert_dataset, tmp_path / "sft", steps=2, num_frames=2, frame_stride=3)
+        policy, pre, _ = load_for_grpo(checkpoint)
+        dataset = policy_dataset(policy.config, REPO_ID, expert_dataset)
+        batch = frames_to_prompt_batch(policy, pre)([dataset[i] for i in (0, 5)])
+    frames = batch.model_inputs["pixel_values"]
+    assert frames.shape[:2] == (2, 2)
+    assert torch.equal(frames[0, 0], frames[0, 1])  # the episode's first frame stands in for the one 3 steps before it
+    assert not torch.equal(frames[1, 0], frames[1, 1])  # frame 5 sees frame 2
+    assert batch.prompts[0].count("<image>") == 2 * policy.model.config.tokens_per_image
+    out = tmp_path / "grpo"
+    done = run_stage_cli(stage_args(checkpoint, expert_dataset, out, {**GRPO_SMALL, "max_steps": 1}), tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    saved = json.loads((out / "pretrained_model" / "config.json").read_text())
+    assert (saved["num_frames"], saved["frame_stride"]) == (2, 3)
+    refused = run_stage_cli([*stage_args(checkpoint, expert_dataset, tmp_path / "visited", GRPO_SMALL), "--mode=visited"], tmp_path)
+    assert refused.returncode != 0
+    assert "reads 2 past frames" in refused.stderr and "use --mode offline" in refused.stderr
