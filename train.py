@@ -123,7 +123,7 @@ def stage_sft(preset: dict, data_root: Path, repo_id: str, out: Path) -> Path:
         common = [f"--dataset.repo_id={repo_id}", f"--dataset.root={data_root}", f"--steps={phase['steps']}",
                   f"--batch_size={sft.get('batch_size', 8)}", f"--log_freq={sft.get('log_freq', 25)}",
                   f"--save_freq={phase['steps']}", f"--num_workers={sft.get('num_workers', 0)}", "--wandb.enable=false",
-                  f"--seed={sft.get('seed', 1000)}"]
+                  f"--seed={phase.get('seed', sft.get('seed', 1000))}"]
         if checkpoint.is_dir():  # interrupted after a checkpoint: lerobot-train's own resume
             cmd = [str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true"]
         else:
