@@ -170,11 +170,11 @@ class RolloutWorld:
 
 
 def require_one_frame(config: Any) -> None:
-    """Refuse a policy that reads past frames: the online and visited modes hand it one frame per state."""
+    """Refuse a policy that reads past frames: the online mode's starts hand it one frame."""
     if config.num_frames > 1:
         raise ValueError(
-            f"reads {config.num_frames} past frames (num_frames), but the online and visited states hold one; "
-            "use --mode offline (the dataset's frames carry the history)"
+            f"reads {config.num_frames} past frames (num_frames), but the online mode's starts hold one; "
+            "use --mode offline, visited or mixed (the dataset's frames and the visited states carry the history)"
         )
 
 
@@ -190,9 +190,13 @@ def env_for_policy(config: Any, suite: str, task: str, image_size: int | None = 
                         num_points=int(points.shape[0]) if points is not None else 256, fps=int(config.control_fps))
 
 
-def env_observations_to_batch(observations: list[dict], instructions: list[str], depth_unit: str, use_points: bool) -> dict:
+def env_observations_to_batch(observations: list[dict], instructions: list[str], depth_unit: str, use_points: bool,
+                              past_rgb: list[np.ndarray] | None = None) -> dict:
     """B `MobileVLAEnv` observations + instructions -> the batch `lerobot-eval` would hand the policy's
-    preprocessor (LeRobot's `preprocess_observation`, then our env processor's depth step)."""
+    preprocessor (LeRobot's `preprocess_observation`, then our env processor's depth step).
+
+    `past_rgb`: per observation its (T, H, W, 3) uint8 frames, oldest first, the current one last (a policy
+    with `num_frames = T`): the batch's RGB is then (B, T, 3, H, W) in [0, 1], as training reads it."""
     from lerobot.envs.utils import preprocess_observation
 
     from lerobot_mobilevla.envs.configs import MobileVLADepthProcessorStep
@@ -205,6 +209,11 @@ def env_observations_to_batch(observations: list[dict], instructions: list[str],
     if use_points:
         stacked["points"] = np.stack([o["points"] for o in observations]).astype(np.float32)
     batch = MobileVLADepthProcessorStep(unit=depth_unit).observation(preprocess_observation(stacked))
+    if past_rgb is not None:
+        frames = np.stack(past_rgb)  # (B, T, H, W, 3)
+        flat = preprocess_observation({"pixels": {"rgb": frames.reshape(-1, *frames.shape[2:])}})
+        (key, rgb), = flat.items()
+        batch[key] = rgb.view(*frames.shape[:2], *rgb.shape[1:])
     batch["task"] = list(instructions)
     return batch
 

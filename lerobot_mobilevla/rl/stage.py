@@ -206,7 +206,7 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
             reference_model = load_checkpoint(policy_path, settings.device)[0].model
     else:
         policy, pre, post = load_for_grpo(policy_path, settings.lora, settings.device, trainable=settings.trainable)
-    if settings.mode != "offline":
+    if settings.mode == "online":
         from .rollouts import require_one_frame
 
         try:

@@ -26,8 +26,10 @@ One round (B = `samples_per_step` slots; start i of round r is episode `seed + r
 the group generation and the rewards are the offline mode's (`grpo.generate_groups`, `REWARD_FUNCTIONS`).
 Each round appends one JSON line to `log_path`: its episodes, decisions, the policy's stops and successes
 (the closed-loop record of the policy as it trains), the expert's stop labels, and the decision states
-whose target lies outside the camera's view (`MobileVLAEnv.target_in_view`): there the one frame the policy
-reads cannot say which way to turn, so the expert's label is not learnable from it.
+whose target lies outside the camera's view (`MobileVLAEnv.target_in_view`): there a policy reading one frame
+cannot say which way to turn, so the expert's label is not learnable from it. A policy with past frames
+(`num_frames > 1`) reads them here as `select_action` does (every control step's frame kept, the
+`frame_stride`'s picks at a decision), and its prompts carry them (`VisitedState.past_rgb`).
 """
 
 from __future__ import annotations
@@ -42,10 +44,11 @@ import numpy as np
 import torch
 
 from lerobot_mobilevla import cot
+from lerobot_mobilevla.policy.frame_history import FrameHistory
 
 from .grpo import PromptBatch
 from .policy_bridge import observation_prompt_batch
-from .rollouts import OnlineSettings, env_for_policy, env_observations_to_batch, require_one_frame
+from .rollouts import OnlineSettings, env_for_policy, env_observations_to_batch
 
 
 @dataclass
@@ -77,6 +80,7 @@ class VisitedState:
     decision: int  # index of the decision in its episode
     target_in_view: bool = True  # the target within the camera's field of view (`MobileVLAEnv.target_in_view`)
     policy_command: np.ndarray | None = None  # (4,) the greedy command the policy sent from this state
+    past_rgb: np.ndarray | None = None  # (T, H, W, 3) uint8 frames the policy read here, oldest first (num_frames > 1)
 
 
 def expert_label(env: Any, expert: Any, actions: list[str], limits: Any) -> np.ndarray:
@@ -94,7 +98,6 @@ class VisitedStateSource:
 
     def __init__(self, policy: Any, preprocessor: Any, settings: VisitedSettings, samples_per_step: int,
                  first_round: int = 0, log_path: str | Path | None = None) -> None:
-        require_one_frame(policy.config)
         self.policy, self.preprocessor, self.settings = policy, preprocessor, settings
         self.samples_per_step = samples_per_step
         self.use_points = policy.config.has_points_input
@@ -112,9 +115,10 @@ class VisitedStateSource:
         return self.envs[key]
 
     @torch.no_grad()
-    def decide(self, observations: list[dict], instructions: list[str]) -> np.ndarray:
-        """The policy's greedy commands for B env observations -> (B, 4), parsed and clamped by the CoT contract."""
-        batch = env_observations_to_batch(observations, instructions, self.policy.config.depth_unit, self.use_points)
+    def decide(self, observations: list[dict], instructions: list[str], past_rgb: list[np.ndarray] | None = None) -> np.ndarray:
+        """The policy's greedy commands for B env observations (and their past frames, `past_rgb`, as
+        `env_observations_to_batch` takes them) -> (B, 4), parsed and clamped by the CoT contract."""
+        batch = env_observations_to_batch(observations, instructions, self.policy.config.depth_unit, self.use_points, past_rgb)
         was_training = self.policy.training
         try:
             commands = self.policy.predict_action_chunk(self.preprocessor(batch))[:, 0]
@@ -132,6 +136,15 @@ class VisitedStateSource:
         slot_tasks = [tasks[i % len(tasks)] for i in indices]
         envs = [self.env(task, slot_tasks[:j].count(task)) for j, task in enumerate(slot_tasks)]
         observations = [env.reset(seed=s.seed + i)[0] for env, i in zip(envs, indices)]
+        cfg = self.policy.config
+        # Past frames as select_action keeps them: every control step's frame, the stride's picks at a decision.
+        histories = [FrameHistory(cfg.num_frames, cfg.frame_stride) if cfg.num_frames > 1 else None for _ in range(b)]
+
+        def seen(j: int) -> np.ndarray | None:  # slot j's frame joins its history -> (T, H, W, 3) or None
+            h = histories[j]
+            return None if h is None else h.push(torch.from_numpy(observations[j]["pixels"]["rgb"][None]))[0].numpy()
+
+        past = [seen(j) for j in range(b)]
         experts = [ScriptedExpert(env.episode, env.world) for env in envs]
         running = [True] * b
         visited: list[list[VisitedState]] = [[] for _ in range(b)]
@@ -145,14 +158,16 @@ class VisitedStateSource:
                 out_of_view += int(not in_view)
                 label = expert_label(envs[j], experts[j], self.policy.config.actions, self.policy.config.limits)
                 visited[j].append(VisitedState(observations[j], envs[j].episode.instruction, label,
-                                               slot_tasks[j], s.seed + indices[j], decision, in_view))
-            commands = self.decide([observations[j] for j in live], [envs[j].episode.instruction for j in live])
+                                               slot_tasks[j], s.seed + indices[j], decision, in_view, past_rgb=past[j]))
+            commands = self.decide([observations[j] for j in live], [envs[j].episode.instruction for j in live],
+                                   None if histories[0] is None else [past[j] for j in live])
             for j, command in zip(live, commands):
                 visited[j][-1].policy_command = command
                 for step in range(s.hold_steps):
                     if step:
                         experts[j].act()  # keeps the expert's stages in step with the world
                     observations[j], _, terminated, truncated, info = envs[j].step(command)
+                    past[j] = seen(j)
                     if terminated or truncated:
                         running[j] = False
                         policy_stops += int(terminated)
@@ -180,8 +195,9 @@ class VisitedStateSource:
 
     def prompt_batch(self, states: list[VisitedState]) -> PromptBatch:
         """States -> the policy's preprocessed inputs -> `PromptBatch` with the paper's reward columns."""
+        past = [v.past_rgb for v in states] if states[0].past_rgb is not None else None
         batch = env_observations_to_batch([v.observation for v in states], [v.instruction for v in states],
-                                          self.policy.config.depth_unit, self.use_points)
+                                          self.policy.config.depth_unit, self.use_points, past)
         actions = self.policy.config.actions
         columns = {"velocity": [[float(x) for x in v.expert_command[:3]] for v in states],
                    "action": [cot.action_label(v.expert_command[3], actions) for v in states]}

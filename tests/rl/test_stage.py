@@ -265,7 +265,7 @@ def test_trainable_all_updates_the_towers_too_and_resumes_against_the_sft_refere
     assert log_records(out)[-1]["step"] == 2 and log_records(out)[-1]["kl"] > 1e-6
 
 
-def test_a_policy_with_past_frames_gets_the_datasets_history_offline_and_is_refused_visited_states(expert_dataset, tmp_path):
+def test_a_policy_with_past_frames_gets_the_datasets_history_offline_and_is_refused_online(expert_dataset, tmp_path):
     from grpo_stage_helpers import train_sft
 
     from lerobot_mobilevla.rl.policy_bridge import frames_to_prompt_batch, load_for_grpo
@@ -286,6 +286,6 @@ def test_a_policy_with_past_frames_gets_the_datasets_history_offline_and_is_refu
     assert done.returncode == 0, done.stderr[-3000:]
     saved = json.loads((out / "pretrained_model" / "config.json").read_text())
     assert (saved["num_frames"], saved["frame_stride"]) == (2, 3)
-    refused = run_stage_cli([*stage_args(checkpoint, expert_dataset, tmp_path / "visited", GRPO_SMALL), "--mode=visited"], tmp_path)
+    refused = run_stage_cli([*stage_args(checkpoint, expert_dataset, tmp_path / "online", GRPO_SMALL), "--mode=online"], tmp_path)
     assert refused.returncode != 0
-    assert "reads 2 past frames" in refused.stderr and "use --mode offline" in refused.stderr
+    assert "--mode online" in refused.stderr and "reads 2 past frames" in refused.stderr and "use --mode offline, visited or mixed" in refused.stderr

@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from grpo_stage_helpers import REPO_ID, expert_dataset, run_stage_cli, sft_checkpoint, torch_threads  # noqa: F401
 
 from lerobot_mobilevla.rl.visited import VisitedSettings, VisitedStateSource
@@ -208,3 +209,29 @@ def test_only_target_in_view_draws_prompts_where_the_frame_shows_the_target(sft_
     assert all(state.target_in_view for state in states)
     assert log["target_out_of_view"] > 0, log  # the filter had something to leave out
     assert len(states) == log["decisions"] - log["target_out_of_view"]  # every in-view state drawn, no other
+
+
+def test_a_policy_with_past_frames_reads_them_at_its_visited_states(sft_checkpoint):
+    """num_frames=2, frame_stride=3, a decision every 3 control steps: at decision k the policy reads the frames
+    of decisions k-1 and k (the start frame twice at decision 0), and the prompts carry the same frames."""
+    from lerobot_mobilevla.rl.policy_bridge import load_for_grpo
+
+    policy, pre, _ = load_for_grpo(sft_checkpoint)
+    policy.config.num_frames, policy.config.frame_stride = 2, 3  # as `--policy.path=<ckpt> --policy.num_frames=2` does
+    settings = VisitedSettings(task="go_to", hold_steps=3, seed=7, max_decisions=3, starts_per_episode=3)
+    source = VisitedStateSource(policy, pre, settings, samples_per_step=1)
+    with torch_threads(1):
+        states = sorted(source.run_round(), key=lambda state: state.decision)
+    source.close()
+    assert len(states) >= 2, "the episode must run past its first decision for this check"
+    rgb = [state.observation["pixels"]["rgb"] for state in states]
+    assert states[0].past_rgb.shape == (2, *rgb[0].shape)
+    np.testing.assert_array_equal(states[0].past_rgb, np.stack([rgb[0], rgb[0]]))
+    for k in range(1, len(states)):
+        np.testing.assert_array_equal(states[k].past_rgb, np.stack([rgb[k - 1], rgb[k]]))
+    assert not np.array_equal(rgb[0], rgb[1])  # the body moved: two different frames
+    batch = source.prompt_batch(states)
+    frames = batch.model_inputs["pixel_values"]
+    assert frames.shape[:3] == (len(states), 2, 3)
+    assert torch.equal(frames[0, 0], frames[0, 1]) and not torch.equal(frames[1, 0], frames[1, 1])
+    assert torch.equal(frames[1, 0], frames[0, 1])  # decision 1's older frame is decision 0's current one
