@@ -27,15 +27,19 @@ class FrameHistory:
         """Forget every frame (an episode starts)."""
         self.frames.clear()
 
-    def push(self, frame: Tensor) -> Tensor:
-        """Add this control step's frames (B, C, H, W) -> the model's frames (B, T, C, H, W), oldest first.
-
-        A batch of another size or image shape starts a new history (new episodes)."""
+    def push(self, frame: Tensor) -> None:
+        """Add this control step's frames (B, C, H, W). A batch of another size or image shape starts a new
+        history (new episodes)."""
         if frame.dim() != 4:
             raise ValueError(f"FrameHistory.push: expected one frame per episode (B, C, H, W), got {tuple(frame.shape)}")
         if self.frames and self.frames[-1].shape != frame.shape:
             self.clear()
         self.frames.append(frame)
+
+    def stacked(self) -> Tensor:
+        """The model's frames now -> (B, T, C, H, W), oldest first: t-(T-1)s ... t, clamped to the first frame."""
+        if not self.frames:
+            raise ValueError("FrameHistory.stacked: no frame pushed since the episode started")
         newest = len(self.frames) - 1
         picks = [max(0, newest - k * self.stride) for k in reversed(range(self.num_frames))]
         return torch.stack([self.frames[i] for i in picks], dim=1)

@@ -328,13 +328,16 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         rgb_key = self.config.resolved_rgb_key
         device = batch[rgb_key].device
         b = batch[rgb_key].shape[0]
-        if self.config.num_frames > 1 and batch[rgb_key].dim() == 4:
-            batch = {**batch, rgb_key: self._history.push(batch[rgb_key])}
+        keeps_history = self.config.num_frames > 1 and batch[rgb_key].dim() == 4
+        if keeps_history:
+            self._history.push(batch[rgb_key])
         if self._held is None or self._held.shape[0] != b:
             self._held = torch.zeros(b, 4)
             self._remaining = torch.zeros(b, dtype=torch.long)
         due = self._remaining <= 0
         if due.any():
+            if keeps_history:
+                batch = {**batch, rgb_key: self._history.stacked()}
             commands, holds = self._decide(batch)
             self._held[due] = commands[due]
             self._remaining[due] = holds[due]

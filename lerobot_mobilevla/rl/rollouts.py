@@ -173,7 +173,7 @@ def require_one_frame(config: Any) -> None:
     """Refuse a policy that reads past frames: the online mode's starts hand it one frame."""
     if config.num_frames > 1:
         raise ValueError(
-            f"reads {config.num_frames} past frames (num_frames), but the online mode's starts hold one; "
+            f"the policy reads {config.num_frames} past frames (num_frames), but the online mode's starts hold one; "
             "use --mode offline, visited or mixed (the dataset's frames and the visited states carry the history)"
         )
 
@@ -198,11 +198,14 @@ def env_observations_to_batch(observations: list[dict], instructions: list[str],
     `past_rgb`: per observation its (T, H, W, 3) uint8 frames, oldest first, the current one last (a policy
     with `num_frames = T`): the batch's RGB is then (B, T, 3, H, W) in [0, 1], as training reads it."""
     from lerobot.envs.utils import preprocess_observation
+    from lerobot.utils.constants import OBS_IMAGES
 
     from lerobot_mobilevla.envs.configs import MobileVLADepthProcessorStep
 
+    # (B, T, H, W, 3): T = 1 without past frames; converted as one batch of B * T images
+    frames = np.stack(past_rgb) if past_rgb is not None else np.stack([o["pixels"]["rgb"] for o in observations])[:, None]
     stacked = {
-        "pixels": {"rgb": np.stack([o["pixels"]["rgb"] for o in observations])},
+        "pixels": {"rgb": frames.reshape(-1, *frames.shape[2:])},
         "depth": np.stack([o["depth"] for o in observations]).astype(np.float32),
         "agent_pos": np.stack([o["agent_pos"] for o in observations]).astype(np.float32),
     }
@@ -210,10 +213,8 @@ def env_observations_to_batch(observations: list[dict], instructions: list[str],
         stacked["points"] = np.stack([o["points"] for o in observations]).astype(np.float32)
     batch = MobileVLADepthProcessorStep(unit=depth_unit).observation(preprocess_observation(stacked))
     if past_rgb is not None:
-        frames = np.stack(past_rgb)  # (B, T, H, W, 3)
-        flat = preprocess_observation({"pixels": {"rgb": frames.reshape(-1, *frames.shape[2:])}})
-        (key, rgb), = flat.items()
-        batch[key] = rgb.view(*frames.shape[:2], *rgb.shape[1:])
+        key = f"{OBS_IMAGES}.rgb"  # LeRobot's name for pixels["rgb"]
+        batch[key] = batch[key].view(*frames.shape[:2], *batch[key].shape[1:])
     batch["task"] = list(instructions)
     return batch
 

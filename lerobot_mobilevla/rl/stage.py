@@ -206,13 +206,6 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
             reference_model = load_checkpoint(policy_path, settings.device)[0].model
     else:
         policy, pre, post = load_for_grpo(policy_path, settings.lora, settings.device, trainable=settings.trainable)
-    if settings.mode == "online":
-        from .rollouts import require_one_frame
-
-        try:
-            require_one_frame(policy.config)
-        except ValueError as exc:
-            raise SystemExit(f"--mode {settings.mode}: {policy_path} {exc}") from exc
     cfg = dataclasses.replace(cfg, log_path=out / LOG_NAME, seed=cfg.seed + last_step)
     world_fields = {"seed": cfg.seed, **settings.online}  # the MuJoCo world's settings (online, visited)
 
@@ -238,7 +231,10 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
     else:
         from .rollouts import OnlineSettings, RolloutWorld
 
-        world = RolloutWorld(policy, pre, OnlineSettings(**world_fields))
+        try:  # settings the world refuses (e.g. a policy with past frames) end the CLI with their message
+            world = RolloutWorld(policy, pre, OnlineSettings(**world_fields))
+        except ValueError as exc:
+            raise SystemExit(f"--mode online, {policy_path}: {exc}") from exc
         source = world.start_source(cfg.samples_per_step, first_start=last_step * cfg.samples_per_step)
         generate_fn = world.generate_fn
     rewards = bound_rewards(reward_functions_for(settings.mode), settings.reward_names, policy)

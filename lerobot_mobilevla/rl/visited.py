@@ -137,14 +137,19 @@ class VisitedStateSource:
         envs = [self.env(task, slot_tasks[:j].count(task)) for j, task in enumerate(slot_tasks)]
         observations = [env.reset(seed=s.seed + i)[0] for env, i in zip(envs, indices)]
         cfg = self.policy.config
+        with_history = cfg.num_frames > 1
         # Past frames as select_action keeps them: every control step's frame, the stride's picks at a decision.
-        histories = [FrameHistory(cfg.num_frames, cfg.frame_stride) if cfg.num_frames > 1 else None for _ in range(b)]
+        histories = [FrameHistory(cfg.num_frames, cfg.frame_stride) if with_history else None for _ in range(b)]
 
-        def seen(j: int) -> np.ndarray | None:  # slot j's frame joins its history -> (T, H, W, 3) or None
-            h = histories[j]
-            return None if h is None else h.push(torch.from_numpy(observations[j]["pixels"]["rgb"][None]))[0].numpy()
+        def seen(j: int) -> None:  # slot j's new frame joins its history
+            if histories[j] is not None:
+                histories[j].push(torch.from_numpy(observations[j]["pixels"]["rgb"][None]))
 
-        past = [seen(j) for j in range(b)]
+        def past(j: int) -> np.ndarray | None:  # the frames slot j's policy reads now -> (T, H, W, 3)
+            return None if histories[j] is None else histories[j].stacked()[0].numpy()
+
+        for j in range(b):
+            seen(j)
         experts = [ScriptedExpert(env.episode, env.world) for env in envs]
         running = [True] * b
         visited: list[list[VisitedState]] = [[] for _ in range(b)]
@@ -153,21 +158,22 @@ class VisitedStateSource:
             live = [j for j in range(b) if running[j]]
             if not live:
                 break
+            pasts = {j: past(j) for j in live}
             for j in live:
                 in_view = envs[j].target_in_view()
                 out_of_view += int(not in_view)
                 label = expert_label(envs[j], experts[j], self.policy.config.actions, self.policy.config.limits)
                 visited[j].append(VisitedState(observations[j], envs[j].episode.instruction, label,
-                                               slot_tasks[j], s.seed + indices[j], decision, in_view, past_rgb=past[j]))
+                                               slot_tasks[j], s.seed + indices[j], decision, in_view, past_rgb=pasts[j]))
             commands = self.decide([observations[j] for j in live], [envs[j].episode.instruction for j in live],
-                                   None if histories[0] is None else [past[j] for j in live])
+                                   [pasts[j] for j in live] if with_history else None)
             for j, command in zip(live, commands):
                 visited[j][-1].policy_command = command
                 for step in range(s.hold_steps):
                     if step:
                         experts[j].act()  # keeps the expert's stages in step with the world
                     observations[j], _, terminated, truncated, info = envs[j].step(command)
-                    past[j] = seen(j)
+                    seen(j)
                     if terminated or truncated:
                         running[j] = False
                         policy_stops += int(terminated)

@@ -21,14 +21,22 @@ def numbered(i: int, batch: int = 1) -> torch.Tensor:
 
 def test_history_picks_every_stride_th_frame_and_repeats_the_first_at_the_start():
     history = FrameHistory(num_frames=3, stride=2)
-    seen = [history.push(numbered(i)).flatten().tolist() for i in range(7)]
+    seen = []
+    for i in range(7):
+        history.push(numbered(i))
+        seen.append(history.stacked().flatten().tolist())
     # by hand: t-4, t-2, t, clamped to step 0
     assert seen == [[0, 0, 0], [0, 0, 1], [0, 0, 2], [0, 1, 3], [0, 2, 4], [1, 3, 5], [2, 4, 6]]
     assert len(history.frames) == 5  # (3 - 1) * 2 + 1 kept, no more
     history.clear()
-    assert history.push(numbered(9)).flatten().tolist() == [9, 9, 9]
-    assert history.push(numbered(10, batch=2)).shape == (2, 3, 1, 1, 1)  # a new batch size: new episodes
-    assert history.push(numbered(11, batch=2))[0].flatten().tolist() == [10, 10, 11]
+    with pytest.raises(ValueError, match="no frame pushed since the episode started"):
+        history.stacked()
+    history.push(numbered(9))
+    assert history.stacked().flatten().tolist() == [9, 9, 9]
+    history.push(numbered(10, batch=2))
+    assert history.stacked().shape == (2, 3, 1, 1, 1)  # a new batch size: new episodes
+    history.push(numbered(11, batch=2))
+    assert history.stacked()[0].flatten().tolist() == [10, 10, 11]
 
 
 def test_bad_history_settings_and_frames_are_refused():
@@ -58,7 +66,8 @@ def test_closed_loop_history_equals_the_training_frames_of_a_real_dataset(cot_da
         start, end = (int(meta.episodes[k][episode]) for k in ("dataset_from_index", "dataset_to_index"))
         history = FrameHistory(cfg.num_frames, cfg.frame_stride)
         for i in range(start, end):
-            closed_loop = history.push(single[i][RGB].unsqueeze(0))[0]
+            history.push(single[i][RGB].unsqueeze(0))
+            closed_loop = history.stacked()[0]
             training = stacked[i][RGB]
             assert training.shape == closed_loop.shape == (3, 3, 32, 32)
             torch.testing.assert_close(closed_loop, training, atol=1e-6, rtol=0)
