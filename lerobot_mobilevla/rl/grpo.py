@@ -436,13 +436,15 @@ def eos_token_id(tokenizer: Any) -> int:
 
 
 @torch.no_grad()
-def generate_groups(model: nn.Module, tokenizer: Any, batch: PromptBatch, cfg: GRPOConfig) -> Groups:
-    """Sample `num_generations` responses for each prompt of `batch`, all B*N in ONE `generate` call.
+def generate_groups(model: nn.Module, tokenizer: Any, batch: PromptBatch, cfg: GRPOConfig,
+                    num_generations: int | None = None) -> Groups:
+    """Sample `num_generations` (default `cfg.num_generations`) responses for each prompt of `batch`, all B*N in
+    ONE `generate` call.
 
     `num_return_sequences=N` lets the model encode each prompt's images once; rows come out as
     prompt i, sample j -> row i*N + j (transformers' and `MobileVLAModel`'s order).
     """
-    n = cfg.num_generations
+    n = cfg.num_generations if num_generations is None else num_generations
     extras = dict(batch.model_inputs)
     prompt_ids, prompt_mask = extras.pop("input_ids"), extras.pop("attention_mask")
     if prompt_mask.shape[1] and bool((prompt_mask[:, -1] == 0).any()):

@@ -174,7 +174,7 @@ def require_one_frame(config: Any) -> None:
     if config.num_frames > 1:
         raise ValueError(
             f"the policy reads {config.num_frames} past frames (num_frames), but the online mode's starts hold one; "
-            "use --mode offline, visited or mixed (the dataset's frames and the visited states carry the history)"
+            "use --mode offline, visited, mixed or episodes (the dataset's frames, the visited states and whole episodes carry the history)"
         )
 
 

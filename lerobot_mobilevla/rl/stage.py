@@ -11,25 +11,29 @@
 - `mode`: "offline" (the paper's: prompts and ground truth from the dataset's step-level frames),
   "online" (rollouts in the MuJoCo world, `lerobot_mobilevla.rl.rollouts`), "visited" (the states the
   current policy visits in the MuJoCo world, labelled by the scripted expert: `lerobot_mobilevla.rl.visited`)
-  or "mixed" (offline and visited steps in turn: odd steps the dataset's frames, even steps the visited
-  states; needs the dataset as offline does); `--mode` overrides it.
+  "mixed" (offline and visited steps in turn: odd steps the dataset's frames, even steps the visited
+  states; needs the dataset as offline does) or "episodes" (each group N whole sampled episodes from one
+  seeded start, rewarded by the episode's success and progress: `lerobot_mobilevla.rl.episodes`); `--mode`
+  overrides it.
 - `rewards`: the reward functions that count (the ablation switch). Every function of the mode is still
   computed and logged; the others are switched off. Offline, visited and mixed: "movement", "action",
-  "format" (default all); online: "success", "progress", "format" (default all).
+  "format" (default all); online and episodes: "success", "progress", "format" (default all).
 - `reward_weights`: `{name: weight}` (default 1 each).
 - `lora`: `{"r", "alpha", "dropout", "target_modules"}` of the NEW adapter (default r=16, alpha=32, 0.05).
 - `trainable`: "adapter" (default, the paper's: only a new LoRA adapter on the LLM; the reference is the model
   with it disabled) or "all" (every weight, the RGB / depth / point towers and the projector too; the
   reference is a frozen copy of the SFT model, also on resume).
 - `online`: `rollouts.OnlineSettings` fields (`suite`, `task`: a QUARD task, a comma-separated list or "all", `hold_steps`, `seed`);
-  in visited and mixed mode also `max_decisions`, `starts_per_episode` and `only_target_in_view` (`visited.VisitedSettings`).
+  in visited and mixed mode also `max_decisions`, `starts_per_episode` and `only_target_in_view` (`visited.VisitedSettings`);
+  in episodes mode `max_decisions` and `decisions_per_episode` (`episodes.EpisodeSettings`).
 - `device`: where to train (default: the checkpoint's).
 
 Outputs in `--output-dir`: `pretrained_model/` (loadable by `lerobot-eval --policy.path` and
 `MobileVLAR1Policy.from_pretrained`), `grpo_log.jsonl` (one line per step), `grpo_progress.json` (the last
 saved step), `grpo_summary.json` (steps, first/last mean of each reward component, wall time, peak RSS);
 visited and mixed mode also `visited_rounds.jsonl` (per round of the policy's own episodes: decisions, stops,
-successes, states with the target out of view).
+successes, states with the target out of view); episodes mode `episodes.jsonl` (per step: its sampled
+episodes, decisions, stops, successes, mean progress).
 Resume: with `save_steps`, an interrupted run restarts from its last saved step (same config), the adapter
 (with `"trainable": "all"`, every weight) reloaded from `pretrained_model/`, the optimiser's moments
 restarted. A finished run is not rerun.
@@ -50,16 +54,17 @@ from typing import Any
 
 from .grpo import GRPOConfig, config_to_dict
 
-MODES = ("offline", "online", "visited", "mixed")
+MODES = ("offline", "online", "visited", "mixed", "episodes")
 STAGE_KEYS = ("mode", "rewards", "reward_weights", "lora", "trainable", "online", "device")
 LOG_NAME, PROGRESS_NAME, SUMMARY_NAME, CHECKPOINT_NAME = "grpo_log.jsonl", "grpo_progress.json", "grpo_summary.json", "pretrained_model"
 VISITED_LOG_NAME = "visited_rounds.jsonl"  # visited mode: one line per round of the policy's own episodes
+EPISODES_LOG_NAME = "episodes.jsonl"  # episodes mode: one line per step's sampled episodes
 
 
 def reward_functions_for(mode: str) -> dict:
     """The reward functions a mode computes, by name in log order: the paper's three where the ground truth is
-    an expert command (offline frames, visited states); success, progress and format online."""
-    if mode == "online":
+    an expert command (offline frames, visited states); success, progress and format online and in episodes mode."""
+    if mode in ("online", "episodes"):
         from .rollouts import ONLINE_REWARD_FUNCTIONS
 
         return ONLINE_REWARD_FUNCTIONS
@@ -195,7 +200,7 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
         print(f"GRPO stage already finished ({last_step} steps) in {out}; nothing to do")
         return json.loads((out / SUMMARY_NAME).read_text())
     if last_step == 0:  # a run that never saved starts over
-        for name in (LOG_NAME, VISITED_LOG_NAME):
+        for name in (LOG_NAME, VISITED_LOG_NAME, EPISODES_LOG_NAME):
             (out / name).unlink(missing_ok=True)
     reference_model = None  # trainable "adapter": the adapter disabled; "all": a frozen copy made by train_grpo
     if last_step:
@@ -228,6 +233,13 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
         source = visited_source()
     elif settings.mode == "mixed":
         source = InterleavedSource(offline_source(), visited_source())
+    elif settings.mode == "episodes":
+        from .episodes import EpisodeSettings, EpisodeWorld
+
+        world = EpisodeWorld(policy, pre, EpisodeSettings(**world_fields), log_path=out / EPISODES_LOG_NAME,
+                             first_step=last_step + 1)
+        source = world.start_source(cfg.samples_per_step, first_start=last_step * cfg.samples_per_step)
+        generate_fn = world.generate_fn
     else:
         from .rollouts import OnlineSettings, RolloutWorld
 

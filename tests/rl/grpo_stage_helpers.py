@@ -1,4 +1,4 @@
-"""Shared by test_stage.py and test_online.py: a tiny expert LeRobotDataset from the MuJoCo world (real
+"""Shared by the GRPO stage tests (test_stage.py, test_online.py, test_visited.py, test_episodes.py): a tiny expert LeRobotDataset from the MuJoCo world (real
 frames, the generator's features, no CoT rows so SFT targets are the short canonical answers) and a tiny
 SFT checkpoint trained on it in process (LeRobot's factories, the policy's own forward, LeRobot's layout)."""
 
@@ -74,6 +74,32 @@ def run_stage_cli(args: list[str], tmp_path: Path, timeout: int = 240) -> subpro
     env = cli_env(tmp_path)
     return subprocess.run([sys.executable, "-m", "lerobot_mobilevla.rl.stage", *args], capture_output=True, text=True,
                           timeout=timeout, env=env)
+
+
+#: The world-mode CLI tests' GRPO settings: 3 responses, 2 steps, short completions, quiet.
+WORLD_SMALL = {"num_generations": 3, "max_steps": 2, "max_completion_length": 40, "learning_rate": 1e-3, "log_every": 0,
+               "progress": False}
+
+
+def run_world_mode(checkpoint: Path, mode: str, config: dict, tmp_path: Path) -> tuple[Path, list[dict]]:
+    """The stage CLI in a MuJoCo-world mode (online, visited, episodes) on `checkpoint`, into `tmp_path / mode`.
+    -> (its output dir, its grpo_log.jsonl records); fails the test with the CLI's stderr when it fails."""
+    import json
+
+    out = tmp_path / mode
+    done = run_stage_cli([f"--policy-path={checkpoint}", f"--output-dir={out}", f"--mode={mode}",
+                          f"--config-json={json.dumps(config)}"], tmp_path)
+    assert done.returncode == 0, done.stderr[-4000:]
+    return out, [json.loads(line) for line in (out / "grpo_log.jsonl").read_text().splitlines()]
+
+
+def reward_parts(records: list[dict], enabled: tuple[str, ...]) -> list[list[float]]:
+    """Per log record, the `enabled` reward components; checks the steps run 1, 2, ... and each total is their sum."""
+    assert [r["step"] for r in records] == list(range(1, len(records) + 1))
+    parts = [[r[f"rewards/{name}_reward"] for name in enabled] for r in records]
+    for r, p in zip(records, parts):
+        assert r["reward"] == pytest.approx(sum(p), abs=1e-5), r
+    return parts
 
 
 @contextmanager

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from grpo_stage_helpers import expert_dataset, run_stage_cli, sft_checkpoint, torch_threads  # noqa: F401
+from grpo_stage_helpers import WORLD_SMALL, expert_dataset, run_stage_cli, reward_parts, run_world_mode, sft_checkpoint, torch_threads  # noqa: F401
 
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.rl.rollouts import ONLINE_REWARD_FUNCTIONS, OnlineSettings, RolloutWorld
@@ -66,18 +66,12 @@ def test_group_rewards_read_the_rollout_columns(world):
 
 
 def test_stage_cli_online_mode_runs_and_saves(sft_checkpoint, tmp_path):
-    out = tmp_path / "online"
-    config = {"num_generations": 3, "samples_per_step": 2, "max_steps": 2, "max_completion_length": 40,
-              "learning_rate": 1e-3, "log_every": 0, "progress": False, "rewards": ["progress", "format"],
-              "online": {"task": "go_to", "hold_steps": 3}}
-    done = run_stage_cli([f"--policy-path={sft_checkpoint}", f"--output-dir={out}", "--mode=online",
-                          f"--config-json={json.dumps(config)}"], tmp_path)
-    assert done.returncode == 0, done.stderr[-4000:]
-    records = [json.loads(line) for line in (out / "grpo_log.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in records] == [1, 2]
+    config = {**WORLD_SMALL, "samples_per_step": 2, "rewards": ["progress", "format"], "online": {"task": "go_to", "hold_steps": 3}}
+    out, records = run_world_mode(sft_checkpoint, "online", config, tmp_path)
+    assert len(records) == 2
+    reward_parts(records, ("progress", "format"))  # success logged, switched off
     for r in records:
         assert -1.0 <= r["rewards/progress_reward"] <= 1.0 and 0.0 <= r["rewards/success_reward"] <= 1.0
-        assert r["reward"] == pytest.approx(r["rewards/progress_reward"] + r["rewards/format_reward"], abs=1e-5)
     summary = json.loads((out / "grpo_summary.json").read_text())
     assert summary["mode"] == "online" and summary["rewards_enabled"] == ["progress", "format"]
     assert (out / "pretrained_model" / "model.safetensors").is_file()

@@ -288,4 +288,4 @@ def test_a_policy_with_past_frames_gets_the_datasets_history_offline_and_is_refu
     assert (saved["num_frames"], saved["frame_stride"]) == (2, 3)
     refused = run_stage_cli([*stage_args(checkpoint, expert_dataset, tmp_path / "online", GRPO_SMALL), "--mode=online"], tmp_path)
     assert refused.returncode != 0
-    assert "--mode online" in refused.stderr and "reads 2 past frames" in refused.stderr and "use --mode offline, visited or mixed" in refused.stderr
+    assert "--mode online" in refused.stderr and "reads 2 past frames" in refused.stderr and "use --mode offline, visited, mixed or episodes" in refused.stderr

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from grpo_stage_helpers import REPO_ID, expert_dataset, run_stage_cli, sft_checkpoint, torch_threads  # noqa: F401
+from grpo_stage_helpers import WORLD_SMALL, REPO_ID, expert_dataset, run_stage_cli, reward_parts, run_world_mode, sft_checkpoint, torch_threads  # noqa: F401
 
 from lerobot_mobilevla.rl.visited import VisitedSettings, VisitedStateSource
 
@@ -89,19 +89,11 @@ def test_settings_are_checked():
 
 
 def test_stage_cli_visited_mode_runs_and_saves(sft_checkpoint, tmp_path):
-    out = tmp_path / "visited"
-    config = {"num_generations": 3, "samples_per_step": 2, "max_steps": 2, "max_completion_length": 40,
-              "learning_rate": 1e-3, "log_every": 0, "progress": False,
-              "online": {"task": "go_to", "hold_steps": 3, "max_decisions": 3, "starts_per_episode": 1}}
-    done = run_stage_cli([f"--policy-path={sft_checkpoint}", f"--output-dir={out}", "--mode=visited",
-                          f"--config-json={json.dumps(config)}"], tmp_path)
-    assert done.returncode == 0, done.stderr[-4000:]
-    records = [json.loads(line) for line in (out / "grpo_log.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in records] == [1, 2]
-    for r in records:
-        parts = [r[f"rewards/{name}_reward"] for name in ("movement", "action", "format")]
-        assert -1.0 <= parts[0] <= 1.0 and 0.0 <= parts[1] <= 1.0 and 0.0 <= parts[2] <= 1.0
-        assert r["reward"] == pytest.approx(sum(parts), abs=1e-5)
+    config = {**WORLD_SMALL, "samples_per_step": 2, "online": {"task": "go_to", "hold_steps": 3, "max_decisions": 3, "starts_per_episode": 1}}
+    out, records = run_world_mode(sft_checkpoint, "visited", config, tmp_path)
+    assert len(records) == 2
+    for movement, action, format_ in reward_parts(records, ("movement", "action", "format")):
+        assert -1.0 <= movement <= 1.0 and 0.0 <= action <= 1.0 and 0.0 <= format_ <= 1.0
     summary = json.loads((out / "grpo_summary.json").read_text())
     assert summary["mode"] == "visited" and summary["rewards_enabled"] == ["movement", "action", "format"]
     assert (out / "pretrained_model" / "model.safetensors").is_file()

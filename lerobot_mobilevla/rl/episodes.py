@@ -1,0 +1,227 @@
+"""Whole-episode GRPO (ours, beyond the paper): each group is N sampled episodes from the same seeded start in
+the MuJoCo world, rewarded by how the EPISODE ended, with the paper's format reward kept.
+
+Why: the offline, visited and mixed modes reward agreement with the expert one decision at a time, and the
+online mode a half-second of progress; none of them turned into closed-loop success here. This mode rewards
+the outcome itself, with every decision of an episode sharing its episode's advantage (REINFORCE with the
+group's mean as baseline, as GRPO for multi-turn agents does).
+
+One GRPO step (B = `samples_per_step` starts, N = `num_generations` episodes per start):
+
+1. Start i (the step's b-th: i = step index * B + b) is episode `seed + i` of task `tasks[i mod len(tasks)]`;
+   its N copies are reset with that seed (the same scene, the same body pose).
+2. The B*N episodes run in lockstep: at each decision, one SAMPLED completion per live episode (one
+   `generate` call for all of them, the GRPO temperature), parsed by the CoT contract (an unparsable one is
+   `stop`, as on the robot) and held for `hold_steps` control steps, until the episode ends (`stop`, the time
+   limit) or `max_decisions`. A policy with past frames reads them as `select_action` keeps them
+   (`FrameHistory`: every control step's frame, the stride's picks at a decision).
+3. Per episode: `success` (1.0 when it ended with `info["is_success"]`, else 0.0) and `progress`
+   ((d_0 - d_end) / d_0, d the body's distance to the episode's goal in m, clipped to [-1, 1]).
+4. `decisions_per_episode` (D) decisions of every episode are drawn (with replacement when it made fewer)
+   and become the step's rows, ordered (start b, draw d, copy n): the N rows of (b, d) are start b's N
+   episodes, contiguous, so `train_grpo`'s group advantage over N rows is the episode-relative one,
+   A_n = (r_n - mean(r)) / (std(r) + eps), r_n = w_s * success_n + w_p * progress_n + w_f * format(row).
+   A row's tokens are the ids `generate` sampled there; its prompt is rebuilt from the kept observation.
+
+`EpisodeWorld(policy, preprocessor, settings)`: `start_source(samples_per_step)` is the `PromptSource` (the
+starts only) and `generate_fn` the hook for `train_grpo(..., generate_fn=...)`; the reward functions are the
+online mode's (`rollouts.ONLINE_REWARD_FUNCTIONS`). Each step appends one JSON line to `log_path`: its
+episodes, decisions, stops and successes.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lerobot_mobilevla import cot
+from lerobot_mobilevla.policy.frame_history import FrameHistory
+
+from .grpo import GRPOConfig, Groups, PromptBatch, generate_groups
+from .policy_bridge import observation_prompt_batch
+from .rollouts import OnlineSettings, env_for_policy, env_observations_to_batch
+
+
+@dataclass
+class EpisodeSettings(OnlineSettings):
+    """The online world's settings (`suite`, `task`, `hold_steps`, `seed`, `image_size`) plus how many decisions
+    an episode runs at most and how many of them become rows of the loss."""
+
+    max_decisions: int = 60  # x 5 steps = 30 s at 10 fps: past every QUARD time limit (20 s at most)
+    decisions_per_episode: int = 4
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("max_decisions", "decisions_per_episode"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"online {name}={getattr(self, name)}: expected >= 1")
+
+
+@dataclass
+class EpisodeStart:
+    """A start: episode `seed` of `task`."""
+
+    task: str
+    seed: int
+
+
+@dataclass
+class Decision:
+    """What the policy read and wrote at one decision of a sampled episode."""
+
+    observation: dict
+    past_rgb: np.ndarray | None  # (T, H, W, 3) uint8, oldest first (num_frames > 1), else None
+    completion_ids: torch.Tensor  # (L,) the sampled token ids, EOS included when generated
+    completion: str
+
+
+@dataclass
+class SampledEpisode:
+    """One of a group's N episodes: its decisions and how it ended."""
+
+    start: EpisodeStart
+    instruction: str
+    decisions: list[Decision] = field(default_factory=list)
+    success: float = 0.0
+    progress: float = 0.0
+    stopped: bool = False
+
+
+class EpisodeWorld:
+    """The envs, the starts and the sampled episodes of the episodes mode for one policy."""
+
+    def __init__(self, policy: Any, preprocessor: Any, settings: EpisodeSettings, log_path: str | Path | None = None,
+                 first_step: int = 1) -> None:
+        self.policy, self.preprocessor, self.settings = policy, preprocessor, settings
+        self.use_points = policy.config.has_points_input
+        self.envs: dict[tuple[str, int], Any] = {}
+        self.rng = np.random.default_rng(settings.seed)
+        self.log_path = Path(log_path) if log_path is not None else None
+        self.steps_log: list[dict] = []  # per GRPO step (numbered from `first_step`): episodes, stops, successes
+        self.first_step = first_step
+
+    def env(self, task: str, copy: int) -> Any:
+        """The `copy`-th env of `task` (a step's N episodes of one start each have their own)."""
+        key = (task, copy)
+        if key not in self.envs:
+            self.envs[key] = env_for_policy(self.policy.config, self.settings.suite, task, self.settings.image_size)
+        return self.envs[key]
+
+    def start_source(self, samples_per_step: int, first_start: int = 0) -> Iterator[PromptBatch]:
+        """Endless `PromptBatch`es naming `samples_per_step` starts (no model inputs: `generate_fn` runs them)."""
+        tasks = self.settings.tasks
+        i = first_start
+        while True:
+            starts = [EpisodeStart(tasks[(i + b) % len(tasks)], self.settings.seed + i + b) for b in range(samples_per_step)]
+            i += samples_per_step
+            yield PromptBatch({}, [f"{s.task} seed {s.seed}" for s in starts], {"start": starts})
+
+    # ------------------------------------------------------------------------------------------ episodes
+    def observation_batch(self, observations: list[dict], instructions: list[str], past_rgb: list | None,
+                          columns: dict[str, list]) -> PromptBatch:
+        """Env observations (and their past frames) -> the policy's preprocessed inputs -> `PromptBatch`."""
+        batch = env_observations_to_batch(observations, instructions, self.policy.config.depth_unit, self.use_points, past_rgb)
+        return observation_prompt_batch(self.policy, self.preprocessor(batch), columns)
+
+    def run_episodes(self, model: Any, tokenizer: Any, starts: list[EpisodeStart], cfg: GRPOConfig) -> list[SampledEpisode]:
+        """N sampled episodes per start, all in lockstep -> B*N episodes, start b's copies at b*N .. b*N+N-1."""
+        config, s, n = self.policy.config, self.settings, cfg.num_generations
+        envs = [self.env(start.task, copy) for start in starts for copy in range(n)]
+        episodes = [SampledEpisode(start, "") for start in starts for _ in range(n)]
+        observations = [env.reset(seed=episode.start.seed)[0] for env, episode in zip(envs, episodes)]
+        histories = [FrameHistory(config.num_frames, config.frame_stride) if config.num_frames > 1 else None for _ in envs]
+        start_distance = []
+        for k, (env, episode) in enumerate(zip(envs, episodes)):
+            episode.instruction = env.episode.instruction
+            start_distance.append(self._goal_distance(env))
+            self._seen(histories[k], observations[k])
+        running = list(range(len(envs)))
+        for _ in range(s.max_decisions):
+            if not running:
+                break
+            pasts = [None if histories[k] is None else histories[k].stacked()[0].numpy() for k in running]
+            batch = self.observation_batch([observations[k] for k in running], [episodes[k].instruction for k in running],
+                                           pasts if histories[running[0]] is not None else None, {})
+            groups = generate_groups(model, tokenizer, batch, cfg, num_generations=1)
+            still = []
+            for row, k in enumerate(running):
+                ids = groups.completion_ids[row][groups.completion_mask[row].bool()].cpu()
+                episodes[k].decisions.append(Decision(observations[k], pasts[row], ids, groups.completions[row]))
+                command = cot.parse_completion(groups.completions[row], config.actions, config.limits).as_vector()
+                ended = False
+                for _ in range(s.hold_steps):
+                    observations[k], _, terminated, truncated, info = envs[k].step(command)
+                    self._seen(histories[k], observations[k])
+                    if terminated or truncated:
+                        ended = True
+                        episodes[k].stopped = bool(terminated)
+                        episodes[k].success = float(bool(info.get("is_success", False)))
+                        break
+                if not ended:
+                    still.append(k)
+            running = still
+        for k, episode in enumerate(episodes):
+            before = max(start_distance[k], 1e-6)
+            episode.progress = float(np.clip((start_distance[k] - self._goal_distance(envs[k])) / before, -1.0, 1.0))
+        return episodes
+
+    @staticmethod
+    def _goal_distance(env: Any) -> float:
+        """The body's distance to the episode's goal (m)."""
+        return float(np.linalg.norm(env.world.pose[:2] - env.episode.goal_xy))
+
+    @staticmethod
+    def _seen(history: FrameHistory | None, observation: dict) -> None:
+        """A control step's new frame joins the episode's history (a policy with past frames)."""
+        if history is not None:
+            history.push(torch.from_numpy(observation["pixels"]["rgb"][None]))
+
+    def rows(self, episodes: list[SampledEpisode], n: int, pad_id: int) -> Groups:
+        """B*N episodes -> the loss's B*D*N rows, ordered (start b, draw d, copy n) (module docstring, 4)."""
+        d_count = self.settings.decisions_per_episode
+        picks = [self.rng.choice(len(e.decisions), size=d_count, replace=len(e.decisions) < d_count) for e in episodes]
+        chosen: list[tuple[SampledEpisode, Decision]] = []
+        for b in range(len(episodes) // n):
+            for d in range(d_count):
+                for copy in range(n):
+                    episode = episodes[b * n + copy]
+                    chosen.append((episode, episode.decisions[int(picks[b * n + copy][d])]))
+        past = [dec.past_rgb for _, dec in chosen] if chosen[0][1].past_rgb is not None else None
+        columns = {"success": [e.success for e, _ in chosen], "progress": [e.progress for e, _ in chosen],
+                   "start": [e.start for e, _ in chosen]}
+        batch = self.observation_batch([dec.observation for _, dec in chosen], [e.instruction for e, _ in chosen], past, columns)
+        extras = dict(batch.model_inputs)
+        prompt_ids, prompt_mask = extras.pop("input_ids"), extras.pop("attention_mask")
+        width = max(1, max(len(dec.completion_ids) for _, dec in chosen))
+        completion_ids = torch.full((len(chosen), width), pad_id, dtype=prompt_ids.dtype)
+        completion_mask = torch.zeros((len(chosen), width), dtype=prompt_mask.dtype)
+        for row, (_, dec) in enumerate(chosen):
+            completion_ids[row, : len(dec.completion_ids)] = dec.completion_ids
+            completion_mask[row, : len(dec.completion_ids)] = 1
+        device = prompt_ids.device
+        return Groups(prompt_ids, prompt_mask, completion_ids.to(device), completion_mask.to(device), extras,
+                      batch.prompts, [dec.completion for _, dec in chosen], columns)
+
+    def generate_fn(self, model: Any, tokenizer: Any, batch: PromptBatch, cfg: GRPOConfig) -> Groups:
+        """`train_grpo`'s hook: the starts' N sampled episodes each, then their rows (module docstring)."""
+        episodes = self.run_episodes(model, tokenizer, batch.reward_columns["start"], cfg)
+        record = {"step": self.first_step + len(self.steps_log), "episodes": len(episodes),
+                  "decisions": sum(len(e.decisions) for e in episodes), "stops": sum(e.stopped for e in episodes),
+                  "successes": int(sum(e.success for e in episodes)),
+                  "progress": float(np.mean([e.progress for e in episodes]))}
+        self.steps_log.append(record)
+        if self.log_path is not None:
+            with self.log_path.open("a") as f:
+                f.write(json.dumps(record) + "\n")
+        pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
+        return self.rows(episodes, cfg.num_generations, int(pad))
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()

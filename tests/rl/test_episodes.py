@@ -1,0 +1,99 @@
+"""Whole-episode GRPO: each group is N sampled episodes of one seeded start in the real MuJoCo world, every
+decision row carrying its episode's success and progress; `--mode episodes` runs with a past-frame policy."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from grpo_stage_helpers import WORLD_SMALL, expert_dataset, reward_parts, run_world_mode, sft_checkpoint, torch_threads, train_sft  # noqa: F401
+
+from lerobot_mobilevla.rl.episodes import EpisodeSettings, EpisodeWorld
+from lerobot_mobilevla.rl.grpo import GRPOConfig, group_advantages
+
+
+def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_checkpoint):
+    from lerobot_mobilevla.rl.policy_bridge import load_for_grpo
+
+    policy, pre, _ = load_for_grpo(sft_checkpoint)
+    policy.config.num_frames, policy.config.frame_stride = 2, 3  # as `--policy.path=<ckpt> --policy.num_frames=2` does
+    n, d_count, max_decisions = 3, 3, 4
+    world = EpisodeWorld(policy, pre, EpisodeSettings(task="go_to,crawl", hold_steps=3, seed=7, max_decisions=max_decisions,
+                                                      decisions_per_episode=d_count))
+    cfg = GRPOConfig(num_generations=n, samples_per_step=2, max_completion_length=40)
+    starts = next(world.start_source(2)).reward_columns["start"]
+    assert [(s.task, s.seed) for s in starts] == [("go_to", 7), ("crawl", 8)]
+    with torch_threads(1):
+        episodes = world.run_episodes(policy.model, policy.tokenizer, starts, cfg)
+        groups = world.rows(episodes, n, policy.tokenizer.pad_token_id)
+    world.close()
+
+    assert len(episodes) == 2 * n
+    for b, start in enumerate(starts):
+        copies = episodes[b * n:(b + 1) * n]
+        assert all(e.start == start for e in copies)
+        first = copies[0].decisions[0].observation["pixels"]["rgb"]
+        for e in copies[1:]:  # the same seeded start: the same first frame
+            np.testing.assert_array_equal(e.decisions[0].observation["pixels"]["rgb"], first)
+        for e in copies:
+            assert 1 <= len(e.decisions) <= max_decisions
+            assert e.success in (0.0, 1.0) and -1.0 <= e.progress <= 1.0
+            assert e.success == 0.0 or e.stopped  # a success ends with the policy's stop
+            # past frames as select_action keeps them: decision k reads decisions k-1 and k (decision every 3 steps)
+            rgb = [dec.observation["pixels"]["rgb"] for dec in e.decisions]
+            np.testing.assert_array_equal(e.decisions[0].past_rgb, np.stack([rgb[0], rgb[0]]))
+            for k in range(1, len(rgb)):
+                np.testing.assert_array_equal(e.decisions[k].past_rgb, np.stack([rgb[k - 1], rgb[k]]))
+    assert any(len(e.decisions) > 1 for e in episodes), "the episodes must run past their first decision"
+
+    # rows ordered (start b, draw d, copy n): each group of n contiguous rows is one start's n episodes
+    assert groups.completion_ids.shape[0] == 2 * d_count * n
+    for b in range(2):
+        for d in range(d_count):
+            for copy in range(n):
+                row, episode = (b * d_count + d) * n + copy, episodes[b * n + copy]
+                assert groups.reward_columns["start"][row] == starts[b]
+                assert groups.reward_columns["success"][row] == episode.success
+                assert groups.reward_columns["progress"][row] == episode.progress
+                ids = groups.completion_ids[row][groups.completion_mask[row].bool()]
+                matches = [dec for dec in episode.decisions if torch.equal(dec.completion_ids, ids)]
+                assert matches and groups.completions[row] == matches[0].completion  # the ids generate sampled there
+    # the rebuilt prompts read what the policy read at that decision
+    row0 = episodes[0].decisions[[torch.equal(dec.completion_ids, groups.completion_ids[0][groups.completion_mask[0].bool()])
+                                  for dec in episodes[0].decisions].index(True)]
+    alone = world.observation_batch([row0.observation], [episodes[0].instruction], [row0.past_rgb], {})
+    assert torch.equal(groups.extras["pixel_values"][0], alone.model_inputs["pixel_values"][0])
+    # with the episode rewards alone, every row of an episode gets the episode's group-relative advantage
+    rewards = torch.tensor(groups.reward_columns["success"]) + torch.tensor(groups.reward_columns["progress"])
+    advantages, _ = group_advantages(rewards, n, "group")
+    by_draw = advantages.view(2, d_count, n)
+    assert torch.allclose(by_draw, by_draw[:, :1].expand_as(by_draw), atol=1e-6)
+    outcome = torch.tensor([e.success + e.progress for e in episodes]).view(2, n)
+    expected = (outcome - outcome.mean(dim=1, keepdim=True)) / (outcome.std(dim=1, keepdim=True) + 1e-4)
+    assert torch.allclose(by_draw[:, 0], expected, atol=1e-4)
+
+
+def test_settings_are_checked():
+    with pytest.raises(ValueError, match="decisions_per_episode=0"):
+        EpisodeSettings(decisions_per_episode=0)
+    with pytest.raises(ValueError, match="max_decisions=0"):
+        EpisodeSettings(max_decisions=0)
+
+
+def test_stage_cli_episodes_mode_with_past_frames_runs_and_saves(expert_dataset, tmp_path):
+    with torch_threads(1):
+        checkpoint = train_sft(expert_dataset, tmp_path / "sft", steps=2, num_frames=2, frame_stride=3)
+    config = {**WORLD_SMALL, "samples_per_step": 1, "online": {"task": "go_to", "hold_steps": 3, "max_decisions": 3, "decisions_per_episode": 2}}
+    out, records = run_world_mode(checkpoint, "episodes", config, tmp_path)
+    assert len(records) == 2
+    for success, progress, format_ in reward_parts(records, ("success", "progress", "format")):
+        assert 0.0 <= success <= 1.0 and -1.0 <= progress <= 1.0 and 0.0 <= format_ <= 1.0
+    steps = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [s["step"] for s in steps] == [1, 2]
+    assert all(s["episodes"] == 3 and 3 <= s["decisions"] <= 9 and 0 <= s["successes"] <= s["stops"] <= 3 for s in steps)
+    summary = json.loads((out / "grpo_summary.json").read_text())
+    assert summary["mode"] == "episodes" and summary["rewards_enabled"] == ["success", "progress", "format"]
+    saved = json.loads((out / "pretrained_model" / "config.json").read_text())
+    assert (saved["num_frames"], saved["frame_stride"]) == (2, 3)
