@@ -36,7 +36,8 @@ successes, states with the target out of view); episodes mode `episodes.jsonl` (
 episodes, decisions, stops, successes, mean progress).
 Resume: with `save_steps`, an interrupted run restarts from its last saved step (same config), the adapter
 (with `"trainable": "all"`, every weight) reloaded from `pretrained_model/`, the optimiser's moments
-restarted. A finished run is not rerun.
+restarted. A finished run is not rerun; given a larger `max_steps` (the one key outside a run's identity) it
+continues after its last step.
 """
 
 from __future__ import annotations
@@ -131,8 +132,10 @@ def parse_stage_config(raw: dict[str, Any], mode: str | None = None) -> StageSet
 
 
 def fingerprint(settings: StageSettings, policy_path: str, dataset_root: str | None) -> str:
-    """Identity of a run (config + inputs) so that a resume never mixes two different runs."""
-    payload = {"grpo": {k: v for k, v in config_to_dict(settings.grpo).items() if k not in ("log_path", "progress", "log_every")},
+    """Identity of a run (config + inputs) so that a resume never mixes two different runs. `max_steps` is not part
+    of it: a finished run given more steps continues."""
+    ignored = ("log_path", "progress", "log_every", "max_steps")
+    payload = {"grpo": {k: v for k, v in config_to_dict(settings.grpo).items() if k not in ignored},
                "mode": settings.mode, "lora": settings.lora, "online": settings.online,
                "policy": str(Path(policy_path).resolve()), "dataset": dataset_root}
     if settings.trainable != "adapter":  # keeps the identity of the runs made before the key existed

@@ -180,7 +180,7 @@ def test_an_sft_adapter_is_merged_and_the_new_adapter_starts_as_the_sft_model(ex
             torch.testing.assert_close(policy.model(**batch.model_inputs).logits, expected, rtol=1e-4, atol=1e-4)
 
 
-def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is_not_rerun(sft_checkpoint, expert_dataset, tmp_path):
+def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is_not_rerun_but_extends(sft_checkpoint, expert_dataset, tmp_path):
     out = tmp_path / "grpo"
     config = {**GRPO_SMALL, "max_steps": 2, "save_steps": 1}
     assert run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path).returncode == 0
@@ -194,6 +194,10 @@ def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is
     assert json.loads((out / "grpo_summary.json").read_text())["steps"] == 2
     again = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path)
     assert again.returncode == 0 and "already finished" in again.stdout
+    # a finished run given more steps continues after its last one
+    longer = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, {**config, "max_steps": 3}), tmp_path)
+    assert longer.returncode == 0 and "resuming GRPO after step 2" in longer.stdout, longer.stderr[-3000:]
+    assert [r["step"] for r in log_records(out)] == [1, 2, 2, 3]
     # another config in the same directory is refused, naming the file
     other = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, {**config, "beta": 0.1}), tmp_path)
     assert other.returncode != 0 and "grpo_progress.json" in other.stderr and "another run" in other.stderr
