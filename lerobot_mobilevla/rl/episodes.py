@@ -41,26 +41,23 @@ import numpy as np
 import torch
 
 from lerobot_mobilevla import cot
-from lerobot_mobilevla.policy.frame_history import FrameHistory
 
-from .grpo import GRPOConfig, Groups, PromptBatch, generate_groups
+from .grpo import GRPOConfig, Groups, PromptBatch, generate_groups, pad_token_id
 from .policy_bridge import observation_prompt_batch
-from .rollouts import OnlineSettings, env_for_policy, env_observations_to_batch
+from .rollouts import ClosedLoopSettings, EpisodeFrames, env_for_policy, env_observations_to_batch
 
 
 @dataclass
-class EpisodeSettings(OnlineSettings):
-    """The online world's settings (`suite`, `task`, `hold_steps`, `seed`, `image_size`) plus how many decisions
-    an episode runs at most and how many of them become rows of the loss."""
+class EpisodeSettings(ClosedLoopSettings):
+    """The closed-loop world's settings (`suite`, `task`, `hold_steps`, `seed`, `image_size`, `max_decisions`)
+    plus how many decisions of an episode become rows of the loss."""
 
-    max_decisions: int = 60  # x 5 steps = 30 s at 10 fps: past every QUARD time limit (20 s at most)
     decisions_per_episode: int = 4
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("max_decisions", "decisions_per_episode"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"online {name}={getattr(self, name)}: expected >= 1")
+        if self.decisions_per_episode < 1:
+            raise ValueError(f"online decisions_per_episode={self.decisions_per_episode}: expected >= 1")
 
 
 @dataclass
@@ -135,19 +132,19 @@ class EpisodeWorld:
         envs = [self.env(start.task, copy) for start in starts for copy in range(n)]
         episodes = [SampledEpisode(start, "") for start in starts for _ in range(n)]
         observations = [env.reset(seed=episode.start.seed)[0] for env, episode in zip(envs, episodes)]
-        histories = [FrameHistory(config.num_frames, config.frame_stride) if config.num_frames > 1 else None for _ in envs]
+        frames = [EpisodeFrames(config) for _ in envs]
         start_distance = []
         for k, (env, episode) in enumerate(zip(envs, episodes)):
             episode.instruction = env.episode.instruction
             start_distance.append(self._goal_distance(env))
-            self._seen(histories[k], observations[k])
+            frames[k].seen(observations[k])
         running = list(range(len(envs)))
         for _ in range(s.max_decisions):
             if not running:
                 break
-            pasts = [None if histories[k] is None else histories[k].stacked()[0].numpy() for k in running]
+            pasts = [frames[k].past() for k in running]
             batch = self.observation_batch([observations[k] for k in running], [episodes[k].instruction for k in running],
-                                           pasts if histories[running[0]] is not None else None, {})
+                                           pasts if config.num_frames > 1 else None, {})
             groups = generate_groups(model, tokenizer, batch, cfg, num_generations=1)
             still = []
             for row, k in enumerate(running):
@@ -157,7 +154,7 @@ class EpisodeWorld:
                 ended = False
                 for _ in range(s.hold_steps):
                     observations[k], _, terminated, truncated, info = envs[k].step(command)
-                    self._seen(histories[k], observations[k])
+                    frames[k].seen(observations[k])
                     if terminated or truncated:
                         ended = True
                         episodes[k].stopped = bool(terminated)
@@ -175,12 +172,6 @@ class EpisodeWorld:
     def _goal_distance(env: Any) -> float:
         """The body's distance to the episode's goal (m)."""
         return float(np.linalg.norm(env.world.pose[:2] - env.episode.goal_xy))
-
-    @staticmethod
-    def _seen(history: FrameHistory | None, observation: dict) -> None:
-        """A control step's new frame joins the episode's history (a policy with past frames)."""
-        if history is not None:
-            history.push(torch.from_numpy(observation["pixels"]["rgb"][None]))
 
     def rows(self, episodes: list[SampledEpisode], n: int, pad_id: int) -> Groups:
         """B*N episodes -> the loss's B*D*N rows, ordered (start b, draw d, copy n) (module docstring, 4)."""
@@ -219,8 +210,7 @@ class EpisodeWorld:
         if self.log_path is not None:
             with self.log_path.open("a") as f:
                 f.write(json.dumps(record) + "\n")
-        pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
-        return self.rows(episodes, cfg.num_generations, int(pad))
+        return self.rows(episodes, cfg.num_generations, pad_token_id(tokenizer))
 
     def close(self) -> None:
         for env in self.envs.values():

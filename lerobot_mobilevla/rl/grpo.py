@@ -435,6 +435,11 @@ def eos_token_id(tokenizer: Any) -> int:
     return int(tokenizer.eos_token_id)
 
 
+def pad_token_id(tokenizer: Any) -> int:
+    """The token id that pads completions: the tokenizer's PAD, else its EOS."""
+    return int(tokenizer.pad_token_id) if tokenizer.pad_token_id is not None else eos_token_id(tokenizer)
+
+
 @torch.no_grad()
 def generate_groups(model: nn.Module, tokenizer: Any, batch: PromptBatch, cfg: GRPOConfig,
                     num_generations: int | None = None) -> Groups:
@@ -449,8 +454,7 @@ def generate_groups(model: nn.Module, tokenizer: Any, batch: PromptBatch, cfg: G
     prompt_ids, prompt_mask = extras.pop("input_ids"), extras.pop("attention_mask")
     if prompt_mask.shape[1] and bool((prompt_mask[:, -1] == 0).any()):
         raise ValueError("PromptBatch.model_inputs['input_ids'] must be LEFT-padded (attention_mask[:, -1] has 0)")
-    eos = eos_token_id(tokenizer)
-    pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else eos
+    eos, pad = eos_token_id(tokenizer), pad_token_id(tokenizer)
     was_training = model.training
     model.eval()
     output = model.generate(

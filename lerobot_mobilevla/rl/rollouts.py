@@ -28,8 +28,10 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch
 
 from lerobot_mobilevla import cot
+from lerobot_mobilevla.policy.frame_history import FrameHistory
 from lerobot_mobilevla.rewards import format_reward
 
 from .grpo import GRPOConfig, Groups, PromptBatch, generate_groups
@@ -66,6 +68,37 @@ class OnlineSettings:
         if self.task == "all":
             return QUARD_TASKS
         return tuple(check_task(t.strip()) for t in self.task.split(","))
+
+
+@dataclass
+class ClosedLoopSettings(OnlineSettings):
+    """The online world's settings plus `max_decisions`: how many decisions an episode the policy runs itself
+    (visited and episodes modes) lasts at most."""
+
+    max_decisions: int = 60  # x 5 steps = 30 s at 10 fps: past every QUARD time limit (20 s at most); VLN (60 s) needs 120
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.max_decisions < 1:
+            raise ValueError(f"online max_decisions={self.max_decisions}: expected >= 1")
+
+
+class EpisodeFrames:
+    """One env episode's past RGB frames as `select_action` keeps them, for a policy with `num_frames > 1`
+    (every control step's frame; the stride's picks at a decision). With `num_frames == 1` it keeps nothing."""
+
+    def __init__(self, policy_config: Any) -> None:
+        with_past = policy_config.num_frames > 1
+        self.history = FrameHistory(policy_config.num_frames, policy_config.frame_stride) if with_past else None
+
+    def seen(self, observation: dict) -> None:
+        """A control step's observation: its RGB frame (H, W, 3) joins the history."""
+        if self.history is not None:
+            self.history.push(torch.from_numpy(observation["pixels"]["rgb"][None]))
+
+    def past(self) -> np.ndarray | None:
+        """The frames the policy reads now -> (T, H, W, 3) uint8, oldest first; None without past frames."""
+        return None if self.history is None else self.history.stacked()[0].numpy()
 
 
 @dataclass

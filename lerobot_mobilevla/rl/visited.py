@@ -44,26 +44,22 @@ import numpy as np
 import torch
 
 from lerobot_mobilevla import cot
-from lerobot_mobilevla.policy.frame_history import FrameHistory
 
 from .grpo import PromptBatch
 from .policy_bridge import observation_prompt_batch
-from .rollouts import OnlineSettings, env_for_policy, env_observations_to_batch
+from .rollouts import ClosedLoopSettings, EpisodeFrames, env_for_policy, env_observations_to_batch
 
 
 @dataclass
-class VisitedSettings(OnlineSettings):
-    """The online world's settings (`suite`, `task`, `hold_steps`, `seed`, `image_size`) plus how many
-    decisions an episode runs at most and how many of its decision states become prompts."""
+class VisitedSettings(ClosedLoopSettings):
+    """The closed-loop world's settings (`suite`, `task`, `hold_steps`, `seed`, `image_size`, `max_decisions`)
+    plus how many of an episode's decision states become prompts."""
 
-    max_decisions: int = 60  # x 5 steps = 30 s at 10 fps: past every QUARD time limit (20 s at most); VLN (60 s) needs 120
     starts_per_episode: int = 8
     only_target_in_view: bool = False  # draw prompts only from states whose frame shows the target
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.max_decisions < 1:
-            raise ValueError(f"online max_decisions={self.max_decisions}: expected >= 1")
         if self.starts_per_episode < 1:
             raise ValueError(f"online starts_per_episode={self.starts_per_episode}: expected >= 1")
 
@@ -136,20 +132,10 @@ class VisitedStateSource:
         slot_tasks = [tasks[i % len(tasks)] for i in indices]
         envs = [self.env(task, slot_tasks[:j].count(task)) for j, task in enumerate(slot_tasks)]
         observations = [env.reset(seed=s.seed + i)[0] for env, i in zip(envs, indices)]
-        cfg = self.policy.config
-        with_history = cfg.num_frames > 1
-        # Past frames as select_action keeps them: every control step's frame, the stride's picks at a decision.
-        histories = [FrameHistory(cfg.num_frames, cfg.frame_stride) if with_history else None for _ in range(b)]
-
-        def seen(j: int) -> None:  # slot j's new frame joins its history
-            if histories[j] is not None:
-                histories[j].push(torch.from_numpy(observations[j]["pixels"]["rgb"][None]))
-
-        def past(j: int) -> np.ndarray | None:  # the frames slot j's policy reads now -> (T, H, W, 3)
-            return None if histories[j] is None else histories[j].stacked()[0].numpy()
-
+        with_history = self.policy.config.num_frames > 1
+        frames = [EpisodeFrames(self.policy.config) for _ in range(b)]
         for j in range(b):
-            seen(j)
+            frames[j].seen(observations[j])
         experts = [ScriptedExpert(env.episode, env.world) for env in envs]
         running = [True] * b
         visited: list[list[VisitedState]] = [[] for _ in range(b)]
@@ -158,7 +144,7 @@ class VisitedStateSource:
             live = [j for j in range(b) if running[j]]
             if not live:
                 break
-            pasts = {j: past(j) for j in live}
+            pasts = {j: frames[j].past() for j in live}
             for j in live:
                 in_view = envs[j].target_in_view()
                 out_of_view += int(not in_view)
@@ -173,7 +159,7 @@ class VisitedStateSource:
                     if step:
                         experts[j].act()  # keeps the expert's stages in step with the world
                     observations[j], _, terminated, truncated, info = envs[j].step(command)
-                    seen(j)
+                    frames[j].seen(observations[j])
                     if terminated or truncated:
                         running[j] = False
                         policy_stops += int(terminated)
