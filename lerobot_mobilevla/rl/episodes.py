@@ -144,7 +144,7 @@ class EpisodeWorld:
                 break
             pasts = [frames[k].past() for k in running]
             batch = self.observation_batch([observations[k] for k in running], [episodes[k].instruction for k in running],
-                                           pasts if config.num_frames > 1 else None, {})
+                                           pasts, {})
             groups = generate_groups(model, tokenizer, batch, cfg, num_generations=1)
             still = []
             for row, k in enumerate(running):
@@ -183,10 +183,10 @@ class EpisodeWorld:
                 for copy in range(n):
                     episode = episodes[b * n + copy]
                     chosen.append((episode, episode.decisions[int(picks[b * n + copy][d])]))
-        past = [dec.past_rgb for _, dec in chosen] if chosen[0][1].past_rgb is not None else None
         columns = {"success": [e.success for e, _ in chosen], "progress": [e.progress for e, _ in chosen],
                    "start": [e.start for e, _ in chosen]}
-        batch = self.observation_batch([dec.observation for _, dec in chosen], [e.instruction for e, _ in chosen], past, columns)
+        batch = self.observation_batch([dec.observation for _, dec in chosen], [e.instruction for e, _ in chosen],
+                                       [dec.past_rgb for _, dec in chosen], columns)
         extras = dict(batch.model_inputs)
         prompt_ids, prompt_mask = extras.pop("input_ids"), extras.pop("attention_mask")
         width = max(1, max(len(dec.completion_ids) for _, dec in chosen))

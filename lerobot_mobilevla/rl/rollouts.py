@@ -224,17 +224,23 @@ def env_for_policy(config: Any, suite: str, task: str, image_size: int | None = 
 
 
 def env_observations_to_batch(observations: list[dict], instructions: list[str], depth_unit: str, use_points: bool,
-                              past_rgb: list[np.ndarray] | None = None) -> dict:
+                              past_rgb: list[np.ndarray | None] | None = None) -> dict:
     """B `MobileVLAEnv` observations + instructions -> the batch `lerobot-eval` would hand the policy's
     preprocessor (LeRobot's `preprocess_observation`, then our env processor's depth step).
 
     `past_rgb`: per observation its (T, H, W, 3) uint8 frames, oldest first, the current one last (a policy
-    with `num_frames = T`): the batch's RGB is then (B, T, 3, H, W) in [0, 1], as training reads it."""
+    with `num_frames = T`): the batch's RGB is then (B, T, 3, H, W) in [0, 1], as training reads it. Entries
+    that are None (`EpisodeFrames.past()` of a policy without past frames), or no list, give the current frame
+    alone; a mix of rows with and without past frames is refused."""
     from lerobot.envs.utils import preprocess_observation
     from lerobot.utils.constants import OBS_IMAGES
 
     from lerobot_mobilevla.envs.configs import MobileVLADepthProcessorStep
 
+    given = [] if past_rgb is None else [p is not None for p in past_rgb]
+    if any(given) and not all(given):
+        raise ValueError(f"past_rgb: {given.count(False)} of {len(given)} rows have no past frames; expected all or none")
+    past_rgb = past_rgb if any(given) else None
     # (B, T, H, W, 3): T = 1 without past frames; converted as one batch of B * T images
     frames = np.stack(past_rgb) if past_rgb is not None else np.stack([o["pixels"]["rgb"] for o in observations])[:, None]
     stacked = {

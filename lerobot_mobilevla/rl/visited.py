@@ -132,7 +132,6 @@ class VisitedStateSource:
         slot_tasks = [tasks[i % len(tasks)] for i in indices]
         envs = [self.env(task, slot_tasks[:j].count(task)) for j, task in enumerate(slot_tasks)]
         observations = [env.reset(seed=s.seed + i)[0] for env, i in zip(envs, indices)]
-        with_history = self.policy.config.num_frames > 1
         frames = [EpisodeFrames(self.policy.config) for _ in range(b)]
         for j in range(b):
             frames[j].seen(observations[j])
@@ -152,7 +151,7 @@ class VisitedStateSource:
                 visited[j].append(VisitedState(observations[j], envs[j].episode.instruction, label,
                                                slot_tasks[j], s.seed + indices[j], decision, in_view, past_rgb=pasts[j]))
             commands = self.decide([observations[j] for j in live], [envs[j].episode.instruction for j in live],
-                                   [pasts[j] for j in live] if with_history else None)
+                                   [pasts[j] for j in live])
             for j, command in zip(live, commands):
                 visited[j][-1].policy_command = command
                 for step in range(s.hold_steps):
@@ -187,9 +186,8 @@ class VisitedStateSource:
 
     def prompt_batch(self, states: list[VisitedState]) -> PromptBatch:
         """States -> the policy's preprocessed inputs -> `PromptBatch` with the paper's reward columns."""
-        past = [v.past_rgb for v in states] if states[0].past_rgb is not None else None
         batch = env_observations_to_batch([v.observation for v in states], [v.instruction for v in states],
-                                          self.policy.config.depth_unit, self.use_points, past)
+                                          self.policy.config.depth_unit, self.use_points, [v.past_rgb for v in states])
         actions = self.policy.config.actions
         columns = {"velocity": [[float(x) for x in v.expert_command[:3]] for v in states],
                    "action": [cot.action_label(v.expert_command[3], actions) for v in states]}

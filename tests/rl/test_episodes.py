@@ -65,6 +65,9 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
                                   for dec in episodes[0].decisions].index(True)]
     alone = world.observation_batch([row0.observation], [episodes[0].instruction], [row0.past_rgb], {})
     assert torch.equal(groups.extras["pixel_values"][0], alone.model_inputs["pixel_values"][0])
+    # rows with and without past frames cannot share one batch (the frame axis would differ)
+    with pytest.raises(ValueError, match="past_rgb: 1 of 2 rows have no past frames"):
+        world.observation_batch([row0.observation] * 2, [episodes[0].instruction] * 2, [row0.past_rgb, None], {})
     # with the episode rewards alone, every row of an episode gets the episode's group-relative advantage
     rewards = torch.tensor(groups.reward_columns["success"]) + torch.tensor(groups.reward_columns["progress"])
     advantages, _ = group_advantages(rewards, n, "group")
