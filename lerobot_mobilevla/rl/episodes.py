@@ -26,7 +26,7 @@ One GRPO step (B = `samples_per_step` starts, N = `num_generations` episodes per
 `EpisodeWorld(policy, preprocessor, settings)`: `start_source(samples_per_step)` is the `PromptSource` (the
 starts only) and `generate_fn` the hook for `train_grpo(..., generate_fn=...)`; the reward functions are the
 online mode's (`rollouts.ONLINE_REWARD_FUNCTIONS`). Each step appends one JSON line to `log_path`: its
-episodes, decisions, stops and successes.
+episodes, decisions, stops, successes and starts ([task, seed] each).
 """
 
 from __future__ import annotations
@@ -205,7 +205,8 @@ class EpisodeWorld:
         record = {"step": self.first_step + len(self.steps_log), "episodes": len(episodes),
                   "decisions": sum(len(e.decisions) for e in episodes), "stops": sum(e.stopped for e in episodes),
                   "successes": int(sum(e.success for e in episodes)),
-                  "progress": float(np.mean([e.progress for e in episodes]))}
+                  "progress": float(np.mean([e.progress for e in episodes])),
+                  "starts": [[start.task, start.seed] for start in batch.reward_columns["start"]]}
         self.steps_log.append(record)
         if self.log_path is not None:
             with self.log_path.open("a") as f:

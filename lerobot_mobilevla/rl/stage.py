@@ -214,8 +214,10 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
             reference_model = load_checkpoint(policy_path, settings.device)[0].model
     else:
         policy, pre, post = load_for_grpo(policy_path, settings.lora, settings.device, trainable=settings.trainable)
+    # the world keeps the run's seed (start i is episode seed + i, and a resumed run's sources begin at start
+    # last_step * samples_per_step: the starts an uninterrupted run would draw); sampling gets a fresh stream
+    world_fields = {"seed": cfg.seed, **settings.online}  # the MuJoCo world's settings (online, visited, episodes)
     cfg = dataclasses.replace(cfg, log_path=out / LOG_NAME, seed=cfg.seed + last_step)
-    world_fields = {"seed": cfg.seed, **settings.online}  # the MuJoCo world's settings (online, visited)
 
     def offline_source() -> FramePromptSource:
         if dataset_root is None or repo_id is None:
