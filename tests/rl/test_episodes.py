@@ -104,6 +104,6 @@ def test_stage_cli_episodes_mode_with_past_frames_runs_and_saves(expert_dataset,
     # a run that died after saving step 1 resumes on the start the uninterrupted run drew for step 2
     progress = json.loads((out / "grpo_progress.json").read_text())
     (out / "grpo_progress.json").write_text(json.dumps({**progress, "step": 1}))
-    out, records = run_world_mode(checkpoint, "episodes", config, tmp_path)
+    run_world_mode(checkpoint, "episodes", config, tmp_path)
     resumed = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert [(s["step"], s["starts"]) for s in resumed[2:]] == [(2, [["go_to", 1]])]
