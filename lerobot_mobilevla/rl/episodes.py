@@ -98,7 +98,6 @@ class EpisodeWorld:
         self.policy, self.preprocessor, self.settings = policy, preprocessor, settings
         self.use_points = policy.config.has_points_input
         self.envs: dict[tuple[str, int], Any] = {}
-        self.rng = np.random.default_rng(settings.seed)
         self.log_path = Path(log_path) if log_path is not None else None
         self.steps_log: list[dict] = []  # per GRPO step (numbered from `first_step`): episodes, stops, successes
         self.first_step = first_step
@@ -173,10 +172,13 @@ class EpisodeWorld:
         """The body's distance to the episode's goal (m)."""
         return float(np.linalg.norm(env.world.pose[:2] - env.episode.goal_xy))
 
-    def rows(self, episodes: list[SampledEpisode], n: int, pad_id: int) -> Groups:
-        """B*N episodes -> the loss's B*D*N rows, ordered (start b, draw d, copy n) (module docstring, 4)."""
+    def rows(self, episodes: list[SampledEpisode], n: int, pad_id: int, step: int) -> Groups:
+        """B*N episodes of GRPO step `step` -> the loss's B*D*N rows, ordered (start b, draw d, copy n) (module
+        docstring, 4). The draws come from a stream of their own per (seed, step), so a resumed run draws what
+        the uninterrupted one would."""
         d_count = self.settings.decisions_per_episode
-        picks = [self.rng.choice(len(e.decisions), size=d_count, replace=len(e.decisions) < d_count) for e in episodes]
+        rng = np.random.default_rng((self.settings.seed, step))
+        picks = [rng.choice(len(e.decisions), size=d_count, replace=len(e.decisions) < d_count) for e in episodes]
         chosen: list[tuple[SampledEpisode, Decision]] = []
         for b in range(len(episodes) // n):
             for d in range(d_count):
@@ -202,7 +204,8 @@ class EpisodeWorld:
     def generate_fn(self, model: Any, tokenizer: Any, batch: PromptBatch, cfg: GRPOConfig) -> Groups:
         """`train_grpo`'s hook: the starts' N sampled episodes each, then their rows (module docstring)."""
         episodes = self.run_episodes(model, tokenizer, batch.reward_columns["start"], cfg)
-        record = {"step": self.first_step + len(self.steps_log), "episodes": len(episodes),
+        step = self.first_step + len(self.steps_log)
+        record = {"step": step, "episodes": len(episodes),
                   "decisions": sum(len(e.decisions) for e in episodes), "stops": sum(e.stopped for e in episodes),
                   "successes": int(sum(e.success for e in episodes)),
                   "progress": float(np.mean([e.progress for e in episodes])),
@@ -211,7 +214,7 @@ class EpisodeWorld:
         if self.log_path is not None:
             with self.log_path.open("a") as f:
                 f.write(json.dumps(record) + "\n")
-        return self.rows(episodes, cfg.num_generations, pad_token_id(tokenizer))
+        return self.rows(episodes, cfg.num_generations, pad_token_id(tokenizer), step)
 
     def close(self) -> None:
         for env in self.envs.values():

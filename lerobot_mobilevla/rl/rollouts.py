@@ -136,18 +136,18 @@ class RolloutWorld:
         self.use_points = policy.config.has_points_input
         self.envs = {task: env_for_policy(policy.config, settings.suite, task, settings.image_size) for task in settings.tasks}
         self.env = self.envs[settings.tasks[0]]  # the env of the latest start made or restored
-        self.rng = np.random.default_rng(settings.seed)
 
     # ------------------------------------------------------------------------------------------ starts
     def make_start(self, seed: int, task: str | None = None) -> tuple[Start, dict]:
-        """Run the expert on episode `seed` of `task` (default: the first), pick a step k uniformly.
+        """Run the expert on episode `seed` of `task` (default: the first), pick a step k uniformly (from a
+        stream of its own per (world seed, episode seed): a resumed run picks what the uninterrupted one would).
         -> (start, the observation at k)."""
         from lerobot_mobilevla.envs import expert_rollout
 
         task = task or self.settings.tasks[0]
         self.env = self.envs[task]
         records = list(expert_rollout(self.env, seed, with_snapshots=True))
-        k = int(self.rng.integers(0, len(records)))
+        k = int(np.random.default_rng((self.settings.seed, seed)).integers(0, len(records)))
         return Start(records[k].snapshot, self.env.episode.instruction, task), records[k].observation
 
     def restore(self, start: Start) -> None:

@@ -97,7 +97,6 @@ class VisitedStateSource:
         self.policy, self.preprocessor, self.settings = policy, preprocessor, settings
         self.samples_per_step = samples_per_step
         self.use_points = policy.config.has_points_input
-        self.rng = np.random.default_rng(settings.seed + first_round)
         self.round = first_round
         self.envs: dict[tuple[str, int], Any] = {}
         self.rounds_log: list[dict] = []  # per round: episodes, decisions, policy stops and successes, expert stops
@@ -175,13 +174,14 @@ class VisitedStateSource:
         if self.log_path is not None:
             with self.log_path.open("a") as f:
                 f.write(json.dumps(self.rounds_log[-1]) + "\n")
+        rng = np.random.default_rng((s.seed, self.round))  # per round: a resumed run draws what an uninterrupted one would
         drawn = []
         for states in visited:
             if s.only_target_in_view:  # out of view, one frame cannot tell which way the expert turns
                 states = [state for state in states if state.target_in_view]
             k = min(s.starts_per_episode, len(states))
-            drawn += [states[i] for i in self.rng.choice(len(states), size=k, replace=False)]
-        self.rng.shuffle(drawn)
+            drawn += [states[i] for i in rng.choice(len(states), size=k, replace=False)]
+        rng.shuffle(drawn)
         return drawn
 
     def prompt_batch(self, states: list[VisitedState]) -> PromptBatch:

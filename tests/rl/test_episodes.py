@@ -27,8 +27,11 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
     assert [(s.task, s.seed) for s in starts] == [("go_to", 7), ("crawl", 8)]
     with torch_threads(1):
         episodes = world.run_episodes(policy.model, policy.tokenizer, starts, cfg)
-        groups = world.rows(episodes, n, policy.tokenizer.pad_token_id)
+        groups = world.rows(episodes, n, policy.tokenizer.pad_token_id, step=1)
+        again = world.rows(episodes, n, policy.tokenizer.pad_token_id, step=1)
     world.close()
+    # a step's draws depend on (seed, step) only, not on the draws before it (a resumed run draws the same)
+    assert torch.equal(again.completion_ids, groups.completion_ids)
 
     assert len(episodes) == 2 * n
     for b, start in enumerate(starts):

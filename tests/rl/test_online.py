@@ -26,6 +26,10 @@ def world(sft_checkpoint):
 def test_rollouts_from_one_start_are_reproducible_and_measure_progress(world):
     start, obs = world.make_start(seed=5)
     assert start.instruction == world.env.episode.instruction and start.step >= 0
+    # the start's expert step depends on (world seed, episode seed) only: after other draws (a resumed run)
+    # episode 5 starts at the same step
+    world.make_start(seed=6)
+    assert world.make_start(seed=5)[0].step == start.step
     batch = world.prompt_batch([start], [obs])
     assert batch.model_inputs["input_ids"].shape[0] == 1 and batch.reward_columns["start"] == [start]
     assert batch.model_inputs["pixel_values"].shape[:3] == (1, 1, 3)
