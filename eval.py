@@ -41,7 +41,6 @@ from lerobot_mobilevla import evaluation
 from lerobot_mobilevla.envs.generate_dataset import ALL_TASKS, GENERATOR_META, parse_tasks
 
 BIN = Path(sys.executable).parent
-RUN_MARKER = "run.json"
 EXPERT_IMAGE_SIZE = 32  # the expert reads the simulator's state, not the pixels
 
 
@@ -126,7 +125,7 @@ def weights_mtime(checkpoint: Path | None) -> int | None:
 
 def finished(run: Path, settings: dict) -> bool:
     """True when `run/` holds a completed run with exactly these settings."""
-    marker = run / RUN_MARKER
+    marker = run / evaluation.RUN_SETTINGS
     return marker.is_file() and json.loads(marker.read_text()) == settings
 
 
@@ -247,7 +246,7 @@ def main(argv: list[str] | None = None) -> dict[str, Path]:
                 expert_run(task, seeds[task], run, args.episode_length)
             else:
                 lerobot_eval(policies[name], task, flags[name], seeds[task], run, args)
-            (run / RUN_MARKER).write_text(json.dumps(settings, indent=1))
+            (run / evaluation.RUN_SETTINGS).write_text(json.dumps(settings, indent=1))
         result = evaluation.load_run(run, name, task, seeds[task])
         runs.append(result)
         videos += [str(v.relative_to(args.out)) for v in keep_videos(run, args.videos)]

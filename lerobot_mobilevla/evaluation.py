@@ -24,6 +24,7 @@ from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
 
 EVAL_INFO = "eval_info.json"
 EPISODE_LOG = "episodes.jsonl"
+RUN_SETTINGS = "run.json"  # eval.py's record of a finished run: policy, checkpoint, task, seeds [first, end), ...
 VLN_COLUMNS = ("NE", "OS", "SR", "SPL", "nDTW")  # the paper's R2R-CE columns (plus RxR's nDTW)
 QUARD_COLUMNS = (*(label for _, label in metrics.QUARD_ORDER), "Average")
 REWARDS = tuple(REWARD_FUNCTIONS)  # ("movement", "action", "format"): the ablation's R_m, R_action, R_format
@@ -89,6 +90,31 @@ def read_episode_log(path: Path) -> dict[int, dict]:
                 raise ValueError(f"{path}:{n}: vln_metrics lacks numeric {missing}")
         records.setdefault(rec["seed"], rec)
     return records
+
+
+ENDINGS = ("success", "failed stop", "time-out")  # a stop that succeeds, a stop that does not, the time limit
+
+
+def episode_endings(run_dir: Path) -> tuple[str, str, dict[str, int]]:
+    """A finished `eval.py` run folder -> (policy, task, {ending: episodes} over `ENDINGS`), from its
+    `run.json` (policy, task, seeds [first, end)) and `episodes.jsonl` (`called_stop`, `is_success` per seed)."""
+    run_dir = Path(run_dir)
+    settings_path = run_dir / RUN_SETTINGS
+    settings = json.loads(settings_path.read_text())
+    try:
+        policy, task, (first, end) = settings["policy"], settings["task"], settings["seeds"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{settings_path}: expected eval.py's run record with 'policy', 'task' and 'seeds' [first, end]") from exc
+    log_path = run_dir / EPISODE_LOG
+    log = read_episode_log(log_path) if log_path.is_file() else {}
+    absent = [seed for seed in range(first, end) if seed not in log or not isinstance(log[seed].get("called_stop"), bool)]
+    if absent:
+        raise ValueError(f"{log_path}: no record with a boolean 'called_stop' for seeds {absent[:5]} of {first}..{end - 1}")
+    counts = dict.fromkeys(ENDINGS, 0)
+    for seed in range(first, end):
+        record = log[seed]
+        counts["success" if record["is_success"] else "failed stop" if record["called_stop"] else "time-out"] += 1
+    return policy, task, counts
 
 
 def load_run(run_dir: Path, policy: str, task: str, seeds: Sequence[int]) -> RunResult:

@@ -2,10 +2,15 @@
 weighted by each run's episode count, one row per policy name found in every results.csv given.
 
     python scripts/pool_eval.py outputs/vit_sft_eval/results.csv outputs/vit_sft_s20000_eval/results.csv ...
+    python scripts/pool_eval.py --endings <results.csv> ...   # also: how the episodes ended, per task
+
 
 `eval.py` writes `results.csv` rows `policy,table,metric,value,episodes` (episodes: of the whole QUARD
 table, tasks x episodes per task). Prints a Markdown table: per task the pooled success, then the average
-over tasks, then the number of seed sets each policy was found in.
+over tasks, then the number of seed sets each policy was found in. With `--endings`, a second table counts
+how each policy's QUARD episodes ended, pooled: successes / failed stops (`stop` away from the goal) /
+time-outs, per task and over all tasks, from the run folders beside each results.csv (`runs/<policy>/<task>/`:
+`run.json` and the env's `episodes.jsonl`).
 """
 
 from __future__ import annotations
@@ -15,7 +20,8 @@ import csv
 from collections import defaultdict
 from pathlib import Path
 
-from lerobot_mobilevla.evaluation import QUARD_COLUMNS
+from lerobot_mobilevla import metrics
+from lerobot_mobilevla.evaluation import ENDINGS, QUARD_COLUMNS, RUN_SETTINGS, episode_endings
 
 TASK_ORDER = tuple(c for c in QUARD_COLUMNS if c != "Average")  # the paper's task columns
 
@@ -51,6 +57,33 @@ def pool(paths: list[Path]) -> tuple[dict[str, dict[str, float]], dict[str, int]
     return pooled, dict(found)
 
 
+def pool_endings(paths: list[Path]) -> dict[str, dict[str, dict[str, int]]]:
+    """-> {policy: {task: {ending: episodes}}} summed over the QUARD run folders beside each results.csv."""
+    counts: dict[str, dict[str, dict[str, int]]] = defaultdict(lambda: defaultdict(lambda: dict.fromkeys(ENDINGS, 0)))
+    for path in paths:
+        run_records = sorted((path.parent / "runs").glob(f"*/*/{RUN_SETTINGS}"))
+        if not run_records:
+            raise ValueError(f"{path.parent / 'runs'}: no eval.py run folders (*/*/{RUN_SETTINGS}) beside {path.name}")
+        for record in run_records:
+            policy, task, endings = episode_endings(record.parent)
+            if task == "vln":
+                continue
+            for ending, n in endings.items():
+                counts[policy][task][ending] += n
+    return counts
+
+
+def endings_markdown(counts: dict[str, dict[str, dict[str, int]]], policies: list[str]) -> str:
+    """Cells `successes / failed stops / time-outs`; tasks by their env name (`go_to`), in the paper's order."""
+    tasks = [name for name, _ in metrics.QUARD_ORDER if any(name in counts[p] for p in policies)]
+    lines = ["| policy (" + " / ".join(ENDINGS) + ") | " + " | ".join(tasks) + " | all tasks |", "|---" * (len(tasks) + 2) + "|"]
+    for policy in policies:
+        cells = [counts[policy].get(t, dict.fromkeys(ENDINGS, 0)) for t in tasks]
+        total = {e: sum(c[e] for c in cells) for e in ENDINGS}
+        lines.append(f"| {policy} | " + " | ".join(" / ".join(str(c[e]) for e in ENDINGS) for c in [*cells, total]) + " |")
+    return "\n".join(lines)
+
+
 def markdown(pooled: dict[str, dict[str, float]], found: dict[str, int]) -> str:
     tasks = [t for t in TASK_ORDER if any(t in row for row in pooled.values())]
     lines = ["| policy | " + " | ".join(tasks) + " | **Average** | seed sets |", "|---" * (len(tasks) + 3) + "|"]
@@ -64,15 +97,21 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="\n".join(__doc__.splitlines()[2:]))
     parser.add_argument("results", nargs="+", type=Path, help="eval.py results.csv files (one per seed set)")
+    parser.add_argument("--endings", action="store_true",
+                        help="also count successes / failed stops / time-outs per task from the runs beside each results.csv")
     args = parser.parse_args(argv)
     for path in args.results:
         if not path.is_file():
             raise SystemExit(f"{path}: no such results.csv")
     try:
         pooled, found = pool(args.results)
+        endings = pool_endings(args.results) if args.endings else None
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
     print(markdown(pooled, found))
+    if endings is not None:
+        print()
+        print(endings_markdown(endings, [p for p in pooled if p in endings]))
 
 
 if __name__ == "__main__":

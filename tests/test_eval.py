@@ -282,3 +282,35 @@ def test_pool_eval_pools_seed_sets_weighted_by_episodes(tmp_path):
     refused = subprocess.run([sys.executable, str(ROOT / "scripts" / "pool_eval.py"), str(bad)],
                              capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
     assert refused.returncode != 0 and f"{bad}: no 'value' column" in refused.stderr
+
+
+def test_pool_eval_endings_count_successes_failed_stops_and_time_outs_from_the_run_folders(tmp_path):
+    def run_folder(out, policy, task, seeds, records):
+        run = out / "runs" / policy / task
+        run.mkdir(parents=True)
+        (run / "run.json").write_text(json.dumps({"policy": policy, "task": task, "seeds": list(seeds)}))
+        (run / "episodes.jsonl").write_text("".join(json.dumps({"seed": seed, "called_stop": stop, "is_success": ok}) + "\n"
+                                                    for seed, stop, ok in records))
+
+    header = "policy,table,metric,value,episodes\n"
+    sets = []
+    for offset, records in ((10000, [(True, True), (True, False), (False, False)]), (20000, [(True, False), (False, False), (True, True)])):
+        out = tmp_path / f"s{offset}"
+        out.mkdir()
+        (out / "results.csv").write_text(header + "sft,quard,Go to,0.333,3\nsft,quard,Average,0.333,3\n")
+        run_folder(out, "sft", "go_to", (offset, offset + 3), [(offset + k, stop, ok) for k, (stop, ok) in enumerate(records)])
+        run_folder(out, "sft", "vln", (offset, offset + 1), [(offset, True, False)])  # VLN runs are not counted
+        sets.append(out / "results.csv")
+    # a rerun's appended record for seed 10000 does not replace the first
+    with (tmp_path / "s10000" / "runs" / "sft" / "go_to" / "episodes.jsonl").open("a") as f:
+        f.write(json.dumps({"seed": 10000, "called_stop": False, "is_success": False}) + "\n")
+    script = [sys.executable, str(ROOT / "scripts" / "pool_eval.py"), "--endings"]
+    done = subprocess.run([*script, *map(str, sets)], capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "| policy (success / failed stop / time-out) | go_to | all tasks |" in done.stdout
+    assert "| sft | 2 / 2 / 2 | 2 / 2 / 2 |" in done.stdout
+    # a seed the log lacks is named with its file
+    log = tmp_path / "s20000" / "runs" / "sft" / "go_to" / "episodes.jsonl"
+    log.write_text(log.read_text().splitlines()[0] + "\n")
+    refused = subprocess.run([*script, *map(str, sets)], capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
+    assert refused.returncode != 0 and f"{log}: no record with a boolean 'called_stop' for seeds [20001, 20002]" in refused.stderr
