@@ -100,8 +100,8 @@ def episode_endings(run_dir: Path) -> tuple[str, str, dict[str, int]]:
     `run.json` (policy, task, seeds [first, end)) and `episodes.jsonl` (`called_stop`, `is_success` per seed)."""
     run_dir = Path(run_dir)
     settings_path = run_dir / RUN_SETTINGS
-    settings = json.loads(settings_path.read_text())
     try:
+        settings = json.loads(settings_path.read_text())
         policy, task, (first, end) = settings["policy"], settings["task"], settings["seeds"]
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{settings_path}: expected eval.py's run record with 'policy', 'task' and 'seeds' [first, end]") from exc

@@ -4,7 +4,6 @@ weighted by each run's episode count, one row per policy name found in every res
     python scripts/pool_eval.py outputs/vit_sft_eval/results.csv outputs/vit_sft_s20000_eval/results.csv ...
     python scripts/pool_eval.py --endings <results.csv> ...   # also: how the episodes ended, per task
 
-
 `eval.py` writes `results.csv` rows `policy,table,metric,value,episodes` (episodes: of the whole QUARD
 table, tasks x episodes per task). Prints a Markdown table: per task the pooled success, then the average
 over tasks, then the number of seed sets each policy was found in. With `--endings`, a second table counts
