@@ -174,7 +174,7 @@ class VisitedStateSource:
         if self.log_path is not None:
             with self.log_path.open("a") as f:
                 f.write(json.dumps(self.rounds_log[-1]) + "\n")
-        rng = np.random.default_rng((s.seed, self.round))  # per round: a resumed run draws what an uninterrupted one would
+        rng = np.random.default_rng((s.seed, self.round))  # a stream per round, independent of the rounds before
         drawn = []
         for states in visited:
             if s.only_target_in_view:  # out of view, one frame cannot tell which way the expert turns
