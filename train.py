@@ -36,6 +36,7 @@ from pathlib import Path
 
 BIN = Path(sys.executable).parent
 DONE = "stage_done.json"
+PEAK_RSS = Path(__file__).resolve().parent / "scripts" / "peak_rss.py"  # the stages' launcher (peak memory)
 
 
 def load_preset(path: Path) -> dict:
@@ -62,13 +63,17 @@ def mark_finished(stage_dir: Path, record: dict) -> dict:
     return record
 
 
-def run(cmd: list[str], log: Path) -> float:
-    """Run a CLI with its output streamed to the terminal and to `log`. -> wall seconds; exits on failure."""
+def run(cmd: list[str], log: Path) -> dict:
+    """Run a CLI with its output streamed to the terminal and to `log`; exits on failure.
+    -> {"wall_s": wall seconds, "peak_rss_mb": the peak resident memory (MiB) of the CLI or of the largest
+    process it waited for, measured by `scripts/peak_rss.py` (which keeps train.py's own memory out of it)}."""
     print("$", " ".join(cmd), flush=True)
     start = time.perf_counter()
     log.parent.mkdir(parents=True, exist_ok=True)
+    usage_file = log.with_suffix(".peak_rss.json")
     with log.open("a") as out:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
+        proc = subprocess.Popen([sys.executable, str(PEAK_RSS), str(usage_file), *cmd], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
         assert proc.stdout is not None
         for line in proc.stdout:
             out.write(line)
@@ -77,7 +82,18 @@ def run(cmd: list[str], log: Path) -> float:
         code = proc.wait()
     if code != 0:
         raise SystemExit(f"{cmd[0]} failed with exit code {code}; full log: {log}")
-    return time.perf_counter() - start
+    return {"wall_s": time.perf_counter() - start, "peak_rss_mb": json.loads(usage_file.read_text())["peak_rss_mb"]}
+
+
+def stage_table(out: Path) -> str:
+    """The finished stages under `out` in the order they finished, as Markdown: wall time and peak memory."""
+    from lerobot_mobilevla.hub import stage_records
+
+    rows = ["| stage | wall (s) | peak RSS (MiB) |", "|---|---|---|"]
+    for name, record in stage_records(out):
+        peak = record.get("peak_rss_mb")
+        rows.append(f"| {name} | {record.get('wall_s', float('nan')):.0f} | {'-' if peak is None else f'{peak:.0f}'} |")
+    return "\n".join(rows)
 
 
 def data_location(preset: dict, out: Path) -> tuple[Path, str]:
@@ -101,8 +117,8 @@ def stage_data(preset: dict, out: Path) -> tuple[Path, str]:
     cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", gen.get("task", "all"),
            "--episodes", str(gen["episodes"]), "--root", str(root), "--repo-id", repo_id, "--seed", str(gen.get("seed", 0)),
            "--image-size", str(gen.get("image_size", 128))]
-    wall = run(cmd, out / "logs" / "data.log")
-    mark_finished(out / "data_stage", {"root": str(root), "repo_id": repo_id, "wall_s": wall})
+    usage = run(cmd, out / "logs" / "data.log")
+    mark_finished(out / "data_stage", {"root": str(root), "repo_id": repo_id, **usage})
     return root, repo_id
 
 
@@ -137,8 +153,8 @@ def stage_sft(preset: dict, data_root: Path, repo_id: str, out: Path) -> Path:
                     policy.pop(key, None)
                 source = [f"--policy.path={previous}"]
             cmd = [str(BIN / "lerobot-train"), *source, *_policy_flags(policy), f"--output_dir={phase_dir}", *common]
-        wall = run(cmd, out / "logs" / f"sft_{phase['name']}.log")
-        mark_finished(phase_dir / "stage", {"checkpoint": str(checkpoint), "wall_s": wall, "recipe": phase["recipe"], "steps": phase["steps"]})
+        usage = run(cmd, out / "logs" / f"sft_{phase['name']}.log")
+        mark_finished(phase_dir / "stage", {"checkpoint": str(checkpoint), **usage, "recipe": phase["recipe"], "steps": phase["steps"]})
         previous = checkpoint
     assert previous is not None, "the preset's sft.phases is empty"
     return previous
@@ -159,8 +175,8 @@ def run_grpo(grpo: dict, sft_checkpoint: Path, data_root: Path, repo_id: str, gr
         return checkpoint
     cmd = [sys.executable, "-m", "lerobot_mobilevla.rl.stage", f"--policy-path={sft_checkpoint}", f"--dataset-root={data_root}",
            f"--repo-id={repo_id}", f"--output-dir={grpo_dir}", f"--config-json={json.dumps(grpo)}"]
-    wall = run(cmd, log)
-    mark_finished(grpo_dir / "stage", {"checkpoint": str(checkpoint), "wall_s": wall})
+    usage = run(cmd, log)
+    mark_finished(grpo_dir / "stage", {"checkpoint": str(checkpoint), **usage})
     return checkpoint
 
 
@@ -177,8 +193,8 @@ def stage_baselines(preset: dict, out: Path) -> dict[str, Path]:
         cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", gen.get("task", "all"),
                "--episodes", str(gen["episodes"]), "--root", str(rgb_root), "--repo-id", rgb_repo,
                "--seed", str(gen.get("seed", 0)), "--image-size", str(gen.get("image_size", 128)), "--no-depth", "--no-points"]
-        wall = run(cmd, out / "logs" / "data_rgb.log")
-        mark_finished(out / "data_rgb_stage", {"root": str(rgb_root), "wall_s": wall})
+        usage = run(cmd, out / "logs" / "data_rgb.log")
+        mark_finished(out / "data_rgb_stage", {"root": str(rgb_root), **usage})
     sft = preset["sft"]
     sft_steps = sum(phase["steps"] for phase in sft["phases"])
     checkpoints = {}
@@ -194,8 +210,8 @@ def stage_baselines(preset: dict, out: Path) -> dict[str, Path]:
         cmd = [str(BIN / "lerobot-train"), *_policy_flags({**policy, "push_to_hub": "false"}), f"--dataset.repo_id={rgb_repo}",
                f"--dataset.root={rgb_root}", f"--output_dir={run_dir}", f"--steps={steps}", f"--batch_size={sft.get('batch_size', 8)}",
                f"--log_freq={sft.get('log_freq', 25)}", f"--save_freq={steps}", "--num_workers=0", "--wandb.enable=false"]
-        wall = run(cmd, out / "logs" / f"baseline_{name}.log")
-        mark_finished(run_dir / "stage", {"checkpoint": str(checkpoint), "wall_s": wall, "steps": steps})
+        usage = run(cmd, out / "logs" / f"baseline_{name}.log")
+        mark_finished(run_dir / "stage", {"checkpoint": str(checkpoint), **usage, "steps": steps})
     return checkpoints
 
 
@@ -211,8 +227,8 @@ def stage_eval(preset: dict, checkpoints: dict[str, Path], data_root: Path, out:
         if key in settings:
             cmd.append(f"--{key.replace('_', '-')}={settings[key]}")
     cmd += [f"--policy-override={key}={value}" for key, value in settings.get("policy_override", {}).items()]
-    wall = run(cmd, out / "logs" / "eval.log")
-    mark_finished(out / "eval_stage", {"wall_s": wall, **settings})
+    usage = run(cmd, out / "logs" / "eval.log")
+    mark_finished(out / "eval_stage", {**usage, **settings})
     results = out / "eval" / "results.md"
     print("\n" + results.read_text())
     return results
@@ -263,6 +279,7 @@ def main(argv: list[str] | None = None) -> None:
     if not args.skip_eval:
         checkpoints.update(stage_baselines(preset, out))
         stage_eval(preset, checkpoints, data_root, out)
+    print(f"\nstages (as measured when each finished; stage_done.json):\n{stage_table(out)}")
     print(f"\ndone in {time.perf_counter() - start:.0f} s this run; outputs in {out}")
     if args.push_to_hub:
         from lerobot_mobilevla.hub import push_checkpoint

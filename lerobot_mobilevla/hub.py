@@ -15,9 +15,11 @@ from pathlib import Path
 UPLOAD_PATTERNS = ["*.safetensors", "*.json", "*.yaml", "*.md"]
 
 
-def _stage_records(run_dir: Path) -> list[tuple[str, dict]]:
+def stage_records(run_dir: Path) -> list[tuple[str, dict]]:
+    """The finished stages of a `train.py` run, in the order they finished -> [(name, its stage_done.json record)],
+    names as "data", "sft/<phase>", "grpo", "baselines/<name>", "eval"."""
     records = []
-    for marker in sorted(run_dir.rglob("stage_done.json")):
+    for marker in sorted(run_dir.rglob("stage_done.json"), key=lambda path: path.stat().st_mtime):
         name = str(marker.parent.relative_to(run_dir)).removesuffix("/stage").removesuffix("_stage")
         records.append((name, json.loads(marker.read_text())))
     return records
@@ -41,7 +43,7 @@ def model_card(checkpoint: Path, run_dir: Path, repo_id: str) -> str:
         f"- dataset: `{dataset.get('repo_id', 'see stages')}`" + (f" (root `{dataset['root']}`)" if dataset.get("root") else ""), "",
         "## Training stages (as run)", "",
     ]
-    for name, record in _stage_records(run_dir):
+    for name, record in stage_records(run_dir):
         details = ", ".join(f"{k}={v}" for k, v in record.items() if k not in ("checkpoint",))
         lines.append(f"- `{name}`: {details}")
     results = run_dir / "eval" / "results.md"

@@ -50,6 +50,10 @@ def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining(tmp_
         assert (out / stage / "stage_done.json").is_file(), stage
     step = json.loads((out / "sft" / "step" / "stage" / "stage_done.json").read_text())
     assert step["recipe"] == "mobilevla_cot_step" and step["steps"] == 2
+    for stage in ("sft/step/stage", "grpo/stage", "eval_stage"):  # each stage's own peak memory (a torch process)
+        assert json.loads((out / stage / "stage_done.json").read_text())["peak_rss_mb"] > 100, stage
+    table = first.stdout[first.stdout.index("| stage | wall (s) | peak RSS (MiB) |"):]
+    assert table.index("| data |") < table.index("| sft/reasoning |") < table.index("| sft/step |") < table.index("| eval |")
     # phase 2 starts from phase 1's checkpoint (the paper's cold start order)
     assert f"--policy.path={out / 'sft' / 'reasoning' / 'checkpoints' / 'last' / 'pretrained_model'}" in first.stdout
     assert "goal_loss:" in first.stdout  # lerobot-train's log line carries the auxiliary loss
@@ -68,3 +72,20 @@ def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining(tmp_
     second = run_train(preset, out, tmp_path)
     assert "lerobot-train" not in second.stdout and "lerobot_mobilevla.rl.stage" not in second.stdout
     assert "final checkpoint" in second.stdout
+
+
+TOUCH_MB = 'import sys; n = int(sys.argv[1]) * 2**20; b = bytearray(n); b[::4096] = bytes([1]) * len(range(0, n, 4096))'
+
+
+def test_run_records_the_peak_memory_of_the_stage_process_and_of_the_processes_it_waited_for(tmp_path):
+    sys.path.insert(0, str(ROOT))
+    import train
+
+    small = train.run([sys.executable, "-c", TOUCH_MB, "10"], tmp_path / "small.log")
+    large = train.run([sys.executable, "-c", TOUCH_MB, "400"], tmp_path / "large.log")
+    nested = train.run([sys.executable, "-c", f"import subprocess, sys; subprocess.run([sys.executable, '-c', {TOUCH_MB!r}, '400'], check=True)"],
+                       tmp_path / "nested.log")  # as eval.py waits for its lerobot-eval runs
+    assert small["peak_rss_mb"] < 200 and large["peak_rss_mb"] >= 400 and nested["peak_rss_mb"] >= 400
+    assert all(usage["wall_s"] > 0 for usage in (small, large, nested))
+    with pytest.raises(SystemExit, match="exit code 3; full log"):
+        train.run([sys.executable, "-c", "raise SystemExit(3)"], tmp_path / "fail.log")
