@@ -234,13 +234,24 @@ def ablation_markdown(results: Results) -> str:
     return _md_table(["R_m", "R_action", "R_format", "SR (%) ↑", "SPL (%) ↑", "QUARD Avg ↑", "checkpoint"], rows) if rows else ""
 
 
+def quard_average_standard_error(results: Results, policy: str) -> float:
+    """`metrics.average_rate_standard_error` of a policy's QUARD average, from its per-task rates and episodes."""
+    rates, episodes = results.quard[policy], results.episodes[policy]
+    return metrics.average_rate_standard_error((rates[label], episodes[task]) for task, label in metrics.QUARD_ORDER if label in rates)
+
+
 def comparison_lines(results: Results) -> list[str]:
-    """Plain-language differences of the QUARD average: each policy against the first one and the expert."""
+    """Plain-language differences of the QUARD average: each policy against the first one (with the 95%
+    interval of the difference, the two policies' episodes taken as independent) and against the expert."""
     avg = {p: t["Average"] for p, t in results.quard.items() if "Average" in t}
     policies = [p for p in results.policies if p in avg and p != EXPERT]
     lines = []
     for p in policies[1:]:
-        lines.append(f"- {p}: QUARD average {100 * (avg[p] - avg[policies[0]]):+.1f} points against {policies[0]}")
+        first = policies[0]
+        diff, half = metrics.difference_interval(avg[p], quard_average_standard_error(results, p),
+                                                 avg[first], quard_average_standard_error(results, first))
+        lines.append(f"- {p}: QUARD average {100 * diff:+.1f} points against {first} (95% interval "
+                     f"{100 * (diff - half):+.1f} to {100 * (diff + half):+.1f}, episodes taken as independent)")
     if EXPERT in avg:
         for p in policies:
             lines.append(f"- {p}: {100 * (avg[EXPERT] - avg[p]):.1f} points below the expert's QUARD average ({avg[EXPERT]:.2f})")

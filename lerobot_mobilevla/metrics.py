@@ -135,6 +135,26 @@ def quard_success_table(results: Iterable[tuple[str, bool]]) -> dict[str, float]
     return table
 
 
+def average_rate_standard_error(rates_and_counts: Iterable[tuple[float, float]]) -> float:
+    """Standard error of the mean of T task success rates (a fraction, as `quard_success_table`'s Average),
+    each task's n episodes taken as independent Bernoulli draws: sqrt(sum_t q_t (1 - q_t) / (n_t + 2)) / T with
+    q_t = (p_t n_t + 1) / (n_t + 2), Agresti and Caffo's one success and one failure added, so that a task at
+    0 or 1 of few episodes still counts its uncertainty (the plain p (1 - p) / n would give it none)."""
+    pairs = list(rates_and_counts)
+    if not pairs or any(n <= 0 for _, n in pairs):
+        raise ValueError(f"average_rate_standard_error: expected (rate, episodes > 0) pairs, got {pairs}")
+    variance = 0.0
+    for rate, n in pairs:
+        q = (rate * n + 1.0) / (n + 2.0)
+        variance += q * (1.0 - q) / (n + 2.0)
+    return float(np.sqrt(variance) / len(pairs))
+
+
+def difference_interval(a: float, se_a: float, b: float, se_b: float, z: float = 1.96) -> tuple[float, float]:
+    """a - b and the half-width of its interval (z standard errors; 1.96: 95%), a and b independent."""
+    return a - b, z * float(np.hypot(se_a, se_b))
+
+
 def format_quard_table(table: Mapping[str, float]) -> str:
     """A one-row markdown table of `quard_success_table`'s output, rates with 2 decimals."""
     head = "| " + " | ".join(table) + " |"

@@ -6,7 +6,9 @@ weighted by each run's episode count, one row per policy name found in every res
 
 `eval.py` writes `results.csv` rows `policy,table,metric,value,episodes` (episodes: of the whole QUARD
 table, tasks x episodes per task). Prints a Markdown table: per task the pooled success, then the average
-over tasks, then the number of seed sets each policy was found in. With `--endings`, a second table counts
+over tasks with the half-width of its 95% interval (episodes as independent draws), the pooled QUARD episodes
+and the number of seed sets each policy was found in; then each policy's difference from the first one with
+its 95% interval. With `--endings`, a second table counts
 how each policy's QUARD episodes ended, pooled: successes / failed stops (`stop` away from the goal) /
 time-outs, per task and over all tasks, from the run folders beside each results.csv (`runs/<policy>/<task>/`:
 `run.json` and the env's `episodes.jsonl`).
@@ -35,25 +37,27 @@ def read_quard_rows(path: Path) -> list[dict]:
     return [row for row in rows if row["table"] == "quard"]
 
 
-def pool(paths: list[Path]) -> tuple[dict[str, dict[str, float]], dict[str, int]]:
-    """-> ({policy: {task: pooled success}}, {policy: seed sets found in}); success weighted by episodes."""
+def pool(paths: list[Path]) -> tuple[dict[str, dict[str, float]], dict[str, int], dict[str, dict[str, float]]]:
+    """-> ({policy: {task: pooled success}}, {policy: seed sets found in}, {policy: {task: episodes}});
+    success weighted by episodes. A task row's `episodes` is its set's whole QUARD count, so one task's
+    episodes in a set are that count over the set's tasks (eval.py runs the same number per task)."""
     successes: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
     episodes: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
     found: dict[str, int] = defaultdict(int)
     for path in paths:
-        seen = set()
+        rows: dict[str, list[dict]] = defaultdict(list)
         for row in read_quard_rows(path):
-            if row["metric"] == "Average":
-                continue
-            n = float(row["episodes"])
-            successes[row["policy"]][row["metric"]] += float(row["value"]) * n
-            episodes[row["policy"]][row["metric"]] += n
-            seen.add(row["policy"])
-        for policy in seen:
+            if row["metric"] != "Average":
+                rows[row["policy"]].append(row)
+        for policy, tasks in rows.items():
+            for row in tasks:
+                n = float(row["episodes"]) / len(tasks)
+                successes[policy][row["metric"]] += float(row["value"]) * n
+                episodes[policy][row["metric"]] += n
             found[policy] += 1
     pooled = {policy: {task: successes[policy][task] / episodes[policy][task] for task in successes[policy]}
               for policy in successes}
-    return pooled, dict(found)
+    return pooled, dict(found), {policy: dict(counts) for policy, counts in episodes.items()}
 
 
 def pool_endings(paths: list[Path]) -> dict[str, dict[str, dict[str, int]]]:
@@ -83,12 +87,26 @@ def endings_markdown(counts: dict[str, dict[str, dict[str, int]]], policies: lis
     return "\n".join(lines)
 
 
-def markdown(pooled: dict[str, dict[str, float]], found: dict[str, int]) -> str:
+def markdown(pooled: dict[str, dict[str, float]], found: dict[str, int], episodes: dict[str, dict[str, float]]) -> str:
+    """Per policy: pooled success per task, the average with its 95% half-width, seed sets; then each policy's
+    difference from the first one with its 95% interval (`metrics.difference_interval`)."""
     tasks = [t for t in TASK_ORDER if any(t in row for row in pooled.values())]
-    lines = ["| policy | " + " | ".join(tasks) + " | **Average** | seed sets |", "|---" * (len(tasks) + 3) + "|"]
+    lines = ["| policy | " + " | ".join(tasks) + " | **Average** | ± 95% | episodes | seed sets |", "|---" * (len(tasks) + 5) + "|"]
+    averages, errors = {}, {}
     for policy, row in pooled.items():
-        average = sum(row[t] for t in tasks) / len(tasks)
-        lines.append(f"| {policy} | " + " | ".join(f"{row[t]:.3f}" for t in tasks) + f" | **{average:.3f}** | {found[policy]} |")
+        present = [t for t in tasks if t in row]
+        averages[policy] = sum(row[t] for t in present) / len(present)
+        errors[policy] = metrics.average_rate_standard_error((row[t], episodes[policy][t]) for t in present)
+        cells = " | ".join(f"{row[t]:.3f}" if t in row else "-" for t in tasks)
+        lines.append(f"| {policy} | {cells} | **{averages[policy]:.3f}** | {1.96 * errors[policy]:.3f} | "
+                     f"{sum(episodes[policy].values()):.0f} | {found[policy]} |")
+    names = list(pooled)
+    if len(names) > 1:
+        lines.append("")
+    for policy in names[1:]:
+        diff, half = metrics.difference_interval(averages[policy], errors[policy], averages[names[0]], errors[names[0]])
+        lines.append(f"- {policy} - {names[0]}: {100 * diff:+.1f} points (95% interval {100 * (diff - half):+.1f} to "
+                     f"{100 * (diff + half):+.1f}; episodes taken as independent)")
     return "\n".join(lines)
 
 
@@ -103,11 +121,11 @@ def main(argv: list[str] | None = None) -> None:
         if not path.is_file():
             raise SystemExit(f"{path}: no such results.csv")
     try:
-        pooled, found = pool(args.results)
+        pooled, found, episodes = pool(args.results)
         endings = pool_endings(args.results) if args.endings else None
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
-    print(markdown(pooled, found))
+    print(markdown(pooled, found, episodes))
     if endings is not None:
         print()
         print(endings_markdown(endings, [p for p in pooled if p in endings]))

@@ -111,7 +111,8 @@ def test_markdown_csv_and_charts(two_policies, tmp_path):
     assert "| Method | Distinguish | Go to | Go avoid | Go through | Crawl | Unload | Average |" in md
     assert "| grpo | - | 0.75 | - | - | 0.25 | - | 0.50 |" in md
     assert "| grpo | 4.25 | 75.0 | 50.0 | 35.0 | 55.0 |" in md  # NE m, OS SR SPL nDTW in %
-    assert "grpo: QUARD average +25.0 points against sft" in md
+    # q = (successes + 1) / (n + 2): sft 3/6, 1/6 -> SE 0.1273; grpo 4/6, 2/6 -> 0.1361; 1.96 * hypot = 0.365
+    assert "grpo: QUARD average +25.0 points against sft (95% interval -11.5 to +61.5, episodes taken as independent)" in md
     assert "sft: 62.5 points below the expert's QUARD average (0.88)" in md
     assert "Reward ablation" not in md  # no grpo[...] names
     rows = list(csv.DictReader(paths["csv"].open()))
@@ -273,10 +274,12 @@ def test_pool_eval_pools_seed_sets_weighted_by_episodes(tmp_path):
     done = subprocess.run([sys.executable, str(ROOT / "scripts" / "pool_eval.py"), str(first), str(second)],
                           capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
     assert done.returncode == 0, done.stderr
-    assert "| policy | Go to | Crawl | **Average** | seed sets |" in done.stdout
-    # sft: Go to (0.25 * 8 + 0.75 * 24) / 32 = 0.625, Crawl 4 / 32 = 0.125, average 0.375; grpo found once
-    assert "| sft | 0.625 | 0.125 | **0.375** | 2 |" in done.stdout
-    assert "| grpo | 1.000 | 0.000 | **0.500** | 1 |" in done.stdout
+    assert "| policy | Go to | Crawl | **Average** | ± 95% | episodes | seed sets |" in done.stdout
+    # sft: Go to (0.25 * 8 + 0.75 * 24) / 32 = 0.625, Crawl 4 / 32 = 0.125, average 0.375, 16 episodes a task;
+    # 95%: q = 11/18, 3/18 -> 1.96 * sqrt(sum q (1 - q) / 18) / 2 = 0.142; grpo found once, 4 a task: q = 5/6, 1/6
+    assert "| sft | 0.625 | 0.125 | **0.375** | 0.142 | 32 | 2 |" in done.stdout
+    assert "| grpo | 1.000 | 0.000 | **0.500** | 0.211 | 8 | 1 |" in done.stdout
+    assert "- grpo - sft: +12.5 points (95% interval -12.9 to +37.9; episodes taken as independent)" in done.stdout
     bad = tmp_path / "bad.csv"
     bad.write_text("policy,table,metric\nsft,quard,Go to\n")
     refused = subprocess.run([sys.executable, str(ROOT / "scripts" / "pool_eval.py"), str(bad)],

@@ -94,3 +94,18 @@ def test_bad_paths_raise():
         metrics.dtw_distance(np.zeros((0, 2)), np.zeros((3, 2)))
     with pytest.raises(ValueError):
         metrics.vln_episode_metrics(np.zeros((0, 2)), np.zeros((2, 2)), euclid_to([0, 0]), True)
+
+
+def test_average_rate_standard_error_matches_hand_values_and_simulated_spread():
+    # two tasks: 0.5 of 4 (q = 3 / 6) and 0.25 of 8 (q = 3 / 10) -> sqrt(0.25 / 6 + 0.21 / 10) / 2
+    assert metrics.average_rate_standard_error([(0.5, 4), (0.25, 8)]) == pytest.approx(math.sqrt(0.25 / 6 + 0.21 / 10) / 2)
+    # a task at 0 of 4 episodes still has a spread: q = 1 / 6
+    assert metrics.average_rate_standard_error([(0.0, 4)]) == pytest.approx(math.sqrt((1 / 6) * (5 / 6) / 6))
+    # the spread of the QUARD average over repeated evaluations of six tasks at 100 episodes each
+    rates = np.array([0.15, 0.40, 0.15, 0.16, 0.20, 0.05])
+    simulated = np.random.default_rng(0).binomial(100, rates, size=(20000, 6)).mean(axis=1) / 100
+    assert metrics.average_rate_standard_error([(p, 100) for p in rates]) == pytest.approx(simulated.std(), rel=0.03)
+    diff, half = metrics.difference_interval(0.216, 0.02, 0.176, 0.015)
+    assert diff == pytest.approx(0.04) and half == pytest.approx(1.96 * 0.025)
+    with pytest.raises(ValueError, match="episodes > 0"):
+        metrics.average_rate_standard_error([(0.5, 0)])
