@@ -17,8 +17,8 @@ One GRPO step (B = `samples_per_step` starts, N = `num_generations` episodes per
    (`FrameHistory`: every control step's frame, the stride's picks at a decision).
 3. Per episode: `success` (1.0 when it ended with `info["is_success"]`, else 0.0) and `progress`
    ((d_0 - d_end) / d_0, d the body's distance to the episode's goal in m, clipped to [-1, 1]).
-4. `decisions_per_episode` (D) decisions of every episode are drawn (with replacement when it made fewer)
-   and become the step's rows, ordered (start b, draw d, copy n): the N rows of (b, d) are start b's N
+4. `decisions_per_episode` (D) decisions of every episode are drawn (with replacement when it made fewer;
+   with `keep_last_decision`, draw 0 of an episode that ended with a stop is that stop) and become the step's rows, ordered (start b, draw d, copy n): the N rows of (b, d) are start b's N
    episodes, contiguous, so `train_grpo`'s group advantage over N rows is the episode-relative one,
    A_n = (r_n - mean(r)) / (std(r) + eps), r_n = w_s * success_n + w_p * progress_n + w_f * format(row).
    A row's tokens are the ids `generate` sampled there; its prompt is rebuilt from the kept observation.
@@ -53,6 +53,9 @@ class EpisodeSettings(ClosedLoopSettings):
     plus how many decisions of an episode become rows of the loss."""
 
     decisions_per_episode: int = 4
+    # True: an episode that ended with the policy's stop always gives its last decision (that stop) as draw 0,
+    # so every stop is credited with its episode's advantage; the other D - 1 draws come from its other decisions
+    keep_last_decision: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -88,6 +91,17 @@ class SampledEpisode:
     success: float = 0.0
     progress: float = 0.0
     stopped: bool = False
+
+
+def decision_picks(length: int, count: int, keep_last: bool, rng: np.random.Generator) -> np.ndarray:
+    """Which of an episode's `length` decisions become its `count` rows -> (count,) indices. Drawn uniformly,
+    with replacement only when the episode made fewer than `count`; with `keep_last`, draw 0 is the last
+    decision and the other `count - 1` are drawn from the ones before it (the last again if it is the only one)."""
+    if not keep_last:
+        return rng.choice(length, size=count, replace=length < count)
+    before = length - 1
+    rest = rng.choice(before, size=count - 1, replace=before < count - 1) if before else np.zeros(count - 1, dtype=int)
+    return np.concatenate([[length - 1], rest]).astype(int)
 
 
 class EpisodeWorld:
@@ -178,7 +192,7 @@ class EpisodeWorld:
         the uninterrupted one would."""
         d_count = self.settings.decisions_per_episode
         rng = np.random.default_rng((self.settings.seed, step))
-        picks = [rng.choice(len(e.decisions), size=d_count, replace=len(e.decisions) < d_count) for e in episodes]
+        picks = [decision_picks(len(e.decisions), d_count, self.settings.keep_last_decision and e.stopped, rng) for e in episodes]
         chosen: list[tuple[SampledEpisode, Decision]] = []
         for b in range(len(episodes) // n):
             for d in range(d_count):

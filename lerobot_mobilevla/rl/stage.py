@@ -25,7 +25,7 @@
   reference is a frozen copy of the SFT model, also on resume).
 - `online`: `rollouts.OnlineSettings` fields (`suite`, `task`: a QUARD task, a comma-separated list or "all", `hold_steps`, `seed`);
   in visited and mixed mode also `max_decisions`, `starts_per_episode` and `only_target_in_view` (`visited.VisitedSettings`);
-  in episodes mode `max_decisions` and `decisions_per_episode` (`episodes.EpisodeSettings`).
+  in episodes mode `max_decisions`, `decisions_per_episode` and `keep_last_decision` (`episodes.EpisodeSettings`).
 - `device`: where to train (default: the checkpoint's).
 
 Outputs in `--output-dir`: `pretrained_model/` (loadable by `lerobot-eval --policy.path` and

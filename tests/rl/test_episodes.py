@@ -10,7 +10,7 @@ import pytest
 import torch
 from grpo_stage_helpers import WORLD_SMALL, expert_dataset, reward_parts, run_world_mode, sft_checkpoint, torch_threads, train_sft  # noqa: F401
 
-from lerobot_mobilevla.rl.episodes import EpisodeSettings, EpisodeWorld
+from lerobot_mobilevla.rl.episodes import EpisodeSettings, EpisodeWorld, decision_picks
 from lerobot_mobilevla.rl.grpo import GRPOConfig, group_advantages
 
 
@@ -79,6 +79,31 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
     outcome = torch.tensor([e.success + e.progress for e in episodes]).view(2, n)
     expected = (outcome - outcome.mean(dim=1, keepdim=True)) / (outcome.std(dim=1, keepdim=True) + 1e-4)
     assert torch.allclose(by_draw[:, 0], expected, atol=1e-4)
+
+    # keep_last_decision: draw 0 of every episode that ended with its stop is that stop, the rest as before
+    assert any(e.stopped for e in episodes), "some episodes must end with a stop for this check"
+    world.settings.keep_last_decision = True
+    with torch_threads(1):
+        kept = world.rows(episodes, n, policy.tokenizer.pad_token_id, step=1)
+    for b in range(2):
+        for copy in range(n):
+            episode, row = episodes[b * n + copy], b * d_count * n + copy  # draw 0 of (start b, copy)
+            if episode.stopped:
+                assert torch.equal(kept.completion_ids[row][kept.completion_mask[row].bool()], episode.decisions[-1].completion_ids)
+
+
+def test_decision_picks_draw_uniformly_or_keep_the_last_decision_first():
+    rng = np.random.default_rng(0)
+    plain = np.stack([decision_picks(10, 4, False, rng) for _ in range(4000)])
+    assert all(len(set(row)) == 4 for row in plain)  # without replacement when the episode is long enough
+    assert np.allclose(np.bincount(plain.ravel(), minlength=10) / plain.size, 0.1, atol=0.01)
+    kept = np.stack([decision_picks(10, 4, True, rng) for _ in range(4000)])
+    assert (kept[:, 0] == 9).all() and (kept[:, 1:] < 9).all() and all(len(set(row)) == 4 for row in kept)
+    assert np.allclose(np.bincount(kept[:, 1:].ravel(), minlength=9) / kept[:, 1:].size, 1 / 9, atol=0.01)
+    assert decision_picks(1, 4, True, rng).tolist() == [0, 0, 0, 0]  # a one-decision episode: its stop four times
+    short = decision_picks(3, 4, True, rng)
+    assert short[0] == 2 and set(short[1:]) <= {0, 1}  # fewer before it than draws: with replacement
+    assert decision_picks(5, 1, True, rng).tolist() == [4]
 
 
 def test_settings_are_checked():
