@@ -18,8 +18,9 @@ One GRPO step (B = `samples_per_step` starts, N = `num_generations` episodes per
 3. Per episode: `success` (1.0 when it ended with `info["is_success"]`, else 0.0) and `progress`
    ((d_0 - d_end) / d_0, d the body's distance to the episode's goal in m, clipped to [-1, 1]).
 4. `decisions_per_episode` (D) decisions of every episode are drawn (with replacement when it made fewer;
-   with `keep_last_decision`, draw 0 of an episode that ended with a stop is that stop) and become the step's rows, ordered (start b, draw d, copy n): the N rows of (b, d) are start b's N
-   episodes, contiguous, so `train_grpo`'s group advantage over N rows is the episode-relative one,
+   with `keep_last_decision`, draw 0 of an episode that ended with a stop is that stop) and become the
+   step's rows, ordered (start b, draw d, copy n): the N rows of (b, d) are start b's N episodes, contiguous,
+   so `train_grpo`'s group advantage over N rows is the episode-relative one,
    A_n = (r_n - mean(r)) / (std(r) + eps), r_n = w_s * success_n + w_p * progress_n + w_f * format(row).
    A row's tokens are the ids `generate` sampled there; its prompt is rebuilt from the kept observation.
 
