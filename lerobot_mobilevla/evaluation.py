@@ -250,8 +250,8 @@ def comparison_lines(results: Results) -> list[str]:
         first = policies[0]
         diff, half = metrics.difference_interval(avg[p], quard_average_standard_error(results, p),
                                                  avg[first], quard_average_standard_error(results, first))
-        lines.append(f"- {p}: QUARD average {100 * diff:+.1f} points against {first} (95% interval "
-                     f"{100 * (diff - half):+.1f} to {100 * (diff + half):+.1f}, episodes taken as independent)")
+        lines.append(f"- {p}: QUARD average {100 * diff:+.1f} points against {first} ({metrics.interval_text(diff, half)}, "
+                     "episodes taken as independent)")
     if EXPERT in avg:
         for p in policies:
             lines.append(f"- {p}: {100 * (avg[EXPERT] - avg[p]):.1f} points below the expert's QUARD average ({avg[EXPERT]:.2f})")

@@ -150,9 +150,17 @@ def average_rate_standard_error(rates_and_counts: Iterable[tuple[float, float]])
     return float(np.sqrt(variance) / len(pairs))
 
 
-def difference_interval(a: float, se_a: float, b: float, se_b: float, z: float = 1.96) -> tuple[float, float]:
+Z_95 = 1.96  # standard errors of a two-sided 95% normal interval
+
+
+def difference_interval(a: float, se_a: float, b: float, se_b: float, z: float = Z_95) -> tuple[float, float]:
     """a - b and the half-width of its interval (z standard errors; 1.96: 95%), a and b independent."""
     return a - b, z * float(np.hypot(se_a, se_b))
+
+
+def interval_text(diff: float, half: float) -> str:
+    """A difference of rates and its half-width (fractions) -> "95% interval -1.1 to +9.1" (points)."""
+    return f"95% interval {100 * (diff - half):+.1f} to {100 * (diff + half):+.1f}"
 
 
 def format_quard_table(table: Mapping[str, float]) -> str:

@@ -98,15 +98,14 @@ def markdown(pooled: dict[str, dict[str, float]], found: dict[str, int], episode
         averages[policy] = sum(row[t] for t in present) / len(present)
         errors[policy] = metrics.average_rate_standard_error((row[t], episodes[policy][t]) for t in present)
         cells = " | ".join(f"{row[t]:.3f}" if t in row else "-" for t in tasks)
-        lines.append(f"| {policy} | {cells} | **{averages[policy]:.3f}** | {1.96 * errors[policy]:.3f} | "
+        lines.append(f"| {policy} | {cells} | **{averages[policy]:.3f}** | {metrics.Z_95 * errors[policy]:.3f} | "
                      f"{sum(episodes[policy].values()):.0f} | {found[policy]} |")
     names = list(pooled)
     if len(names) > 1:
         lines.append("")
     for policy in names[1:]:
         diff, half = metrics.difference_interval(averages[policy], errors[policy], averages[names[0]], errors[names[0]])
-        lines.append(f"- {policy} - {names[0]}: {100 * diff:+.1f} points (95% interval {100 * (diff - half):+.1f} to "
-                     f"{100 * (diff + half):+.1f}; episodes taken as independent)")
+        lines.append(f"- {policy} - {names[0]}: {100 * diff:+.1f} points ({metrics.interval_text(diff, half)}; episodes taken as independent)")
     return "\n".join(lines)
 
 
