@@ -27,12 +27,13 @@ One GRPO step (B = `samples_per_step` starts, N = `num_generations` episodes per
 `EpisodeWorld(policy, preprocessor, settings)`: `start_source(samples_per_step)` is the `PromptSource` (the
 starts only) and `generate_fn` the hook for `train_grpo(..., generate_fn=...)`; the reward functions are the
 online mode's (`rollouts.ONLINE_REWARD_FUNCTIONS`). Each step appends one JSON line to `log_path`: its
-episodes, decisions, stops, successes and starts ([task, seed] each).
+episodes, decisions, stops, successes, starts ([task, seed] each) and the seconds of its two parts.
 """
 
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -217,19 +218,24 @@ class EpisodeWorld:
                       batch.prompts, [dec.completion for _, dec in chosen], columns)
 
     def generate_fn(self, model: Any, tokenizer: Any, batch: PromptBatch, cfg: GRPOConfig) -> Groups:
-        """`train_grpo`'s hook: the starts' N sampled episodes each, then their rows (module docstring)."""
+        """`train_grpo`'s hook: the starts' N sampled episodes each, then their rows (module docstring). The step's
+        log line times both parts (`rollout_s`: the episodes; `rows_s`: rebuilding the drawn decisions' inputs)."""
+        t0 = time.perf_counter()
         episodes = self.run_episodes(model, tokenizer, batch.reward_columns["start"], cfg)
+        t1 = time.perf_counter()
         step = self.first_step + len(self.steps_log)
+        groups = self.rows(episodes, cfg.num_generations, pad_token_id(tokenizer), step)
         record = {"step": step, "episodes": len(episodes),
                   "decisions": sum(len(e.decisions) for e in episodes), "stops": sum(e.stopped for e in episodes),
                   "successes": int(sum(e.success for e in episodes)),
                   "progress": float(np.mean([e.progress for e in episodes])),
-                  "starts": [[start.task, start.seed] for start in batch.reward_columns["start"]]}
+                  "starts": [[start.task, start.seed] for start in batch.reward_columns["start"]],
+                  "rollout_s": t1 - t0, "rows_s": time.perf_counter() - t1}
         self.steps_log.append(record)
         if self.log_path is not None:
             with self.log_path.open("a") as f:
                 f.write(json.dumps(record) + "\n")
-        return self.rows(episodes, cfg.num_generations, pad_token_id(tokenizer), step)
+        return groups
 
     def close(self) -> None:
         for env in self.envs.values():

@@ -571,6 +571,7 @@ def train_grpo(
 
         # 1-2. N responses per prompt in one batch, then every reward function on every response
         groups = generate_fn(model, tokenizer, next(batches), cfg)
+        generation_time_s = time.perf_counter() - t0
         rewards_per_func = score_completions(reward_funcs, groups)  # (B*N, K)
         rewards = (rewards_per_func * weights).nansum(dim=1)
         rewards[torch.isnan(rewards_per_func).all(dim=1)] = math.nan  # unscorable: advantage 0
@@ -636,6 +637,7 @@ def train_grpo(
             loss=totals["loss"],
             grad_norm=totals["grad_norm"],
             step_time_s=time.perf_counter() - t0,
+            generation_time_s=generation_time_s,
         )
         history.append(record)
         _write_log(log_file, record, bar, step, cfg.log_every)

@@ -164,6 +164,7 @@ def summarize(log_path: Path, reward_names: tuple[str, ...], wall_s: float) -> d
         "first": {key: mean(records[:window], key) for key in keys},
         "last": {key: mean(records[-window:], key) for key in keys},
         "step_time_s": mean(records, "step_time_s"),
+        "generation_time_s": mean(records, "generation_time_s"),  # of it, sampling the groups (episodes: and their rows)
         "wall_s": wall_s,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }

@@ -124,6 +124,9 @@ def test_stage_cli_episodes_mode_with_past_frames_runs_and_saves(expert_dataset,
     steps = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert [s["step"] for s in steps] == [1, 2]
     assert all(s["episodes"] == 3 and 3 <= s["decisions"] <= 9 and 0 <= s["successes"] <= s["stops"] <= 3 for s in steps)
+    # each step's time splits into the episodes, their rows, and the update after them
+    for s, r in zip(steps, records):
+        assert 0 < s["rollout_s"] and 0 < s["rows_s"] and s["rollout_s"] + s["rows_s"] <= r["generation_time_s"] < r["step_time_s"]
     summary = json.loads((out / "grpo_summary.json").read_text())
     assert summary["mode"] == "episodes" and summary["rewards_enabled"] == ["success", "progress", "format"]
     saved = json.loads((out / "pretrained_model" / "config.json").read_text())

@@ -92,6 +92,7 @@ def test_offline_stage_writes_a_checkpoint_that_reloads_acts_and_keeps_the_sft_w
     assert summary["steps"] == 3 and summary["rewards_enabled"] == ["movement", "format"]
     assert set(summary["first"]) >= {"rewards/movement_reward", "rewards/action_reward", "rewards/format_reward", "reward"}
     assert summary["wall_s"] > 0 and summary["peak_rss_mib"] > 100
+    assert 0 < summary["generation_time_s"] < summary["step_time_s"]
 
     # reloads with the new adapter (config records it) and drives select_action
     policy = MobileVLAR1Policy.from_pretrained(checkpoint)
