@@ -179,12 +179,16 @@ def test_env_logs_seeded_episodes_only(tmp_path):
     try:
         for seed in (None, 10007):  # an unseeded reset is what gymnasium's autoreset does: not logged
             env.reset(seed=seed)
+            start_distance = env.goal_distance()
             for _ in range(2):
                 env.step(np.array([0.3, 0.0, 0.0, 0.0], np.float32))
+        end_distance = env.goal_distance()  # where the logged episode ended (m)
     finally:
         env.close()
     records = [json.loads(line) for line in log.read_text().splitlines()]
-    assert records == [{"suite": "quard", "task": "go_to", "seed": 10007, "steps": 2, "called_stop": False, "is_success": False}]
+    assert records == [{"suite": "quard", "task": "go_to", "seed": 10007, "steps": 2, "called_stop": False, "is_success": False,
+                        "goal_distance_m": round(end_distance, 3)}]
+    assert end_distance != start_distance  # the body moved: the distance is the end pose's, not the start's
 
 
 def test_env_flags_from_checkpoint_configs(tmp_path):

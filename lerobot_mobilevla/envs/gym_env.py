@@ -164,6 +164,13 @@ class MobileVLAEnv(gym.Env):
             raise RuntimeError("call reset() before success_if_stopped()")
         return bool(self._final_info(True)["is_success"])
 
+    def goal_distance(self) -> float:
+        """The body's distance to the episode's goal point `goal_xy` (m; the task's success radius is about it,
+        or about its target landmark, see `quard_success`)."""
+        if self.episode is None:
+            raise RuntimeError("call reset() before goal_distance()")
+        return float(np.linalg.norm(self.world.pose[:2] - self.episode.goal_xy))
+
     def target_in_view(self) -> bool:
         """Whether the episode's target (its landmark; the goal point where it has none) lies within the
         camera's horizontal field of view from the current pose (square frames: horizontal = vertical fovy)."""
@@ -210,11 +217,12 @@ class MobileVLAEnv(gym.Env):
         }
 
     def episode_record(self, info: dict, called_stop: bool) -> dict:
-        """One finished episode as plain JSON data: suite, task, seed, steps, called_stop, is_success
-        (and `vln_metrics` for VLN)."""
+        """One finished episode as plain JSON data: suite, task, seed, steps, called_stop, is_success,
+        goal_distance_m (where it ended, see `goal_distance`) and `vln_metrics` for VLN."""
         assert self.episode is not None
         record = {"suite": self.suite, "task": self.task, "seed": int(self.episode.seed), "steps": self._steps,
-                  "called_stop": bool(called_stop), "is_success": bool(info["is_success"])}
+                  "called_stop": bool(called_stop), "is_success": bool(info["is_success"]),
+                  "goal_distance_m": round(self.goal_distance(), 3)}
         if "vln_metrics" in info:
             record["vln_metrics"] = {k: float(v) for k, v in info["vln_metrics"].items()}
         return record

@@ -151,7 +151,7 @@ class EpisodeWorld:
         start_distance = []
         for k, (env, episode) in enumerate(zip(envs, episodes)):
             episode.instruction = env.episode.instruction
-            start_distance.append(self._goal_distance(env))
+            start_distance.append(env.goal_distance())
             frames[k].seen(observations[k])
         running = list(range(len(envs)))
         for _ in range(s.max_decisions):
@@ -180,13 +180,8 @@ class EpisodeWorld:
             running = still
         for k, episode in enumerate(episodes):
             before = max(start_distance[k], 1e-6)
-            episode.progress = float(np.clip((start_distance[k] - self._goal_distance(envs[k])) / before, -1.0, 1.0))
+            episode.progress = float(np.clip((start_distance[k] - envs[k].goal_distance()) / before, -1.0, 1.0))
         return episodes
-
-    @staticmethod
-    def _goal_distance(env: Any) -> float:
-        """The body's distance to the episode's goal (m)."""
-        return float(np.linalg.norm(env.world.pose[:2] - env.episode.goal_xy))
 
     def rows(self, episodes: list[SampledEpisode], n: int, pad_id: int, step: int) -> Groups:
         """B*N episodes of GRPO step `step` -> the loss's B*D*N rows, ordered (start b, draw d, copy n) (module
