@@ -95,9 +95,10 @@ def read_episode_log(path: Path) -> dict[int, dict]:
 ENDINGS = ("success", "failed stop", "time-out")  # a stop that succeeds, a stop that does not, the time limit
 
 
-def episode_endings(run_dir: Path) -> tuple[str, str, dict[str, int]]:
-    """A finished `eval.py` run folder -> (policy, task, {ending: episodes} over `ENDINGS`), from its
-    `run.json` (policy, task, seeds [first, end)) and `episodes.jsonl` (`called_stop`, `is_success` per seed)."""
+def episode_endings(run_dir: Path) -> tuple[str, str, dict[str, int], list[float]]:
+    """A finished `eval.py` run folder -> (policy, task, {ending: episodes} over `ENDINGS`, the goal distances
+    in m where its failed stops ended), from its `run.json` (policy, task, seeds [first, end)) and
+    `episodes.jsonl` (`called_stop`, `is_success` per seed; `goal_distance_m` where the env logged it)."""
     run_dir = Path(run_dir)
     settings_path = run_dir / RUN_SETTINGS
     try:
@@ -111,10 +112,14 @@ def episode_endings(run_dir: Path) -> tuple[str, str, dict[str, int]]:
     if absent:
         raise ValueError(f"{log_path}: no record with a boolean 'called_stop' for seeds {absent[:5]} of {first}..{end - 1}")
     counts = dict.fromkeys(ENDINGS, 0)
+    stop_distances = []
     for seed in range(first, end):
         record = log[seed]
-        counts["success" if record["is_success"] else "failed stop" if record["called_stop"] else "time-out"] += 1
-    return policy, task, counts
+        ending = "success" if record["is_success"] else "failed stop" if record["called_stop"] else "time-out"
+        counts[ending] += 1
+        if ending == "failed stop" and isinstance(record.get("goal_distance_m"), (int, float)):
+            stop_distances.append(float(record["goal_distance_m"]))
+    return policy, task, counts, stop_distances
 
 
 def load_run(run_dir: Path, policy: str, task: str, seeds: Sequence[int]) -> RunResult:

@@ -11,13 +11,15 @@ and the number of seed sets each policy was found in; then each policy's differe
 its 95% interval. With `--endings`, a second table counts
 how each policy's QUARD episodes ended, pooled: successes / failed stops (`stop` away from the goal) /
 time-outs, per task and over all tasks, from the run folders beside each results.csv (`runs/<policy>/<task>/`:
-`run.json` and the env's `episodes.jsonl`).
+`run.json` and the env's `episodes.jsonl`), and a third the median distance from the goal point where the
+failed stops ended (m; from the records that log `goal_distance_m`).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import statistics
 from collections import defaultdict
 from pathlib import Path
 
@@ -60,20 +62,23 @@ def pool(paths: list[Path]) -> tuple[dict[str, dict[str, float]], dict[str, int]
     return pooled, dict(found), {policy: dict(counts) for policy, counts in episodes.items()}
 
 
-def pool_endings(paths: list[Path]) -> dict[str, dict[str, dict[str, int]]]:
-    """-> {policy: {task: {ending: episodes}}} summed over the QUARD run folders beside each results.csv."""
+def pool_endings(paths: list[Path]) -> tuple[dict[str, dict[str, dict[str, int]]], dict[str, dict[str, list[float]]]]:
+    """-> ({policy: {task: {ending: episodes}}} summed, {policy: {task: goal distances (m) of the failed stops
+    whose records have one}}) over the QUARD run folders beside each results.csv."""
     counts: dict[str, dict[str, dict[str, int]]] = defaultdict(lambda: defaultdict(lambda: dict.fromkeys(ENDINGS, 0)))
+    stop_distances: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for path in paths:
         run_records = sorted((path.parent / "runs").glob(f"*/*/{RUN_SETTINGS}"))
         if not run_records:
             raise ValueError(f"{path.parent / 'runs'}: no eval.py run folders (*/*/{RUN_SETTINGS}) beside {path.name}")
         for record in run_records:
-            policy, task, endings = episode_endings(record.parent)
+            policy, task, endings, distances = episode_endings(record.parent)
             if task == "vln":
                 continue
             for ending, n in endings.items():
                 counts[policy][task][ending] += n
-    return counts
+            stop_distances[policy][task] += distances
+    return counts, stop_distances
 
 
 def endings_markdown(counts: dict[str, dict[str, dict[str, int]]], policies: list[str]) -> str:
@@ -84,6 +89,18 @@ def endings_markdown(counts: dict[str, dict[str, dict[str, int]]], policies: lis
         cells = [counts[policy].get(t, dict.fromkeys(ENDINGS, 0)) for t in tasks]
         total = {e: sum(c[e] for c in cells) for e in ENDINGS}
         lines.append(f"| {policy} | " + " | ".join(" / ".join(str(c[e]) for e in ENDINGS) for c in [*cells, total]) + " |")
+    return "\n".join(lines)
+
+
+def stop_distances_markdown(distances: dict[str, dict[str, list[float]]], policies: list[str]) -> str:
+    """Cells `median m (failed stops with a logged distance)` of where the failed stops ended, from the goal
+    point; `-` where none logged one (runs before the env's `goal_distance_m`)."""
+    tasks = [name for name, _ in metrics.QUARD_ORDER if any(distances[p].get(name) for p in policies)]
+    lines = ["| policy (failed stops: median goal distance m (n)) | " + " | ".join(tasks) + " | all tasks |",
+             "|---" * (len(tasks) + 2) + "|"]
+    for policy in policies:
+        cells = [distances[policy].get(t, []) for t in tasks] + [[d for t in tasks for d in distances[policy].get(t, [])]]
+        lines.append(f"| {policy} | " + " | ".join(f"{statistics.median(c):.2f} ({len(c)})" if c else "-" for c in cells) + " |")
     return "\n".join(lines)
 
 
@@ -121,13 +138,17 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(f"{path}: no such results.csv")
     try:
         pooled, found, episodes = pool(args.results)
-        endings = pool_endings(args.results) if args.endings else None
+        endings, stop_distances = pool_endings(args.results) if args.endings else (None, None)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
     print(markdown(pooled, found, episodes))
     if endings is not None:
         print()
         print(endings_markdown(endings, [p for p in pooled if p in endings]))
+        logged = [p for p in pooled if any(stop_distances[p].values())]
+        if logged:
+            print()
+            print(stop_distances_markdown(stop_distances, logged))
 
 
 if __name__ == "__main__":

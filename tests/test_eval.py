@@ -296,7 +296,9 @@ def test_pool_eval_endings_count_successes_failed_stops_and_time_outs_from_the_r
         run = out / "runs" / policy / task
         run.mkdir(parents=True)
         (run / "run.json").write_text(json.dumps({"policy": policy, "task": task, "seeds": list(seeds)}))
-        (run / "episodes.jsonl").write_text("".join(json.dumps({"seed": seed, "called_stop": stop, "is_success": ok}) + "\n"
+        # failed stops log where they ended: 0.5 m past the seed's last digit (seed 10001: 1.5 m; 20000: 0.5 m)
+        (run / "episodes.jsonl").write_text("".join(json.dumps({"seed": seed, "called_stop": stop, "is_success": ok}
+                                                               | ({"goal_distance_m": seed % 10 + 0.5} if stop and not ok else {})) + "\n"
                                                     for seed, stop, ok in records))
 
     header = "policy,table,metric,value,episodes\n"
@@ -316,6 +318,8 @@ def test_pool_eval_endings_count_successes_failed_stops_and_time_outs_from_the_r
     assert done.returncode == 0, done.stderr
     assert "| policy (success / failed stop / time-out) | go_to | all tasks |" in done.stdout
     assert "| sft | 2 / 2 / 2 | 2 / 2 / 2 |" in done.stdout
+    assert "| policy (failed stops: median goal distance m (n)) | go_to | all tasks |" in done.stdout
+    assert "| sft | 1.00 (2) | 1.00 (2) |" in done.stdout  # the median of 1.5 m and 0.5 m
     # a seed the log lacks is named with its file
     log = tmp_path / "s20000" / "runs" / "sft" / "go_to" / "episodes.jsonl"
     log.write_text(log.read_text().splitlines()[0] + "\n")
