@@ -81,27 +81,30 @@ def pool_endings(paths: list[Path]) -> tuple[dict[str, dict[str, dict[str, int]]
     return counts, stop_distances
 
 
-def endings_markdown(counts: dict[str, dict[str, dict[str, int]]], policies: list[str]) -> str:
-    """Cells `successes / failed stops / time-outs`; tasks by their env name (`go_to`), in the paper's order."""
-    tasks = [name for name, _ in metrics.QUARD_ORDER if any(name in counts[p] for p in policies)]
-    lines = ["| policy (" + " / ".join(ENDINGS) + ") | " + " | ".join(tasks) + " | all tasks |", "|---" * (len(tasks) + 2) + "|"]
+def task_table(title: str, per_task: dict[str, dict[str, object]], policies: list[str], cell, total) -> str:
+    """A Markdown table, one row per policy: `cell(value)` for each QUARD task any policy has (env names,
+    the paper's order), then `cell(total(values))` over its tasks; `per_task[policy][task]` -> value."""
+    tasks = [name for name, _ in metrics.QUARD_ORDER if any(per_task[p].get(name) for p in policies)]
+    lines = [f"| policy ({title}) | " + " | ".join(tasks) + " | all tasks |", "|---" * (len(tasks) + 2) + "|"]
     for policy in policies:
-        cells = [counts[policy].get(t, dict.fromkeys(ENDINGS, 0)) for t in tasks]
-        total = {e: sum(c[e] for c in cells) for e in ENDINGS}
-        lines.append(f"| {policy} | " + " | ".join(" / ".join(str(c[e]) for e in ENDINGS) for c in [*cells, total]) + " |")
+        values = [per_task[policy][t] for t in tasks if t in per_task[policy]]
+        cells = [cell(per_task[policy][t]) if t in per_task[policy] else "-" for t in tasks]
+        lines.append(f"| {policy} | " + " | ".join([*cells, cell(total(values))]) + " |")
     return "\n".join(lines)
+
+
+def endings_markdown(counts: dict[str, dict[str, dict[str, int]]], policies: list[str]) -> str:
+    """Cells `successes / failed stops / time-outs` per task and over all tasks."""
+    return task_table(" / ".join(ENDINGS), counts, policies, cell=lambda c: " / ".join(str(c[e]) for e in ENDINGS),
+                      total=lambda cs: {e: sum(c[e] for c in cs) for e in ENDINGS})
 
 
 def stop_distances_markdown(distances: dict[str, dict[str, list[float]]], policies: list[str]) -> str:
     """Cells `median m (failed stops with a logged distance)` of where the failed stops ended, from the goal
     point; `-` where none logged one (runs before the env's `goal_distance_m`)."""
-    tasks = [name for name, _ in metrics.QUARD_ORDER if any(distances[p].get(name) for p in policies)]
-    lines = ["| policy (failed stops: median goal distance m (n)) | " + " | ".join(tasks) + " | all tasks |",
-             "|---" * (len(tasks) + 2) + "|"]
-    for policy in policies:
-        cells = [distances[policy].get(t, []) for t in tasks] + [[d for t in tasks for d in distances[policy].get(t, [])]]
-        lines.append(f"| {policy} | " + " | ".join(f"{statistics.median(c):.2f} ({len(c)})" if c else "-" for c in cells) + " |")
-    return "\n".join(lines)
+    return task_table("failed stops: median goal distance m (n)", distances, policies,
+                      cell=lambda ds: f"{statistics.median(ds):.2f} ({len(ds)})" if ds else "-",
+                      total=lambda dss: [d for ds in dss for d in ds])
 
 
 def markdown(pooled: dict[str, dict[str, float]], found: dict[str, int], episodes: dict[str, dict[str, float]]) -> str:
