@@ -15,18 +15,21 @@ One GRPO step (B = `samples_per_step` starts, N = `num_generations` episodes per
    `stop`, as on the robot) and held for `hold_steps` control steps, until the episode ends (`stop`, the time
    limit) or `max_decisions`. A policy with past frames reads them as `select_action` keeps them
    (`FrameHistory`: every control step's frame, the stride's picks at a decision).
-3. Per episode: `success` (1.0 when it ended with `info["is_success"]`, else 0.0) and `progress`
-   ((d_0 - d_end) / d_0, d the body's distance to the episode's goal in m, clipped to [-1, 1]).
+3. Per episode: `success` (1.0 when it ended with `info["is_success"]`, else 0.0), `progress`
+   ((d_0 - d_end) / d_0, d the body's distance to the episode's goal in m, clipped to [-1, 1]) and
+   `failed_stop` (1.0 when it ended with the policy's stop away from the goal, else 0.0: a time-out is not one).
 4. `decisions_per_episode` (D) decisions of every episode are drawn (with replacement when it made fewer;
    with `keep_last_decision`, draw 0 of an episode that ended with a stop is that stop) and become the
    step's rows, ordered (start b, draw d, copy n): the N rows of (b, d) are start b's N episodes, contiguous,
    so `train_grpo`'s group advantage over N rows is the episode-relative one,
-   A_n = (r_n - mean(r)) / (std(r) + eps), r_n = w_s * success_n + w_p * progress_n + w_f * format(row).
+   A_n = (r_n - mean(r)) / (std(r) + eps),
+   r_n = w_s * success_n + w_p * progress_n - w_fs * failed_stop_n + w_f * format(row).
    A row's tokens are the ids `generate` sampled there; its prompt is rebuilt from the kept observation.
 
 `EpisodeWorld(policy, preprocessor, settings)`: `start_source(samples_per_step)` is the `PromptSource` (the
-starts only) and `generate_fn` the hook for `train_grpo(..., generate_fn=...)`; the reward functions are the
-online mode's (`rollouts.ONLINE_REWARD_FUNCTIONS`). Each step appends one JSON line to `log_path`: its
+starts only) and `generate_fn` the hook for `train_grpo(..., generate_fn=...)`; the reward functions are
+`EPISODE_REWARD_FUNCTIONS`: the online mode's (`rollouts.ONLINE_REWARD_FUNCTIONS`) and `failed_stop_reward`,
+the cost of stopping away from the goal (opt-in: on only when the config's `rewards` names it). Each step appends one JSON line to `log_path`: its
 episodes, decisions, stops, successes, starts ([task, seed] each) and the seconds of its two parts.
 """
 
@@ -46,7 +49,7 @@ from lerobot_mobilevla import cot
 
 from .grpo import GRPOConfig, Groups, PromptBatch, generate_groups, pad_token_id
 from .policy_bridge import observation_prompt_batch
-from .rollouts import ClosedLoopSettings, EpisodeFrames, env_for_policy, env_observations_to_batch
+from .rollouts import ONLINE_REWARD_FUNCTIONS, ClosedLoopSettings, EpisodeFrames, env_for_policy, env_observations_to_batch
 
 
 @dataclass
@@ -93,6 +96,21 @@ class SampledEpisode:
     success: float = 0.0
     progress: float = 0.0
     stopped: bool = False
+
+    @property
+    def failed_stop(self) -> float:
+        """1.0 when the episode ended with the policy's stop but not at the goal, else 0.0."""
+        return float(self.stopped and not self.success)
+
+
+def failed_stop_reward(prompts, completions, failed_stop, **_) -> list[float]:
+    """-1.0 where the row's episode ended with a stop away from the goal, else 0.0: with weight w_fs a failed stop
+    scores -w_fs, below a time-out's 0 (success 1), so stopping early costs more than walking on."""
+    return [-float(f) for f in failed_stop]
+
+
+#: The episodes mode's reward functions by name, in log order; `failed_stop` is opt-in (`stage.OPT_IN_REWARDS`).
+EPISODE_REWARD_FUNCTIONS = {**ONLINE_REWARD_FUNCTIONS, "failed_stop": failed_stop_reward}
 
 
 def decision_picks(length: int, count: int, keep_last: bool, rng: np.random.Generator) -> np.ndarray:
@@ -197,7 +215,7 @@ class EpisodeWorld:
                     episode = episodes[b * n + copy]
                     chosen.append((episode, episode.decisions[int(picks[b * n + copy][d])]))
         columns = {"success": [e.success for e, _ in chosen], "progress": [e.progress for e, _ in chosen],
-                   "start": [e.start for e, _ in chosen]}
+                   "failed_stop": [e.failed_stop for e, _ in chosen], "start": [e.start for e, _ in chosen]}
         batch = self.observation_batch([dec.observation for _, dec in chosen], [e.instruction for e, _ in chosen],
                                        [dec.past_rgb for _, dec in chosen], columns)
         extras = dict(batch.model_inputs)

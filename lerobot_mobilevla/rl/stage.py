@@ -17,7 +17,9 @@
   overrides it.
 - `rewards`: the reward functions that count (the ablation switch). Every function of the mode is still
   computed and logged; the others are switched off. Offline, visited and mixed: "movement", "action",
-  "format" (default all); online and episodes: "success", "progress", "format" (default all).
+  "format" (default all); online: "success", "progress", "format" (default all); episodes: those (default
+  all three) and the opt-in "failed_stop" (-1 for an episode that ended with a stop away from the goal; with
+  `reward_weights` {"failed_stop": 0.5} a failed stop scores -0.5, a time-out 0, a success 1).
 - `reward_weights`: `{name: weight}` (default 1 each).
 - `lora`: `{"r", "alpha", "dropout", "target_modules"}` of the NEW adapter (default r=16, alpha=32, 0.05).
 - `trainable`: "adapter" (default, the paper's: only a new LoRA adapter on the LLM; the reference is the model
@@ -62,10 +64,19 @@ VISITED_LOG_NAME = "visited_rounds.jsonl"  # visited mode: one line per round of
 EPISODES_LOG_NAME = "episodes.jsonl"  # episodes mode: one line per step's sampled episodes
 
 
+#: Rewards computed and logged but enabled only when the config's "rewards" names them.
+OPT_IN_REWARDS = ("failed_stop",)
+
+
 def reward_functions_for(mode: str) -> dict:
     """The reward functions a mode computes, by name in log order: the paper's three where the ground truth is
-    an expert command (offline frames, visited states); success, progress and format online and in episodes mode."""
-    if mode in ("online", "episodes"):
+    an expert command (offline frames, visited states); success, progress and format online; those and
+    failed_stop in episodes mode."""
+    if mode == "episodes":
+        from .episodes import EPISODE_REWARD_FUNCTIONS
+
+        return EPISODE_REWARD_FUNCTIONS
+    if mode == "online":
         from .rollouts import ONLINE_REWARD_FUNCTIONS
 
         return ONLINE_REWARD_FUNCTIONS
@@ -104,7 +115,7 @@ def parse_stage_config(raw: dict[str, Any], mode: str | None = None) -> StageSet
     if mode not in MODES:
         raise ValueError(f"--config-json mode={mode!r}: expected one of {list(MODES)}")
     names = reward_names_for(mode)
-    enabled = raw.get("rewards", list(names))
+    enabled = raw.get("rewards", [name for name in names if name not in OPT_IN_REWARDS])
     if not isinstance(enabled, list) or not enabled or any(name not in names for name in enabled):
         raise ValueError(f"--config-json rewards={enabled!r}: expected a non-empty list of {list(names)} ({mode} mode)")
     weights = raw.get("reward_weights", {})

@@ -10,8 +10,9 @@ import pytest
 import torch
 from grpo_stage_helpers import WORLD_SMALL, expert_dataset, reward_parts, run_world_mode, sft_checkpoint, torch_threads, train_sft  # noqa: F401
 
-from lerobot_mobilevla.rl.episodes import EpisodeSettings, EpisodeWorld, decision_picks
-from lerobot_mobilevla.rl.grpo import GRPOConfig, group_advantages
+from lerobot_mobilevla.rl.episodes import EPISODE_REWARD_FUNCTIONS, EpisodeSettings, EpisodeStart, EpisodeWorld, SampledEpisode, decision_picks
+from lerobot_mobilevla.rl.grpo import GRPOConfig, effective_reward_weights, group_advantages
+from lerobot_mobilevla.rl.stage import parse_stage_config
 
 
 def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_checkpoint):
@@ -44,6 +45,7 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
             assert 1 <= len(e.decisions) <= max_decisions
             assert e.success in (0.0, 1.0) and -1.0 <= e.progress <= 1.0
             assert e.success == 0.0 or e.stopped  # a success ends with the policy's stop
+            assert e.failed_stop == float(e.stopped and e.success == 0.0)  # a time-out is not a failed stop
             # past frames as select_action keeps them: decision k reads decisions k-1 and k (decision every 3 steps)
             rgb = [dec.observation["pixels"]["rgb"] for dec in e.decisions]
             np.testing.assert_array_equal(e.decisions[0].past_rgb, np.stack([rgb[0], rgb[0]]))
@@ -60,6 +62,7 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
                 assert groups.reward_columns["start"][row] == starts[b]
                 assert groups.reward_columns["success"][row] == episode.success
                 assert groups.reward_columns["progress"][row] == episode.progress
+                assert groups.reward_columns["failed_stop"][row] == episode.failed_stop
                 ids = groups.completion_ids[row][groups.completion_mask[row].bool()]
                 matches = [dec for dec in episode.decisions if torch.equal(dec.completion_ids, ids)]
                 assert matches and groups.completions[row] == matches[0].completion  # the ids generate sampled there
@@ -104,6 +107,23 @@ def test_decision_picks_draw_uniformly_or_keep_the_last_decision_first():
     short = decision_picks(3, 4, True, rng)
     assert short[0] == 2 and set(short[1:]) <= {0, 1}  # fewer before it than draws: with replacement
     assert decision_picks(5, 1, True, rng).tolist() == [4]
+
+
+def test_a_failed_stop_costs_its_weight_below_a_time_out_and_is_opt_in():
+    start = EpisodeStart("go_to", 0)
+    success, failed, timed_out = (SampledEpisode(start, "", success=1.0, stopped=True), SampledEpisode(start, "", stopped=True),
+                                  SampledEpisode(start, "", stopped=False))
+    assert [e.failed_stop for e in (success, failed, timed_out)] == [0.0, 1.0, 0.0]
+    assert EPISODE_REWARD_FUNCTIONS["failed_stop"]([""] * 3, [""] * 3, failed_stop=[0.0, 1.0, 0.0]) == [0.0, -1.0, 0.0]
+    default = parse_stage_config({}, mode="episodes")  # computed and logged, off unless named
+    assert default.reward_names == ("success", "progress", "format", "failed_stop")
+    assert list(default.grpo.reward_switches) == [True, True, True, False]
+    named = parse_stage_config({"rewards": ["success", "failed_stop"], "reward_weights": {"failed_stop": 0.5}}, mode="episodes")
+    weights = effective_reward_weights(named.grpo, 4)
+    scores = torch.tensor([[1.0, 0.0, 1.0, 0.0], [0.0, 0.0, 1.0, -1.0], [0.0, 0.0, 1.0, 0.0]])  # success, failed stop, time-out
+    assert (scores * weights).sum(dim=1).tolist() == [1.0, -0.5, 0.0]
+    with pytest.raises(ValueError, match="failed_stop"):  # no such column online: the name is refused there
+        parse_stage_config({"rewards": ["failed_stop"]}, mode="online")
 
 
 def test_settings_are_checked():
