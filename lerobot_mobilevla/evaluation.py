@@ -95,6 +95,12 @@ def read_episode_log(path: Path) -> dict[int, dict]:
 ENDINGS = ("success", "failed stop", "time-out")  # a stop that succeeds, a stop that does not, the time limit
 
 
+def episode_ending(is_success: bool, called_stop: bool) -> str:
+    """How an episode ended, one of `ENDINGS`: a success, else a failed stop where the policy called stop, else
+    a time-out (the time limit or the decision budget)."""
+    return "success" if is_success else "failed stop" if called_stop else "time-out"
+
+
 def episode_endings(run_dir: Path) -> tuple[str, str, dict[str, int], list[float]]:
     """A finished `eval.py` run folder -> (policy, task, {ending: episodes} over `ENDINGS`, the goal distances
     in m where its failed stops ended), from its `run.json` (policy, task, seeds [first, end)) and
@@ -115,7 +121,7 @@ def episode_endings(run_dir: Path) -> tuple[str, str, dict[str, int], list[float
     stop_distances = []
     for seed in range(first, end):
         record = log[seed]
-        ending = "success" if record["is_success"] else "failed stop" if record["called_stop"] else "time-out"
+        ending = episode_ending(record["is_success"], record["called_stop"])
         counts[ending] += 1
         if ending == "failed stop" and isinstance(record.get("goal_distance_m"), (int, float)):
             stop_distances.append(float(record["goal_distance_m"]))

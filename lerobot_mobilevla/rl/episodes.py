@@ -29,8 +29,9 @@ One GRPO step (B = `samples_per_step` starts, N = `num_generations` episodes per
 `EpisodeWorld(policy, preprocessor, settings)`: `start_source(samples_per_step)` is the `PromptSource` (the
 starts only) and `generate_fn` the hook for `train_grpo(..., generate_fn=...)`; the reward functions are
 `EPISODE_REWARD_FUNCTIONS`: the online mode's (`rollouts.ONLINE_REWARD_FUNCTIONS`) and `failed_stop_reward`,
-the cost of stopping away from the goal (opt-in: on only when the config's `rewards` names it). Each step appends one JSON line to `log_path`: its
-episodes, decisions, stops, successes, starts ([task, seed] each) and the seconds of its two parts.
+the cost of stopping away from the goal (opt-in: on only when the config's `rewards` names it). Each step
+appends one JSON line to `log_path`: its episodes, decisions, stops, successes, starts ([task, seed] each) and
+the seconds of its two parts.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ import numpy as np
 import torch
 
 from lerobot_mobilevla import cot
+from lerobot_mobilevla.evaluation import episode_ending
 
 from .grpo import GRPOConfig, Groups, PromptBatch, generate_groups, pad_token_id
 from .policy_bridge import observation_prompt_batch
@@ -99,8 +101,9 @@ class SampledEpisode:
 
     @property
     def failed_stop(self) -> float:
-        """1.0 when the episode ended with the policy's stop but not at the goal, else 0.0."""
-        return float(self.stopped and not self.success)
+        """1.0 when the episode ended with the policy's stop but not at the goal (`evaluation.episode_ending`'s
+        "failed stop", as eval.py counts them), else 0.0."""
+        return float(episode_ending(bool(self.success), self.stopped) == "failed stop")
 
 
 def failed_stop_reward(prompts, completions, failed_stop, **_) -> list[float]:
