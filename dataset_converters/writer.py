@@ -40,8 +40,8 @@ PROGRESS_FILE = CONVERSION_DIR / "progress.json"
 SOURCE_INFO_FILE = Path("meta") / "mobilevla_source.json"
 SOURCE_EPISODES_FILE = Path("meta") / "source_episodes.jsonl"
 _SNAPSHOT_FILES = (Path("meta") / "info.json", Path("meta") / "stats.json", Path("meta") / "tasks.parquet")
-# What --push-to-hub uploads: the dataset proper, not the resume bookkeeping.
-HUB_ALLOW_PATTERNS = ["data/**", "videos/**", "meta/episodes/**", "meta/*.json", "meta/*.jsonl", "meta/*.parquet"]
+# What --push-to-hub leaves out: the resume bookkeeping (the dataset proper and our source records go up).
+HUB_IGNORE_PATTERNS = ["images/**", f"{CONVERSION_DIR.as_posix()}/**"]
 
 
 @dataclass
@@ -462,7 +462,9 @@ class ConversionWriter:
 
 def push_to_hub(root: str | Path, repo_id: str, private: bool | None = None) -> None:
     """Upload a finished conversion (the dataset files, not the resume bookkeeping) to the Hub."""
-    LeRobotDataset(repo_id, root=root).push_to_hub(private=private, allow_patterns=HUB_ALLOW_PATTERNS)
+    from lerobot_mobilevla.hub import push_dataset
+
+    push_dataset(root, repo_id, ignore_patterns=HUB_IGNORE_PATTERNS, private=private)
 
 
 @dataclass

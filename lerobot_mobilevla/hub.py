@@ -1,8 +1,14 @@
-"""Push a trained checkpoint to the Hugging Face Hub with a model card stating data, stages and results.
+"""Push to the Hugging Face Hub (or the Hub `HF_ENDPOINT` names): a trained checkpoint with a model card stating
+data, stages and results, and a LeRobotDataset with LeRobot's card and version tag.
 
 `train.py --push-to-hub user/repo` calls :func:`push_checkpoint`. The upload keeps LeRobot's own file
 patterns (`*.safetensors, *.json, *.yaml, *.md`), which is everything a `pretrained_model/` of ours needs
 (the tokenizer's chat template is saved inside `tokenizer_config.json`).
+
+`python -m dataset_converters ... --push-to-hub` and `generate_dataset --push-to-hub` call :func:`push_dataset`:
+what `LeRobotDataset.push_to_hub` uploads (the files, LeRobot's dataset card, the codebase-version tag its
+loader reads by), in one commit, without the card check `huggingface_hub.RepoCard.push_to_hub` sends to
+https://huggingface.co whatever `HF_ENDPOINT` says (so a push to another Hub works, and can be tested locally).
 """
 
 from __future__ import annotations
@@ -50,6 +56,34 @@ def model_card(checkpoint: Path, run_dir: Path, repo_id: str) -> str:
     lines += ["", "## Results (our MuJoCo world; not QUARD or R2R-CE numbers)", ""]
     lines.append(results.read_text() if results.is_file() else "Not evaluated in this run.")
     return "\n".join(lines) + "\n"
+
+
+def push_dataset(root: str | Path, repo_id: str, ignore_patterns: list[str] | None = None, private: bool | None = None) -> str:
+    """Upload the LeRobotDataset at `root` as dataset repo `repo_id` (its files but those matching
+    `ignore_patterns`, `huggingface_hub`'s fnmatch patterns relative to `root`, default `["images/**"]`;
+    LeRobot's card as README.md) and tag the commit with LeRobot's codebase version, moving the tag if the repo
+    had one -> the commit URL."""
+    from huggingface_hub import HfApi
+    from huggingface_hub.errors import RevisionNotFoundError
+    from lerobot.datasets.dataset_metadata import CODEBASE_VERSION, LeRobotDatasetMetadata
+    from lerobot.datasets.utils import create_lerobot_dataset_card
+
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    api = HfApi()
+    api.create_repo(repo_id, repo_type="dataset", exist_ok=True, private=private)
+    with tempfile.TemporaryDirectory() as tmp:
+        staged = Path(tmp) / "dataset"
+        shutil.copytree(root, staged)
+        (staged / "README.md").write_text(str(create_lerobot_dataset_card(dataset_info=meta.info, repo_id=repo_id)))
+        info = api.upload_folder(repo_id=repo_id, folder_path=staged, repo_type="dataset",
+                                 ignore_patterns=["images/**"] if ignore_patterns is None else ignore_patterns,
+                                 commit_message="Upload LeRobotDataset")
+    try:
+        api.delete_tag(repo_id, tag=CODEBASE_VERSION, repo_type="dataset")
+    except RevisionNotFoundError:
+        pass
+    api.create_tag(repo_id, tag=CODEBASE_VERSION, revision=info.oid, repo_type="dataset")
+    return str(info)
 
 
 def push_checkpoint(checkpoint: Path, repo_id: str, run_dir: Path, private: bool | None = None) -> str:

@@ -1,6 +1,7 @@
 """train.py end to end on a micro preset, the way `make demo` runs it: expert data, the two SFT phases
 through the real lerobot-train, GRPO, LeRobot's ACT on the RGB-only copy of the data, eval.py through the
-real lerobot-eval; then a second call that finds every stage finished and trains nothing again."""
+real lerobot-eval; then a second call that finds every stage finished, trains nothing again and pushes the
+final checkpoint (`--push-to-hub`, to a minimal Hub on 127.0.0.1), which a user elsewhere loads back by repo id."""
 
 import json
 import subprocess
@@ -8,7 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from cli_env import cli_env
+from safetensors.torch import load_file
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -30,16 +33,27 @@ MICRO_PRESET = {
 }
 
 
-def run_train(preset: Path, out: Path, tmp_path: Path) -> subprocess.CompletedProcess:
-    env = cli_env(tmp_path)
-    done = subprocess.run([sys.executable, str(ROOT / "train.py"), "--config", str(preset), "--output-dir", str(out)],
+PUSHED_REPO = "someone/mobilevla-r1-micro"
+LOAD_BACK = """
+import json, sys, torch
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+policy = MobileVLAR1Policy.from_pretrained(sys.argv[1])  # a repo id: config, weights, tokenizer from the Hub
+pre, post = make_pre_post_processors(policy.config, pretrained_path=sys.argv[1])
+torch.save({"state": policy.state_dict(), "vocab": policy.tokenizer.get_vocab(), "pre_steps": len(pre.steps)}, sys.argv[2])
+"""
+
+
+def run_train(preset: Path, out: Path, tmp_path: Path, *extra: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    env = {**cli_env(tmp_path), **(env or {})}
+    done = subprocess.run([sys.executable, str(ROOT / "train.py"), "--config", str(preset), "--output-dir", str(out), *extra],
                           capture_output=True, text=True, timeout=900, env=env, cwd=ROOT)
     assert done.returncode == 0, f"train.py failed:\n{done.stdout[-4000:]}\n{done.stderr[-3000:]}"
     return done
 
 
 @pytest.mark.e2e
-def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining(tmp_path):
+def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining_and_pushes(tmp_path, local_hub):
     preset = tmp_path / "micro.json"
     preset.write_text(json.dumps(MICRO_PRESET))
     out = tmp_path / "out"
@@ -69,9 +83,26 @@ def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining(tmp_
     assert "observation.images.rgb" in json.loads((Path(act["checkpoint"]) / "config.json").read_text())["input_features"]
     assert "model output: <think>" in first.stdout or "model output:" in first.stdout  # decisions shown at the end
 
-    second = run_train(preset, out, tmp_path)
+    hub_env = local_hub.client_env(tmp_path / "hf_home")
+    second = run_train(preset, out, tmp_path, "--push-to-hub", PUSHED_REPO, env=hub_env)
     assert "lerobot-train" not in second.stdout and "lerobot_mobilevla.rl.stage" not in second.stdout
     assert "final checkpoint" in second.stdout
+
+    pushed = local_hub.files("model", PUSHED_REPO)
+    for name in ("config.json", "model.safetensors", "tokenizer.json", "tokenizer_config.json", "policy_preprocessor.json"):
+        assert pushed[name] == (grpo / name).read_bytes(), name
+    card = pushed["README.md"].decode()
+    assert f"# {PUSHED_REPO}" in card and "recipe=mobilevla_cot_step, steps=2" in card and results in card
+    loaded = subprocess.run([sys.executable, "-c", LOAD_BACK, PUSHED_REPO, str(tmp_path / "pulled.pt")], capture_output=True,
+                            text=True, timeout=240, env={**cli_env(tmp_path), **hub_env}, cwd=tmp_path)
+    assert loaded.returncode == 0, loaded.stderr[-3000:]
+    pulled = torch.load(tmp_path / "pulled.pt")
+    saved = load_file(grpo / "model.safetensors")
+    assert saved and saved.keys() <= pulled["state"].keys()
+    assert all(torch.equal(pulled["state"][key], value) for key, value in saved.items())
+    tokenizer = json.loads((grpo / "tokenizer.json").read_text())
+    assert pulled["vocab"] == {**tokenizer["model"]["vocab"], **{t["content"]: t["id"] for t in tokenizer["added_tokens"]}}
+    assert pulled["pre_steps"] == len(json.loads((grpo / "policy_preprocessor.json").read_text())["steps"])
 
 
 TOUCH_MB = 'import sys; n = int(sys.argv[1]) * 2**20; b = bytearray(n); b[::4096] = bytes([1]) * len(range(0, n, 4096))'

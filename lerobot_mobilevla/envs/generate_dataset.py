@@ -168,7 +168,9 @@ def generate(
     }
     write_cot_rows(root, rows_by_episode)
     if push_to_hub:
-        LeRobotDataset(repo_id, root=root).push_to_hub()
+        from lerobot_mobilevla.hub import push_dataset
+
+        push_dataset(root, repo_id)
     total = done + len(todo)
     return {"episodes": total, "frames": frames, "success": results}
 
