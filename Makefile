@@ -1,5 +1,6 @@
 # One entry point. `make demo`: the main job on the embedded tiny CPU configuration; `make test`: the tests.
-# Both create .venv (Python 3.12) and install the pinned project first.
+# Both create .venv (Python 3.12) and install the pinned project first. The tests run in two pytest-xdist
+# workers (one per core; a test file stays on one worker, so its module fixtures are built once).
 VENV := .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
@@ -17,7 +18,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	touch $@
 
 test: install
-	$(PY) -m pytest -q -p no:cacheprovider tests
+	$(PY) -m pytest -q -p no:cacheprovider -n 2 --dist loadfile tests
 
 demo: install
 	$(PY) train.py --config policy_configs/tiny.json
