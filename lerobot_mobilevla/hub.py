@@ -7,7 +7,7 @@ patterns (`*.safetensors, *.json, *.yaml, *.md`), which is everything a `pretrai
 
 `python -m dataset_converters ... --push-to-hub` and `generate_dataset --push-to-hub` call :func:`push_dataset`:
 what `LeRobotDataset.push_to_hub` uploads (the files, LeRobot's dataset card, the codebase-version tag its
-loader reads by), in one commit, without the card check `huggingface_hub.RepoCard.push_to_hub` sends to
+loader reads by), without the card check `huggingface_hub.RepoCard.push_to_hub` sends to
 https://huggingface.co whatever `HF_ENDPOINT` says (so a push to another Hub works, and can be tested locally).
 """
 
@@ -60,9 +60,9 @@ def model_card(checkpoint: Path, run_dir: Path, repo_id: str) -> str:
 
 def push_dataset(root: str | Path, repo_id: str, ignore_patterns: list[str] | None = None, private: bool | None = None) -> str:
     """Upload the LeRobotDataset at `root` as dataset repo `repo_id` (its files but those matching
-    `ignore_patterns`, `huggingface_hub`'s fnmatch patterns relative to `root`, default `["images/**"]`;
-    LeRobot's card as README.md) and tag the commit with LeRobot's codebase version, moving the tag if the repo
-    had one -> the commit URL."""
+    `ignore_patterns`, `huggingface_hub`'s fnmatch patterns relative to `root`, default `["images/**"]`), then
+    LeRobot's card as README.md (two commits, as LeRobot's own push), and tag the last with LeRobot's codebase
+    version, moving the tag if the repo had one -> the commit URL."""
     from huggingface_hub import HfApi
     from huggingface_hub.errors import RevisionNotFoundError
     from lerobot.datasets.dataset_metadata import CODEBASE_VERSION, LeRobotDatasetMetadata
@@ -71,13 +71,11 @@ def push_dataset(root: str | Path, repo_id: str, ignore_patterns: list[str] | No
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     api = HfApi()
     api.create_repo(repo_id, repo_type="dataset", exist_ok=True, private=private)
-    with tempfile.TemporaryDirectory() as tmp:
-        staged = Path(tmp) / "dataset"
-        shutil.copytree(root, staged)
-        (staged / "README.md").write_text(str(create_lerobot_dataset_card(dataset_info=meta.info, repo_id=repo_id)))
-        info = api.upload_folder(repo_id=repo_id, folder_path=staged, repo_type="dataset",
-                                 ignore_patterns=["images/**"] if ignore_patterns is None else ignore_patterns,
-                                 commit_message="Upload LeRobotDataset")
+    api.upload_folder(repo_id=repo_id, folder_path=root, repo_type="dataset", commit_message="Upload LeRobotDataset",
+                      ignore_patterns=["images/**"] if ignore_patterns is None else ignore_patterns)
+    card = str(create_lerobot_dataset_card(dataset_info=meta.info, repo_id=repo_id))
+    info = api.upload_file(path_or_fileobj=card.encode(), path_in_repo="README.md", repo_id=repo_id, repo_type="dataset",
+                           commit_message="Dataset card")
     try:
         api.delete_tag(repo_id, tag=CODEBASE_VERSION, repo_type="dataset")
     except RevisionNotFoundError:
