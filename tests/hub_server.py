@@ -54,7 +54,6 @@ class LocalHub:
 
     def __init__(self) -> None:
         self.repos: dict[tuple[str, str], Repo] = {}
-        self.requests: list[str] = []  # "METHOD path" of every request, in order
         self.lock = threading.Lock()
         self.server = ThreadingHTTPServer(("127.0.0.1", 0), _handler_for(self))
         self.endpoint = f"http://127.0.0.1:{self.server.server_address[1]}"
@@ -122,7 +121,6 @@ def _handler_for(hub: LocalHub) -> type[BaseHTTPRequestHandler]:
 
         def route(self, method: str) -> None:
             url = urlsplit(self.path)
-            hub.requests.append(f"{method} {url.path}")
             with hub.lock:
                 if method == "POST" and url.path == "/api/repos/create":
                     return self.create_repo(json.loads(self.body()))
