@@ -104,6 +104,10 @@ class MobileVLAR1Config(PreTrainedConfig):
     # Which LLM state the head reads (transformers' hidden_states index: -1 = the last layer's output, -2 =
     # the one before). A state below the top is what the later (reasoning) tokens attend to.
     goal_head_layer: int = -1
+    # Weight of the frames whose target action is `stop` in the CE (ours, not the paper's): each target
+    # token of such a frame counts `stop_loss_weight` times in the token mean. The expert's stop is one
+    # frame an episode (about 1% of our generator's frames). 1 = plain token-mean CE.
+    stop_loss_weight: float = 1.0
 
     # --- Decoding and control ---------------------------------------------------------------------
     max_new_tokens: int = 160
@@ -163,6 +167,8 @@ class MobileVLAR1Config(PreTrainedConfig):
             raise ValueError(f"--policy.actions={self.actions}: the vocabulary must contain 'stop' (the safe command)")
         if self.goal_loss_weight < 0:
             raise ValueError(f"--policy.goal_loss_weight={self.goal_loss_weight}: expected >= 0 (0 = off)")
+        if not self.stop_loss_weight > 0:
+            raise ValueError(f"--policy.stop_loss_weight={self.stop_loss_weight}: expected > 0 (1 = stop frames weigh as any)")
         from lerobot_mobilevla.model.config import merge_network_overrides, network_override_differences, paper, tiny
 
         overrides = exponent_strings_to_floats(dict(self.model_overrides or {}))

@@ -36,6 +36,18 @@ TOKENIZER_FILE = "tokenizer.json"
 GOAL_DISTANCE_SCALE_M = 5.0  # goal distances are regressed in units of 5 m (QUARD goals lie 2.5-6 m away)
 
 
+def frame_weighted_ce(logits: Tensor, labels: Tensor, frame_weights: Tensor) -> Tensor:
+    """Next-token CE over the labelled positions, each frame's tokens weighted by its frame weight.
+
+    `logits (B, L, V)` at t predict `labels (B, L)` at t + 1 (transformers' shift; -100 = not in the loss);
+    `frame_weights (B,)`. Returns sum_i w_i sum_t ce_it / sum_i w_i n_i, transformers' token mean when all w_i = 1.
+    """
+    shifted_logits, shifted_labels = logits[:, :-1].float(), labels[:, 1:]
+    token_ce = F.cross_entropy(shifted_logits.transpose(1, 2), shifted_labels, ignore_index=IGNORE_INDEX, reduction="none")
+    token_weights = frame_weights[:, None].float() * (shifted_labels != IGNORE_INDEX).float()
+    return (token_ce * token_weights).sum() / token_weights.sum().clamp_min(1e-12)
+
+
 def goal_regression_target(goal: Tensor) -> Tensor:
     """`(B, 2)` [distance m, bearing rad] -> `(B, 3)` [distance / 5 m, sin bearing, cos bearing] (no wrap jump)."""
     distance, bearing = goal[:, 0], goal[:, 1]
@@ -241,7 +253,8 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         b = inputs["pixel_values"].shape[0]
         tasks = self._tasks(batch, b)
         prompts = self._encode([self.prompt_text(t) for t in tasks])
-        targets = self._encode(self.targets_for(batch, tasks))
+        target_texts = self.targets_for(batch, tasks)
+        targets = self._encode(target_texts)
         eos = self.tokenizer.eos_token_id
         rows = [(p, t[: self.config.max_target_tokens - 1] + [eos]) for p, t in zip(prompts, targets, strict=True)]
         length = max(len(p) + len(t) for p, t in rows)
@@ -253,10 +266,19 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             ids[i, : len(p) + len(t)] = torch.tensor(p + t)
             labels[i, len(p) : len(p) + len(t)] = torch.tensor(t)
             mask[i, : len(p) + len(t)] = 1
-        out = self.model(input_ids=ids.to(device), attention_mask=mask.to(device), labels=labels.to(device),
+        weighted = self.config.stop_loss_weight != 1.0
+        out = self.model(input_ids=ids.to(device), attention_mask=mask.to(device),
+                         labels=None if weighted else labels.to(device),
                          output_hidden_states=self.goal_head is not None, **inputs)
-        logs = {"ce_loss": float(out.loss.detach()), "target_tokens": float((labels != IGNORE_INDEX).sum()) / b}
-        loss = out.loss
+        logs = {"target_tokens": float((labels != IGNORE_INDEX).sum()) / b}
+        if weighted:
+            is_stop = torch.tensor([self._is_stop(t) for t in target_texts], dtype=torch.bool)
+            frame_weights = torch.where(is_stop, self.config.stop_loss_weight, 1.0).to(device)
+            loss = frame_weighted_ce(out.logits, labels.to(device), frame_weights)
+            logs["stop_frames"] = float(is_stop.float().mean())
+        else:
+            loss = out.loss
+        logs["ce_loss"] = float(loss.detach())
         if self.goal_head is not None:
             last_prompt = torch.tensor([len(p) - 1 for p, _ in rows], device=device)
             state = out.hidden_states[self.config.goal_head_layer]
@@ -265,6 +287,11 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             logs["goal_loss"] = float(goal_loss.detach())
         logs["loss"] = float(loss.detach())
         return loss, logs
+
+    def _is_stop(self, target_text: str) -> bool:
+        """Whether a training target's answer is the `stop` action (read by the CoT contract's parser)."""
+        parsed = cot.parse_completion(target_text, self.config.actions)
+        return parsed.ok and parsed.action == "stop"
 
     def goal_loss(self, prompt_state: Tensor, batch: dict[str, Any]) -> Tensor:
         """MSE between the goal head on `prompt_state (B, D)` and the frames' goal (B, 2) [m, rad]: `batch[goal_key]`
