@@ -106,7 +106,7 @@ class MobileVLAR1Config(PreTrainedConfig):
     goal_head_layer: int = -1
     # Weight of the frames whose target action is `stop` in the CE (ours, not the paper's): each target
     # token of such a frame counts `stop_loss_weight` times in the token mean. The expert's stop is one
-    # frame an episode (about 1% of our generator's frames). 1 = plain token-mean CE.
+    # frame an episode (about one frame in a hundred of our generator's). 1 = plain token-mean CE.
     stop_loss_weight: float = 1.0
 
     # --- Decoding and control ---------------------------------------------------------------------
