@@ -248,7 +248,8 @@ class MobileVLAR1Policy(PreTrainedPolicy):
 
     # -------------------------------------------------------------------------------------- training
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        """Masked next-token CE on the target completion (+ the weighted goal loss when on). -> (loss, logs)."""
+        """Masked next-token CE on the target completion (its stop frames weighted `stop_loss_weight` times; + the
+        weighted goal loss when on). -> (loss, logs)."""
         inputs = self.model_inputs(batch)
         b = inputs["pixel_values"].shape[0]
         tasks = self._tasks(batch, b)
