@@ -267,19 +267,13 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             ids[i, : len(p) + len(t)] = torch.tensor(p + t)
             labels[i, len(p) : len(p) + len(t)] = torch.tensor(t)
             mask[i, : len(p) + len(t)] = 1
-        weighted = self.config.stop_loss_weight != 1.0
         out = self.model(input_ids=ids.to(device), attention_mask=mask.to(device),
-                         labels=None if weighted else labels.to(device),
                          output_hidden_states=self.goal_head is not None, **inputs)
-        logs = {"target_tokens": float((labels != IGNORE_INDEX).sum()) / b}
-        if weighted:
-            is_stop = torch.tensor([self._is_stop(t) for t in target_texts], dtype=torch.bool)
-            frame_weights = torch.where(is_stop, self.config.stop_loss_weight, 1.0).to(device)
-            loss = frame_weighted_ce(out.logits, labels.to(device), frame_weights)
-            logs["stop_frames"] = float(is_stop.float().mean())
-        else:
-            loss = out.loss
-        logs["ce_loss"] = float(loss.detach())
+        is_stop = torch.tensor([self._is_stop(t) for t in target_texts], dtype=torch.bool)
+        frame_weights = torch.where(is_stop, self.config.stop_loss_weight, 1.0).to(device)
+        loss = frame_weighted_ce(out.logits, labels.to(device), frame_weights)
+        logs = {"ce_loss": float(loss.detach()), "target_tokens": float((labels != IGNORE_INDEX).sum()) / b,
+                "stop_frames": float(is_stop.float().mean())}
         if self.goal_head is not None:
             last_prompt = torch.tensor([len(p) - 1 for p, _ in rows], device=device)
             state = out.hidden_states[self.config.goal_head_layer]

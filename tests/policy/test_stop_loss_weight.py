@@ -1,5 +1,5 @@
 """`--policy.stop_loss_weight`: the CE's frame weights against per-frame losses computed one frame at a time,
-the default path unchanged, and the clear error for a weight that is not positive."""
+the plain token mean at weight 1, and the clear error for a weight that is not positive."""
 
 from __future__ import annotations
 
