@@ -54,3 +54,16 @@ class FrameColumn:
         if unknown.size:
             raise KeyError(f"frame index {int(unknown[0])} has no '{self.key}' value in this dataset")
         return torch.from_numpy(self._values[idx])
+
+
+def frames_to_episode_end(meta: object) -> torch.Tensor:
+    """`(total frames,)` int64 by global `index`: how many frames each frame lies before its episode's last frame
+    (0 = the last), from LeRobot's episode metadata (`dataset_from_index`, `dataset_to_index`)."""
+    episodes = getattr(meta, "episodes", None)
+    if episodes is None or len(episodes) == 0:
+        raise ValueError(f"{getattr(meta, 'root', 'the dataset')}: no episode metadata (meta/episodes) to find episode ends in")
+    starts, ends = list(episodes["dataset_from_index"]), list(episodes["dataset_to_index"])
+    remaining = torch.full((max(ends),), -1, dtype=torch.long)
+    for start, end in zip(starts, ends, strict=True):
+        remaining[start:end] = torch.arange(end - start - 1, -1, -1)
+    return remaining

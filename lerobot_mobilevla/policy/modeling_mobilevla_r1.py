@@ -23,7 +23,7 @@ from torch import Tensor
 
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.data.cot_targets import CoTTargets
-from lerobot_mobilevla.data.frame_column import FrameColumn
+from lerobot_mobilevla.data.frame_column import FrameColumn, frames_to_episode_end
 from lerobot_mobilevla.model.config import MobileVLAModelConfig
 from lerobot_mobilevla.model.lora import apply_lora
 from lerobot_mobilevla.model.vla import MobileVLAModel
@@ -111,6 +111,10 @@ class MobileVLAR1Policy(PreTrainedPolicy):
                 f"column ([goal distance m, bearing rad], written by lerobot_mobilevla.envs.generate_dataset); "
                 f"{getattr(dataset_meta, 'root', 'the dataset')} has none: set --policy.goal_loss_weight=0"
             )
+        # The stop window's frames to each training frame's episode end, by frame index (None outside training).
+        window_on = config.stop_loss_window_s > 0 and dataset_meta is not None
+        self.frames_to_end = frames_to_episode_end(dataset_meta) if window_on else None
+        self.stop_window_frames = round(config.stop_loss_window_s * dataset_meta.fps) if window_on else 0
         self.last_reasoning: list[str] = []
         self.last_decisions: list[cot.ParsedCommand] = []
         self.reset()
@@ -248,8 +252,8 @@ class MobileVLAR1Policy(PreTrainedPolicy):
 
     # -------------------------------------------------------------------------------------- training
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        """Masked next-token CE on the target completion (its stop frames weighted `stop_loss_weight` times; + the
-        weighted goal loss when on). -> (loss, logs)."""
+        """Masked next-token CE on the target completion (its stop frames and the stop window's weighted
+        `stop_loss_weight` times; + the weighted goal loss when on). -> (loss, logs)."""
         inputs = self.model_inputs(batch)
         b = inputs["pixel_values"].shape[0]
         tasks = self._tasks(batch, b)
@@ -270,10 +274,11 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         out = self.model(input_ids=ids.to(device), attention_mask=mask.to(device),
                          output_hidden_states=self.goal_head is not None, **inputs)
         is_stop = torch.tensor([self._is_stop(t) for t in target_texts], dtype=torch.bool)
-        frame_weights = torch.where(is_stop, self.config.stop_loss_weight, 1.0).to(device)
+        weighted = is_stop | self._in_stop_window(batch, b)
+        frame_weights = torch.where(weighted, self.config.stop_loss_weight, 1.0).to(device)
         loss = frame_weighted_ce(out.logits, labels.to(device), frame_weights)
         logs = {"ce_loss": float(loss.detach()), "target_tokens": float((labels != IGNORE_INDEX).sum()) / b,
-                "stop_frames": float(is_stop.float().mean())}
+                "stop_frames": float(is_stop.float().mean()), "weighted_frames": float(weighted.float().mean())}
         if self.goal_head is not None:
             last_prompt = torch.tensor([len(p) - 1 for p, _ in rows], device=device)
             state = out.hidden_states[self.config.goal_head_layer]
@@ -282,6 +287,23 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             logs["goal_loss"] = float(goal_loss.detach())
         logs["loss"] = float(loss.detach())
         return loss, logs
+
+    def _in_stop_window(self, batch: dict[str, Any], b: int) -> Tensor:
+        """`(B,)` bool: the frames at most `stop_loss_window_s` before their episode's last frame, the last included
+        (all False when off), found by `batch["index"]` in the training dataset's episode ends."""
+        if self.config.stop_loss_window_s <= 0:
+            return torch.zeros(b, dtype=torch.bool)
+        index = batch.get("index")
+        if self.frames_to_end is None or not isinstance(index, Tensor):
+            raise ValueError(
+                f"--policy.stop_loss_window_s={self.config.stop_loss_window_s} needs the training dataset's episode ends "
+                "and each frame's batch['index'] (lerobot-train passes both); set --policy.stop_loss_window_s=0 otherwise"
+            )
+        index = index.detach().cpu().long().reshape(-1)
+        if bool(((index < 0) | (index >= len(self.frames_to_end))).any()):
+            raise ValueError(f"batch['index'] {index.tolist()}: outside the training dataset's {len(self.frames_to_end)} frames")
+        remaining = self.frames_to_end[index]
+        return (remaining >= 0) & (remaining <= self.stop_window_frames)
 
     def _is_stop(self, target_text: str) -> bool:
         """Whether a training target's answer is the `stop` action (read by the CoT contract's parser)."""

@@ -3,6 +3,7 @@ checkpoint reloads offline (weights, tokenizer, processors) and drives `select_a
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 from pathlib import Path
@@ -99,10 +100,16 @@ def test_train_with_past_frames_and_act_on_an_episode_in_closed_loop(cot_dataset
 
 
 def test_train_without_cot_rows_uses_canonical_answers(plain_dataset, tmp_path):
+    """Also with the stop window on: it needs the episode ends and each frame's index, which lerobot-train
+    must hand the policy (the forward raises without them)."""
     out = tmp_path / "run"
-    done = train(plain_dataset, out, tmp_path, steps=10)
+    done = train(plain_dataset, out, tmp_path, steps=10,
+                 extra=("--policy.stop_loss_weight=3", "--policy.stop_loss_window_s=0.2"))
     assert done.returncode == 0, done.stderr[-4000:]
-    assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    assert (checkpoint / "model.safetensors").is_file()
+    saved = json.loads((checkpoint / "config.json").read_text())
+    assert (saved["stop_loss_weight"], saved["stop_loss_window_s"]) == (3.0, 0.2)
     assert logged_losses(done.stdout + done.stderr)
 
 
