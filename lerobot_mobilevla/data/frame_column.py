@@ -32,9 +32,19 @@ class FrameColumn:
             rows.append(np.asarray(table.column(key).to_pylist(), dtype=np.float32))
         if not files:
             raise ValueError(f"{root}: no data/*.parquet files to read '{key}' from")
-        index = np.concatenate(indices)
-        self._values = np.zeros((int(index.max()) + 1, *rows[0].shape[1:]), dtype=np.float32)
-        self._values[index] = np.concatenate(rows)
+        self._set_values(np.concatenate(indices), np.concatenate(rows))
+
+    @classmethod
+    def from_values(cls, key: str, index: np.ndarray, values: np.ndarray) -> FrameColumn:
+        """A column computed elsewhere: `values (N, ...)` of the frames with global `index (N,)`."""
+        column = cls.__new__(cls)
+        column.key = key
+        column._set_values(np.asarray(index, dtype=np.int64), np.asarray(values, dtype=np.float32))
+        return column
+
+    def _set_values(self, index: np.ndarray, values: np.ndarray) -> None:
+        self._values = np.zeros((int(index.max()) + 1, *values.shape[1:]), dtype=np.float32)
+        self._values[index] = values
         self._known = np.zeros(len(self._values), dtype=bool)
         self._known[index] = True
 
@@ -56,14 +66,13 @@ class FrameColumn:
         return torch.from_numpy(self._values[idx])
 
 
-def frames_to_episode_end(meta: object) -> torch.Tensor:
-    """`(total frames,)` int64 by global `index`: how many frames each frame lies before its episode's last frame
-    (0 = the last), from LeRobot's episode metadata (`dataset_from_index`, `dataset_to_index`)."""
+def frames_to_episode_end(meta: object) -> FrameColumn:
+    """Per global `index`, how many frames each frame lies before its episode's last frame (0 = the last), from
+    LeRobot's episode metadata (`dataset_from_index`, `dataset_to_index`)."""
     episodes = getattr(meta, "episodes", None)
     if episodes is None or len(episodes) == 0:
         raise ValueError(f"{getattr(meta, 'root', 'the dataset')}: no episode metadata (meta/episodes) to find episode ends in")
-    starts, ends = list(episodes["dataset_from_index"]), list(episodes["dataset_to_index"])
-    remaining = torch.full((max(ends),), -1, dtype=torch.long)
-    for start, end in zip(starts, ends, strict=True):
-        remaining[start:end] = torch.arange(end - start - 1, -1, -1)
-    return remaining
+    spans = list(zip(episodes["dataset_from_index"], episodes["dataset_to_index"], strict=True))
+    index = np.concatenate([np.arange(start, end) for start, end in spans])
+    remaining = np.concatenate([np.arange(end - start - 1, -1, -1) for start, end in spans])
+    return FrameColumn.from_values("frames to episode end", index, remaining)

@@ -290,7 +290,8 @@ class MobileVLAR1Policy(PreTrainedPolicy):
 
     def _in_stop_window(self, batch: dict[str, Any], b: int) -> Tensor:
         """`(B,)` bool: the frames at most `stop_loss_window_s` before their episode's last frame, the last included
-        (all False when off), found by `batch["index"]` in the training dataset's episode ends."""
+        (all False when off), found by `batch["index"]` in the training dataset's episode ends (KeyError for an index
+        the dataset does not have)."""
         if self.config.stop_loss_window_s <= 0:
             return torch.zeros(b, dtype=torch.bool)
         index = batch.get("index")
@@ -299,11 +300,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
                 f"--policy.stop_loss_window_s={self.config.stop_loss_window_s} needs the training dataset's episode ends "
                 "and each frame's batch['index'] (lerobot-train passes both); set --policy.stop_loss_window_s=0 otherwise"
             )
-        index = index.detach().cpu().long().reshape(-1)
-        if bool(((index < 0) | (index >= len(self.frames_to_end))).any()):
-            raise ValueError(f"batch['index'] {index.tolist()}: outside the training dataset's {len(self.frames_to_end)} frames")
-        remaining = self.frames_to_end[index]
-        return (remaining >= 0) & (remaining <= self.stop_window_frames)
+        return self.frames_to_end.lookup(index) <= self.stop_window_frames
 
     def _is_stop(self, target_text: str) -> bool:
         """Whether a training target's answer is the `stop` action (read by the CoT contract's parser)."""

@@ -71,7 +71,7 @@ def test_the_stop_window_weights_the_last_frames_of_each_episode(plain_dataset):
     from lerobot_mobilevla.data.frame_column import frames_to_episode_end
 
     meta = LeRobotDatasetMetadata("local/tiny", root=plain_dataset)
-    assert frames_to_episode_end(meta).tolist() == [5, 4, 3, 2, 1, 0] * 2
+    assert frames_to_episode_end(meta).lookup(torch.arange(12)).tolist() == [5, 4, 3, 2, 1, 0] * 2
 
     torch.manual_seed(0)
     plain = MobileVLAR1Policy(make_config(), dataset_meta=meta).eval()
@@ -102,7 +102,7 @@ def test_the_stop_window_without_episode_ends_or_indices_is_a_clear_error(plain_
         no_meta.forward(batch)
     meta = LeRobotDatasetMetadata("local/tiny", root=plain_dataset)
     with_meta = MobileVLAR1Policy(make_config(stop_loss_weight=2.0, stop_loss_window_s=0.5), dataset_meta=meta)
-    with pytest.raises(ValueError, match=r"batch\['index'\] \[12\]: outside the training dataset's 12 frames"):
+    with pytest.raises(KeyError, match=r"frame index 12 has no 'frames to episode end' value in this dataset"):
         with_meta.forward({**batch, "index": torch.tensor([12])})
     with pytest.raises(ValueError, match=r"--policy.stop_loss_window_s=-1.0: expected a finite number of seconds"):
         make_config(stop_loss_window_s=-1.0)
