@@ -18,20 +18,25 @@ One GRPO step (B = `samples_per_step` starts, N = `num_generations` episodes per
 3. Per episode: `success` (1.0 when it ended with `info["is_success"]`, else 0.0), `progress`
    ((d_0 - d_end) / d_0, d the body's distance to the episode's goal in m, clipped to [-1, 1]) and
    `failed_stop` (1.0 when it ended with the policy's stop away from the goal, else 0.0: a time-out is not one).
+   Per decision, `stop_choice` (1.0 when the decision's stop-or-go was the one the task's check calls for: a stop
+   where stopping succeeds, going on where it would not; else 0.0), from `MobileVLAEnv.success_if_stopped` read
+   at the decision's state: the one reward that credits a single decision (the stop or the missed stop) rather
+   than every decision of its episode.
 4. `decisions_per_episode` (D) decisions of every episode are drawn (with replacement when it made fewer;
    with `keep_last_decision`, draw 0 of an episode that ended with a stop is that stop) and become the
    step's rows, ordered (start b, draw d, copy n): the N rows of (b, d) are start b's N episodes, contiguous,
    so `train_grpo`'s group advantage over N rows is the episode-relative one,
    A_n = (r_n - mean(r)) / (std(r) + eps),
-   r_n = w_s * success_n + w_p * progress_n - w_fs * failed_stop_n + w_f * format(row).
+   r_n = w_s * success_n + w_p * progress_n - w_fs * failed_stop_n + w_sc * stop_choice(row) + w_f * format(row).
    A row's tokens are the ids `generate` sampled there; its prompt is rebuilt from the kept observation.
 
 `EpisodeWorld(policy, preprocessor, settings)`: `start_source(samples_per_step)` is the `PromptSource` (the
 starts only) and `generate_fn` the hook for `train_grpo(..., generate_fn=...)`; the reward functions are
 `EPISODE_REWARD_FUNCTIONS`: the online mode's (`rollouts.ONLINE_REWARD_FUNCTIONS`) and `failed_stop_reward`,
-the cost of stopping away from the goal (opt-in: on only when the config's `rewards` names it). Each step
-appends one JSON line to `log_path`: its episodes, decisions, stops, successes, starts ([task, seed] each) and
-the seconds of its two parts.
+the cost of stopping away from the goal, and `stop_choice_reward` (both opt-in: on only when the config's
+`rewards` names them). Each step appends one JSON line to `log_path`: its episodes, decisions, stops,
+successes, `missed_stops` (decisions that went on where stopping would have succeeded), starts ([task, seed]
+each) and the seconds of its two parts.
 """
 
 from __future__ import annotations
@@ -86,6 +91,7 @@ class Decision:
     past_rgb: np.ndarray | None  # (T, H, W, 3) uint8, oldest first (num_frames > 1), else None
     completion_ids: torch.Tensor  # (L,) the sampled token ids, EOS included when generated
     completion: str
+    stop_would_succeed: bool = False  # whether stopping at this decision's state would succeed (the task's check)
 
 
 @dataclass
@@ -105,6 +111,17 @@ class SampledEpisode:
         "failed stop", as eval.py counts them), else 0.0."""
         return float(episode_ending(bool(self.success), self.stopped) == "failed stop")
 
+    def stop_choice(self, index: int) -> float:
+        """1.0 when decision `index` chose as the task's check calls for (it stopped, the episode's last decision
+        of a stopped episode, exactly where stopping succeeds), else 0.0."""
+        stopped_here = self.stopped and index == len(self.decisions) - 1
+        return float(stopped_here == self.decisions[index].stop_would_succeed)
+
+    @property
+    def missed_stops(self) -> int:
+        """How many of its decisions went on where stopping would have succeeded."""
+        return sum(self.stop_choice(k) == 0.0 and self.decisions[k].stop_would_succeed for k in range(len(self.decisions)))
+
 
 def failed_stop_reward(prompts, completions, failed_stop, **_) -> list[float]:
     """-1.0 where the row's episode ended with a stop away from the goal, else 0.0: with weight w_fs a failed stop
@@ -112,8 +129,15 @@ def failed_stop_reward(prompts, completions, failed_stop, **_) -> list[float]:
     return [-float(f) for f in failed_stop]
 
 
-#: The episodes mode's reward functions by name, in log order; `failed_stop` is opt-in (`stage.OPT_IN_REWARDS`).
-EPISODE_REWARD_FUNCTIONS = {**ONLINE_REWARD_FUNCTIONS, "failed_stop": failed_stop_reward}
+def stop_choice_reward(prompts, completions, stop_choice, **_) -> list[float]:
+    """The row's own decision: 1.0 for a stop where stopping succeeds or going on where it would not, 0.0 for a
+    stop away from the goal or a missed stop (`SampledEpisode.stop_choice`)."""
+    return [float(c) for c in stop_choice]
+
+
+#: The episodes mode's reward functions by name, in log order; `failed_stop` and `stop_choice` are opt-in
+#: (`stage.OPT_IN_REWARDS`).
+EPISODE_REWARD_FUNCTIONS = {**ONLINE_REWARD_FUNCTIONS, "failed_stop": failed_stop_reward, "stop_choice": stop_choice_reward}
 
 
 def decision_picks(length: int, count: int, keep_last: bool, rng: np.random.Generator) -> np.ndarray:
@@ -185,7 +209,8 @@ class EpisodeWorld:
             still = []
             for row, k in enumerate(running):
                 ids = groups.completion_ids[row][groups.completion_mask[row].bool()].cpu()
-                episodes[k].decisions.append(Decision(observations[k], pasts[row], ids, groups.completions[row]))
+                episodes[k].decisions.append(Decision(observations[k], pasts[row], ids, groups.completions[row],
+                                                      envs[k].success_if_stopped()))
                 command = cot.parse_completion(groups.completions[row], config.actions, config.limits).as_vector()
                 ended = False
                 for _ in range(s.hold_steps):
@@ -212,13 +237,16 @@ class EpisodeWorld:
         rng = np.random.default_rng((self.settings.seed, step))
         picks = [decision_picks(len(e.decisions), d_count, self.settings.keep_last_decision and e.stopped, rng) for e in episodes]
         chosen: list[tuple[SampledEpisode, Decision]] = []
+        stop_choice: list[float] = []
         for b in range(len(episodes) // n):
             for d in range(d_count):
                 for copy in range(n):
-                    episode = episodes[b * n + copy]
-                    chosen.append((episode, episode.decisions[int(picks[b * n + copy][d])]))
+                    episode, index = episodes[b * n + copy], int(picks[b * n + copy][d])
+                    chosen.append((episode, episode.decisions[index]))
+                    stop_choice.append(episode.stop_choice(index))
         columns = {"success": [e.success for e, _ in chosen], "progress": [e.progress for e, _ in chosen],
-                   "failed_stop": [e.failed_stop for e, _ in chosen], "start": [e.start for e, _ in chosen]}
+                   "failed_stop": [e.failed_stop for e, _ in chosen], "stop_choice": stop_choice,
+                   "start": [e.start for e, _ in chosen]}
         batch = self.observation_batch([dec.observation for _, dec in chosen], [e.instruction for e, _ in chosen],
                                        [dec.past_rgb for _, dec in chosen], columns)
         extras = dict(batch.model_inputs)
@@ -244,6 +272,7 @@ class EpisodeWorld:
         record = {"step": step, "episodes": len(episodes),
                   "decisions": sum(len(e.decisions) for e in episodes), "stops": sum(e.stopped for e in episodes),
                   "successes": int(sum(e.success for e in episodes)),
+                  "missed_stops": sum(e.missed_stops for e in episodes),
                   "progress": float(np.mean([e.progress for e in episodes])),
                   "starts": [[start.task, start.seed] for start in batch.reward_columns["start"]],
                   "rollout_s": t1 - t0, "rows_s": time.perf_counter() - t1}

@@ -19,7 +19,9 @@
   computed and logged; the others are switched off. Offline, visited and mixed: "movement", "action",
   "format" (default all); online: "success", "progress", "format" (default all); episodes: those (default
   all three) and the opt-in "failed_stop" (-1 for an episode that ended with a stop away from the goal; with
-  `reward_weights` {"failed_stop": 0.5} a failed stop scores -0.5, a time-out 0, a success 1).
+  `reward_weights` {"failed_stop": 0.5} a failed stop scores -0.5, a time-out 0, a success 1) and
+  "stop_choice" (per decision: 1 for a stop where stopping succeeds or going on where it would not, 0 for a
+  stop away from the goal or a missed stop).
 - `reward_weights`: `{name: weight}` (default 1 each).
 - `lora`: `{"r", "alpha", "dropout", "target_modules"}` of the NEW adapter (default r=16, alpha=32, 0.05).
 - `trainable`: "adapter" (default, the paper's: only a new LoRA adapter on the LLM; the reference is the model
@@ -65,13 +67,13 @@ EPISODES_LOG_NAME = "episodes.jsonl"  # episodes mode: one line per step's sampl
 
 
 #: Rewards computed and logged but enabled only when the config's "rewards" names them.
-OPT_IN_REWARDS = ("failed_stop",)
+OPT_IN_REWARDS = ("failed_stop", "stop_choice")
 
 
 def reward_functions_for(mode: str) -> dict:
     """The reward functions a mode computes, by name in log order: the paper's three where the ground truth is
-    an expert command (offline frames, visited states); success, progress and format online; those and
-    failed_stop in episodes mode."""
+    an expert command (offline frames, visited states); success, progress and format online; those,
+    failed_stop and stop_choice in episodes mode."""
     if mode == "episodes":
         from .episodes import EPISODE_REWARD_FUNCTIONS
 

@@ -10,7 +10,8 @@ import pytest
 import torch
 from grpo_stage_helpers import WORLD_SMALL, expert_dataset, reward_parts, run_world_mode, sft_checkpoint, torch_threads, train_sft  # noqa: F401
 
-from lerobot_mobilevla.rl.episodes import EPISODE_REWARD_FUNCTIONS, EpisodeSettings, EpisodeStart, EpisodeWorld, SampledEpisode, decision_picks
+from lerobot_mobilevla.rl.episodes import (EPISODE_REWARD_FUNCTIONS, Decision, EpisodeSettings, EpisodeStart, EpisodeWorld, SampledEpisode,
+                                           decision_picks)
 from lerobot_mobilevla.rl.grpo import GRPOConfig, effective_reward_weights, group_advantages
 from lerobot_mobilevla.rl.stage import parse_stage_config
 
@@ -43,6 +44,7 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
             np.testing.assert_array_equal(e.decisions[0].observation["pixels"]["rgb"], first)
         for e in copies:
             assert 1 <= len(e.decisions) <= max_decisions
+            assert not e.decisions[0].stop_would_succeed  # the task's check, read at the start: stopping there fails
             assert e.success in (0.0, 1.0) and -1.0 <= e.progress <= 1.0
             assert e.success == 0.0 or e.stopped  # a success ends with the policy's stop
             assert e.failed_stop == float(e.stopped and e.success == 0.0)  # a time-out is not a failed stop
@@ -63,6 +65,7 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
                 assert groups.reward_columns["success"][row] == episode.success
                 assert groups.reward_columns["progress"][row] == episode.progress
                 assert groups.reward_columns["failed_stop"][row] == episode.failed_stop
+                assert groups.reward_columns["stop_choice"][row] in (0.0, 1.0)
                 ids = groups.completion_ids[row][groups.completion_mask[row].bool()]
                 matches = [dec for dec in episode.decisions if torch.equal(dec.completion_ids, ids)]
                 assert matches and groups.completions[row] == matches[0].completion  # the ids generate sampled there
@@ -116,14 +119,30 @@ def test_a_failed_stop_costs_its_weight_below_a_time_out_and_is_opt_in():
     assert [e.failed_stop for e in (success, failed, timed_out)] == [0.0, 1.0, 0.0]
     assert EPISODE_REWARD_FUNCTIONS["failed_stop"]([""] * 3, [""] * 3, failed_stop=[0.0, 1.0, 0.0]) == [0.0, -1.0, 0.0]
     default = parse_stage_config({}, mode="episodes")  # computed and logged, off unless named
-    assert default.reward_names == ("success", "progress", "format", "failed_stop")
-    assert list(default.grpo.reward_switches) == [True, True, True, False]
+    assert default.reward_names == ("success", "progress", "format", "failed_stop", "stop_choice")
+    assert list(default.grpo.reward_switches) == [True, True, True, False, False]
     named = parse_stage_config({"rewards": ["success", "failed_stop"], "reward_weights": {"failed_stop": 0.5}}, mode="episodes")
-    weights = effective_reward_weights(named.grpo, 4)
-    scores = torch.tensor([[1.0, 0.0, 1.0, 0.0], [0.0, 0.0, 1.0, -1.0], [0.0, 0.0, 1.0, 0.0]])  # success, failed stop, time-out
-    assert (scores * weights).sum(dim=1).tolist() == [1.0, -0.5, 0.0]
+    weights = effective_reward_weights(named.grpo, 5)
+    scores = torch.tensor([[1.0, 0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, -1.0, 0.0], [0.0, 0.0, 1.0, 0.0, 1.0]])  # success, failed stop, time-out
+    assert (scores * weights).sum(dim=1).tolist() == [1.0, -0.5, 0.0]  # stop_choice not named: it does not count
     with pytest.raises(ValueError, match="failed_stop"):  # no such column online: the name is refused there
         parse_stage_config({"rewards": ["failed_stop"]}, mode="online")
+
+
+def test_stop_choice_credits_the_one_decision_that_stopped_wrongly_or_missed_the_stop():
+    def episode(would_succeed: list[bool], stopped: bool, success: float = 0.0) -> SampledEpisode:
+        decisions = [Decision({}, None, torch.zeros(1, dtype=torch.long), "", w) for w in would_succeed]
+        return SampledEpisode(EpisodeStart("go_to", 0), "", decisions, success=success, stopped=stopped)
+
+    good = episode([False, False, True], stopped=True, success=1.0)  # walked on, then stopped where it succeeds
+    early = episode([False, False, False], stopped=True)  # a stop away from the goal: only that decision is wrong
+    missed = episode([False, True, True], stopped=False)  # went on twice where stopping would have succeeded
+    assert [good.stop_choice(k) for k in range(3)] == [1.0, 1.0, 1.0] and good.missed_stops == 0
+    assert [early.stop_choice(k) for k in range(3)] == [1.0, 1.0, 0.0] and early.missed_stops == 0
+    assert [missed.stop_choice(k) for k in range(3)] == [1.0, 0.0, 0.0] and missed.missed_stops == 2
+    assert EPISODE_REWARD_FUNCTIONS["stop_choice"]([""] * 2, [""] * 2, stop_choice=[1.0, 0.0]) == [1.0, 0.0]
+    named = parse_stage_config({"rewards": ["success", "stop_choice"]}, mode="episodes")
+    assert list(named.grpo.reward_switches) == [True, False, False, False, True]
 
 
 def test_settings_are_checked():
@@ -143,7 +162,8 @@ def test_stage_cli_episodes_mode_with_past_frames_runs_and_saves(expert_dataset,
         assert 0.0 <= success <= 1.0 and -1.0 <= progress <= 1.0 and 0.0 <= format_ <= 1.0
     steps = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert [s["step"] for s in steps] == [1, 2]
-    assert all(s["episodes"] == 3 and 3 <= s["decisions"] <= 9 and 0 <= s["successes"] <= s["stops"] <= 3 for s in steps)
+    assert all(s["episodes"] == 3 and 3 <= s["decisions"] <= 9 and 0 <= s["successes"] <= s["stops"] <= 3
+               and 0 <= s["missed_stops"] <= s["decisions"] for s in steps)
     # each step's time splits into the episodes, their rows, and the update after them
     for s, r in zip(steps, records):
         assert 0 < s["rollout_s"] and 0 < s["rows_s"] and s["rollout_s"] + s["rows_s"] <= r["generation_time_s"] < r["step_time_s"]
