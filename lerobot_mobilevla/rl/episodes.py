@@ -111,16 +111,19 @@ class SampledEpisode:
         "failed stop", as eval.py counts them), else 0.0."""
         return float(episode_ending(bool(self.success), self.stopped) == "failed stop")
 
+    def stopped_at(self, index: int) -> bool:
+        """Whether decision `index` was the policy's stop (the last decision of an episode that ended with one)."""
+        return self.stopped and index == len(self.decisions) - 1
+
     def stop_choice(self, index: int) -> float:
-        """1.0 when decision `index` chose as the task's check calls for (it stopped, the episode's last decision
-        of a stopped episode, exactly where stopping succeeds), else 0.0."""
-        stopped_here = self.stopped and index == len(self.decisions) - 1
-        return float(stopped_here == self.decisions[index].stop_would_succeed)
+        """1.0 when decision `index` chose as the task's check calls for (stopped exactly where stopping
+        succeeds), else 0.0."""
+        return float(self.stopped_at(index) == self.decisions[index].stop_would_succeed)
 
     @property
     def missed_stops(self) -> int:
         """How many of its decisions went on where stopping would have succeeded."""
-        return sum(self.stop_choice(k) == 0.0 and self.decisions[k].stop_would_succeed for k in range(len(self.decisions)))
+        return sum(d.stop_would_succeed and not self.stopped_at(k) for k, d in enumerate(self.decisions))
 
 
 def failed_stop_reward(prompts, completions, failed_stop, **_) -> list[float]:
