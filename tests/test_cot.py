@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from lerobot_mobilevla import cot
@@ -45,11 +45,14 @@ _velocity = st.floats(min_value=-5, max_value=5, allow_nan=False)
 
 @settings(max_examples=300, deadline=None)
 @given(_velocity, _velocity, _velocity, st.sampled_from(DEFAULT_ACTIONS), st.text(alphabet=st.characters(blacklist_characters="<>"), max_size=60))
+@example(0.0, 0.0, 0.225, "move", "")  # a half-way value, where the two roundings differ
 def test_format_parse_round_trip(vx, vy, wz, label, think):
     text = cot.format_completion(think, vx, vy, wz, label)
     parsed = cot.parse_completion(text)
     assert parsed.ok and parsed.exact_format and parsed.action == label
-    expected = np.clip(np.round([vx, vy, wz], 2), -LIMITS, LIMITS)
+    # the contract rounds as Python's round() does (0.225 -> 0.23, the float lies above .225), not numpy's
+    # scale-then-round (0.225 -> 0.22)
+    expected = np.clip([round(v, 2) for v in (vx, vy, wz)], -LIMITS, LIMITS)
     if label == "stop":
         expected = np.zeros(3)
     np.testing.assert_allclose(parsed.velocity, expected, atol=1e-9)
