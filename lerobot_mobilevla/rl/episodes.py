@@ -21,22 +21,25 @@ One GRPO step (B = `samples_per_step` starts, N = `num_generations` episodes per
    Per decision, `stop_choice` (1.0 when the decision's stop-or-go was the one the task's check calls for: a stop
    where stopping succeeds, going on where it would not; else 0.0), from `MobileVLAEnv.success_if_stopped` read
    at the decision's state: the one reward that credits a single decision (the stop or the missed stop) rather
-   than every decision of its episode.
+   than every decision of its episode. `near_stop` (exp(-d_end / `near_stop_scale_m`) for an episode that ended
+   with the policy's stop, 0.0 for a time-out): graded by how near the goal the stop was, where success is 0/1.
 4. `decisions_per_episode` (D) decisions of every episode are drawn (with replacement when it made fewer;
    with `keep_last_decision`, draw 0 of an episode that ended with a stop is that stop) and become the
    step's rows, ordered (start b, draw d, copy n): the N rows of (b, d) are start b's N episodes, contiguous,
    so `train_grpo`'s group advantage over N rows is the episode-relative one,
    A_n = (r_n - mean(r)) / (std(r) + eps),
-   r_n = w_s * success_n + w_p * progress_n - w_fs * failed_stop_n + w_sc * stop_choice(row) + w_f * format(row).
+   r_n = w_s * success_n + w_p * progress_n - w_fs * failed_stop_n + w_sc * stop_choice(row) + w_ns * near_stop_n
+         + w_f * format(row).
    A row's tokens are the ids `generate` sampled there; its prompt is rebuilt from the kept observation.
 
 `EpisodeWorld(policy, preprocessor, settings)`: `start_source(samples_per_step)` is the `PromptSource` (the
 starts only) and `generate_fn` the hook for `train_grpo(..., generate_fn=...)`; the reward functions are
 `EPISODE_REWARD_FUNCTIONS`: the online mode's (`rollouts.ONLINE_REWARD_FUNCTIONS`) and `failed_stop_reward`,
-the cost of stopping away from the goal, and `stop_choice_reward` (both opt-in: on only when the config's
-`rewards` names them). Each step appends one JSON line to `log_path`: its episodes, decisions, stops,
-successes, `missed_stops` (decisions that went on where stopping would have succeeded), starts ([task, seed]
-each) and the seconds of its two parts.
+the cost of stopping away from the goal, `stop_choice_reward` and `near_stop_reward` (all three opt-in: on only
+when the config's `rewards` names them). Each step appends one JSON line to `log_path`: its episodes, decisions,
+stops, successes, `missed_stops` (decisions that went on where stopping would have succeeded),
+`failed_stop_distance_m` (the mean d_end of its failed stops, null without one), starts ([task, seed] each) and
+the seconds of its two parts.
 """
 
 from __future__ import annotations
@@ -68,11 +71,15 @@ class EpisodeSettings(ClosedLoopSettings):
     # True: an episode that ended with the policy's stop always gives its last decision (that stop) as draw 0,
     # so every stop is credited with its episode's advantage; the other D - 1 draws come from its other decisions
     keep_last_decision: bool = False
+    # the length scale of `near_stop` (m): a stop d m from the goal scores exp(-d / near_stop_scale_m)
+    near_stop_scale_m: float = 1.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.decisions_per_episode < 1:
             raise ValueError(f"online decisions_per_episode={self.decisions_per_episode}: expected >= 1")
+        if not self.near_stop_scale_m > 0:
+            raise ValueError(f"online near_stop_scale_m={self.near_stop_scale_m}: expected a length > 0 (m)")
 
 
 @dataclass
@@ -104,6 +111,7 @@ class SampledEpisode:
     success: float = 0.0
     progress: float = 0.0
     stopped: bool = False
+    end_distance: float = float("nan")  # d_end: the body's distance to the goal where the episode ended (m)
 
     @property
     def failed_stop(self) -> float:
@@ -119,6 +127,11 @@ class SampledEpisode:
         """1.0 when decision `index` chose as the task's check calls for (stopped exactly where stopping
         succeeds), else 0.0."""
         return float(self.stopped_at(index) == self.decisions[index].stop_would_succeed)
+
+    def near_stop(self, scale_m: float) -> float:
+        """exp(-d_end / scale_m) when the episode ended with the policy's stop (1.0 at the goal point, 0.37 a
+        scale away), 0.0 for a time-out: how near the goal the stop was, graded where `success` is 0 or 1."""
+        return float(np.exp(-self.end_distance / scale_m)) if self.stopped else 0.0
 
     @property
     def missed_stops(self) -> int:
@@ -138,9 +151,15 @@ def stop_choice_reward(prompts, completions, stop_choice, **_) -> list[float]:
     return [float(c) for c in stop_choice]
 
 
-#: The episodes mode's reward functions by name, in log order; `failed_stop` and `stop_choice` are opt-in
-#: (`stage.OPT_IN_REWARDS`).
-EPISODE_REWARD_FUNCTIONS = {**ONLINE_REWARD_FUNCTIONS, "failed_stop": failed_stop_reward, "stop_choice": stop_choice_reward}
+def near_stop_reward(prompts, completions, near_stop, **_) -> list[float]:
+    """The row's episode's `SampledEpisode.near_stop`: exp(-d_end / scale) after a stop, 0.0 after a time-out."""
+    return [float(v) for v in near_stop]
+
+
+#: The episodes mode's reward functions by name, in log order; `failed_stop`, `stop_choice` and `near_stop` are
+#: opt-in (`stage.OPT_IN_REWARDS`).
+EPISODE_REWARD_FUNCTIONS = {**ONLINE_REWARD_FUNCTIONS, "failed_stop": failed_stop_reward, "stop_choice": stop_choice_reward,
+                            "near_stop": near_stop_reward}
 
 
 def decision_picks(length: int, count: int, keep_last: bool, rng: np.random.Generator) -> np.ndarray:
@@ -229,7 +248,8 @@ class EpisodeWorld:
             running = still
         for k, episode in enumerate(episodes):
             before = max(start_distance[k], 1e-6)
-            episode.progress = float(np.clip((start_distance[k] - envs[k].goal_distance()) / before, -1.0, 1.0))
+            episode.end_distance = envs[k].goal_distance()
+            episode.progress = float(np.clip((start_distance[k] - episode.end_distance) / before, -1.0, 1.0))
         return episodes
 
     def rows(self, episodes: list[SampledEpisode], n: int, pad_id: int, step: int) -> Groups:
@@ -249,6 +269,7 @@ class EpisodeWorld:
                     stop_choice.append(episode.stop_choice(index))
         columns = {"success": [e.success for e, _ in chosen], "progress": [e.progress for e, _ in chosen],
                    "failed_stop": [e.failed_stop for e, _ in chosen], "stop_choice": stop_choice,
+                   "near_stop": [e.near_stop(self.settings.near_stop_scale_m) for e, _ in chosen],
                    "start": [e.start for e, _ in chosen]}
         batch = self.observation_batch([dec.observation for _, dec in chosen], [e.instruction for e, _ in chosen],
                                        [dec.past_rgb for _, dec in chosen], columns)
@@ -272,10 +293,12 @@ class EpisodeWorld:
         t1 = time.perf_counter()
         step = self.first_step + len(self.steps_log)
         groups = self.rows(episodes, cfg.num_generations, pad_token_id(tokenizer), step)
+        failed_stop_distances = [e.end_distance for e in episodes if e.failed_stop]
         record = {"step": step, "episodes": len(episodes),
                   "decisions": sum(len(e.decisions) for e in episodes), "stops": sum(e.stopped for e in episodes),
                   "successes": int(sum(e.success for e in episodes)),
                   "missed_stops": sum(e.missed_stops for e in episodes),
+                  "failed_stop_distance_m": float(np.mean(failed_stop_distances)) if failed_stop_distances else None,
                   "progress": float(np.mean([e.progress for e in episodes])),
                   "starts": [[start.task, start.seed] for start in batch.reward_columns["start"]],
                   "rollout_s": t1 - t0, "rows_s": time.perf_counter() - t1}

@@ -21,7 +21,8 @@
   all three) and the opt-in "failed_stop" (-1 for an episode that ended with a stop away from the goal; with
   `reward_weights` {"failed_stop": 0.5} a failed stop scores -0.5, a time-out 0, a success 1) and
   "stop_choice" (per decision: 1 for a stop where stopping succeeds or going on where it would not, 0 for a
-  stop away from the goal or a missed stop).
+  stop away from the goal or a missed stop) and "near_stop" (exp(-d / near_stop_scale_m) for an episode that
+  ended with a stop d m from the goal, 0 for a time-out).
 - `reward_weights`: `{name: weight}` (default 1 each).
 - `lora`: `{"r", "alpha", "dropout", "target_modules"}` of the NEW adapter (default r=16, alpha=32, 0.05).
 - `trainable`: "adapter" (default, the paper's: only a new LoRA adapter on the LLM; the reference is the model
@@ -29,7 +30,8 @@
   reference is a frozen copy of the SFT model, also on resume).
 - `online`: `rollouts.OnlineSettings` fields (`suite`, `task`: a QUARD task, a comma-separated list or "all", `hold_steps`, `seed`);
   in visited and mixed mode also `max_decisions`, `starts_per_episode` and `only_target_in_view` (`visited.VisitedSettings`);
-  in episodes mode `max_decisions`, `decisions_per_episode` and `keep_last_decision` (`episodes.EpisodeSettings`).
+  in episodes mode `max_decisions`, `decisions_per_episode`, `keep_last_decision` and `near_stop_scale_m`
+  (`episodes.EpisodeSettings`).
 - `device`: where to train (default: the checkpoint's).
 
 Outputs in `--output-dir`: `pretrained_model/` (loadable by `lerobot-eval --policy.path` and
@@ -67,13 +69,13 @@ EPISODES_LOG_NAME = "episodes.jsonl"  # episodes mode: one line per step's sampl
 
 
 #: Rewards computed and logged but enabled only when the config's "rewards" names them.
-OPT_IN_REWARDS = ("failed_stop", "stop_choice")
+OPT_IN_REWARDS = ("failed_stop", "stop_choice", "near_stop")
 
 
 def reward_functions_for(mode: str) -> dict:
     """The reward functions a mode computes, by name in log order: the paper's three where the ground truth is
     an expert command (offline frames, visited states); success, progress and format online; those,
-    failed_stop and stop_choice in episodes mode."""
+    failed_stop, stop_choice and near_stop in episodes mode."""
     if mode == "episodes":
         from .episodes import EPISODE_REWARD_FUNCTIONS
 

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from grpo_stage_helpers import WORLD_SMALL, expert_dataset, reward_parts, run_world_mode, sft_checkpoint, torch_threads, train_sft  # noqa: F401
+from grpo_stage_helpers import WORLD_SMALL, expert_dataset, reward_parts, run_world_mode, sft_checkpoint, train_sft  # noqa: F401
 
 from lerobot_mobilevla.rl.episodes import (EPISODE_REWARD_FUNCTIONS, Decision, EpisodeSettings, EpisodeStart, EpisodeWorld, SampledEpisode,
                                            decision_picks)
@@ -27,10 +27,9 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
     cfg = GRPOConfig(num_generations=n, samples_per_step=2, max_completion_length=40)
     starts = next(world.start_source(2)).reward_columns["start"]
     assert [(s.task, s.seed) for s in starts] == [("go_to", 7), ("crawl", 8)]
-    with torch_threads(1):
-        episodes = world.run_episodes(policy.model, policy.tokenizer, starts, cfg)
-        groups = world.rows(episodes, n, policy.tokenizer.pad_token_id, step=1)
-        again = world.rows(episodes, n, policy.tokenizer.pad_token_id, step=1)
+    episodes = world.run_episodes(policy.model, policy.tokenizer, starts, cfg)
+    groups = world.rows(episodes, n, policy.tokenizer.pad_token_id, step=1)
+    again = world.rows(episodes, n, policy.tokenizer.pad_token_id, step=1)
     world.close()
     # a step's draws depend on (seed, step) only, not on the draws before it (a resumed run draws the same)
     assert torch.equal(again.completion_ids, groups.completion_ids)
@@ -42,12 +41,13 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
         first = copies[0].decisions[0].observation["pixels"]["rgb"]
         for e in copies[1:]:  # the same seeded start: the same first frame
             np.testing.assert_array_equal(e.decisions[0].observation["pixels"]["rgb"], first)
-        for e in copies:
+        for copy, e in enumerate(copies):
             assert 1 <= len(e.decisions) <= max_decisions
             assert not e.decisions[0].stop_would_succeed  # the task's check, read at the start: stopping there fails
             assert e.success in (0.0, 1.0) and -1.0 <= e.progress <= 1.0
             assert e.success == 0.0 or e.stopped  # a success ends with the policy's stop
             assert e.failed_stop == float(e.stopped and e.success == 0.0)  # a time-out is not a failed stop
+            assert e.end_distance == pytest.approx(world.env(e.start.task, copy).goal_distance())
             # past frames as select_action keeps them: decision k reads decisions k-1 and k (decision every 3 steps)
             rgb = [dec.observation["pixels"]["rgb"] for dec in e.decisions]
             np.testing.assert_array_equal(e.decisions[0].past_rgb, np.stack([rgb[0], rgb[0]]))
@@ -66,6 +66,7 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
                 assert groups.reward_columns["progress"][row] == episode.progress
                 assert groups.reward_columns["failed_stop"][row] == episode.failed_stop
                 assert groups.reward_columns["stop_choice"][row] in (0.0, 1.0)
+                assert groups.reward_columns["near_stop"][row] == episode.near_stop(1.0)
                 ids = groups.completion_ids[row][groups.completion_mask[row].bool()]
                 matches = [dec for dec in episode.decisions if torch.equal(dec.completion_ids, ids)]
                 assert matches and groups.completions[row] == matches[0].completion  # the ids generate sampled there
@@ -89,8 +90,7 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
     # keep_last_decision: draw 0 of every episode that ended with its stop is that stop, the rest as before
     assert any(e.stopped for e in episodes), "some episodes must end with a stop for this check"
     world.settings.keep_last_decision = True
-    with torch_threads(1):
-        kept = world.rows(episodes, n, policy.tokenizer.pad_token_id, step=1)
+    kept = world.rows(episodes, n, policy.tokenizer.pad_token_id, step=1)
     for b in range(2):
         for copy in range(n):
             episode, row = episodes[b * n + copy], b * d_count * n + copy  # draw 0 of (start b, copy)
@@ -119,12 +119,12 @@ def test_a_failed_stop_costs_its_weight_below_a_time_out_and_is_opt_in():
     assert [e.failed_stop for e in (success, failed, timed_out)] == [0.0, 1.0, 0.0]
     assert EPISODE_REWARD_FUNCTIONS["failed_stop"]([""] * 3, [""] * 3, failed_stop=[0.0, 1.0, 0.0]) == [0.0, -1.0, 0.0]
     default = parse_stage_config({}, mode="episodes")  # computed and logged, off unless named
-    assert default.reward_names == ("success", "progress", "format", "failed_stop", "stop_choice")
-    assert list(default.grpo.reward_switches) == [True, True, True, False, False]
+    assert default.reward_names == ("success", "progress", "format", "failed_stop", "stop_choice", "near_stop")
+    assert list(default.grpo.reward_switches) == [True, True, True, False, False, False]
     named = parse_stage_config({"rewards": ["success", "failed_stop"], "reward_weights": {"failed_stop": 0.5}}, mode="episodes")
-    weights = effective_reward_weights(named.grpo, 5)
-    scores = torch.tensor([[1.0, 0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, -1.0, 0.0], [0.0, 0.0, 1.0, 0.0, 1.0]])  # success, failed stop, time-out
-    assert (scores * weights).sum(dim=1).tolist() == [1.0, -0.5, 0.0]  # stop_choice not named: it does not count
+    weights = effective_reward_weights(named.grpo, 6)
+    scores = torch.tensor([[1.0, 0.0, 1.0, 0.0, 1.0, 0.6], [0.0, 0.0, 1.0, -1.0, 0.0, 0.1], [0.0, 0.0, 1.0, 0.0, 1.0, 0.0]])  # success, failed stop, time-out
+    assert (scores * weights).sum(dim=1).tolist() == [1.0, -0.5, 0.0]  # stop_choice, near_stop not named: they do not count
     with pytest.raises(ValueError, match="failed_stop"):  # no such column online: the name is refused there
         parse_stage_config({"rewards": ["failed_stop"]}, mode="online")
 
@@ -142,7 +142,21 @@ def test_stop_choice_credits_the_one_decision_that_stopped_wrongly_or_missed_the
     assert [missed.stop_choice(k) for k in range(3)] == [1.0, 0.0, 0.0] and missed.missed_stops == 2
     assert EPISODE_REWARD_FUNCTIONS["stop_choice"]([""] * 2, [""] * 2, stop_choice=[1.0, 0.0]) == [1.0, 0.0]
     named = parse_stage_config({"rewards": ["success", "stop_choice"]}, mode="episodes")
-    assert list(named.grpo.reward_switches) == [True, False, False, False, True]
+    assert list(named.grpo.reward_switches) == [True, False, False, False, True, False]
+
+
+def test_near_stop_grades_a_stop_by_its_distance_to_the_goal_and_a_time_out_gets_nothing():
+    start = EpisodeStart("go_to", 0)
+    at_goal, one_m, two_m = (SampledEpisode(start, "", stopped=True, end_distance=d, success=float(d < 1.0)) for d in (0.0, 1.0, 2.0))
+    timed_out = SampledEpisode(start, "", stopped=False, end_distance=0.5)  # near, but it never stopped
+    assert at_goal.near_stop(1.0) == 1.0 and timed_out.near_stop(1.0) == 0.0
+    assert one_m.near_stop(1.0) == pytest.approx(np.exp(-1.0)) and two_m.near_stop(2.0) == pytest.approx(np.exp(-1.0))
+    assert at_goal.near_stop(1.0) > one_m.near_stop(1.0) > two_m.near_stop(1.0) > timed_out.near_stop(1.0)  # nearer scores more
+    columns = [e.near_stop(1.0) for e in (at_goal, two_m, timed_out)]
+    assert EPISODE_REWARD_FUNCTIONS["near_stop"]([""] * 3, [""] * 3, near_stop=columns) == columns
+    named = parse_stage_config({"rewards": ["success", "near_stop"], "reward_weights": {"near_stop": 0.5}}, mode="episodes")
+    assert list(named.grpo.reward_switches) == [True, False, False, False, False, True]
+    assert effective_reward_weights(named.grpo, 6)[-1] == 0.5
 
 
 def test_settings_are_checked():
@@ -150,11 +164,12 @@ def test_settings_are_checked():
         EpisodeSettings(decisions_per_episode=0)
     with pytest.raises(ValueError, match="max_decisions=0"):
         EpisodeSettings(max_decisions=0)
+    with pytest.raises(ValueError, match="near_stop_scale_m=0"):
+        EpisodeSettings(near_stop_scale_m=0)
 
 
 def test_stage_cli_episodes_mode_with_past_frames_runs_and_saves(expert_dataset, tmp_path):
-    with torch_threads(1):
-        checkpoint = train_sft(expert_dataset, tmp_path / "sft", steps=2, num_frames=2, frame_stride=3)
+    checkpoint = train_sft(expert_dataset, tmp_path / "sft", steps=2, num_frames=2, frame_stride=3)
     config = {**WORLD_SMALL, "samples_per_step": 1, "online": {"task": "go_to", "hold_steps": 3, "max_decisions": 3, "decisions_per_episode": 2}}
     out, records = run_world_mode(checkpoint, "episodes", config, tmp_path)
     assert len(records) == 2
@@ -164,6 +179,9 @@ def test_stage_cli_episodes_mode_with_past_frames_runs_and_saves(expert_dataset,
     assert [s["step"] for s in steps] == [1, 2]
     assert all(s["episodes"] == 3 and 3 <= s["decisions"] <= 9 and 0 <= s["successes"] <= s["stops"] <= 3
                and 0 <= s["missed_stops"] <= s["decisions"] for s in steps)
+    # the mean distance of a step's failed stops (m), null in a step without one
+    assert all((s["failed_stop_distance_m"] is None) == (s["stops"] == s["successes"]) for s in steps)
+    assert all(s["failed_stop_distance_m"] is None or s["failed_stop_distance_m"] >= 0 for s in steps)
     # each step's time splits into the episodes, their rows, and the update after them
     for s, r in zip(steps, records):
         assert 0 < s["rollout_s"] and 0 < s["rows_s"] and s["rollout_s"] + s["rows_s"] <= r["generation_time_s"] < r["step_time_s"]
