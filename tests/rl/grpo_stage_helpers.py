@@ -7,7 +7,6 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -102,17 +101,6 @@ def reward_parts(records: list[dict], enabled: tuple[str, ...]) -> list[list[flo
     return parts
 
 
-@contextmanager
-def torch_threads(n: int):
-    """Run a block with `n` torch threads (the shared 2-core machine thrashes with more), then restore."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def _shared_dir(tmp_path_factory, name: str) -> tuple[Path, bool]:
     """A per-session folder shared by the test modules that import these fixtures (imported fixtures are
     per module). -> (path, whether it is already complete)."""
@@ -137,7 +125,6 @@ def sft_checkpoint(expert_dataset, tmp_path_factory) -> Path:
     """SFT a little (60 steps): sampled completions are well formed about half the time."""
     out, ready = _shared_dir(tmp_path_factory, "sft")
     if not ready:
-        with torch_threads(1):
-            train_sft(expert_dataset, out, steps=60)
+        train_sft(expert_dataset, out, steps=60)
         (out / ".complete").touch()
     return out

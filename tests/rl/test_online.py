@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from grpo_stage_helpers import WORLD_SMALL, expert_dataset, run_stage_cli, reward_parts, run_world_mode, sft_checkpoint, torch_threads  # noqa: F401
+from grpo_stage_helpers import WORLD_SMALL, expert_dataset, run_stage_cli, reward_parts, run_world_mode, sft_checkpoint  # noqa: F401
 
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.rl.rollouts import ONLINE_REWARD_FUNCTIONS, OnlineSettings, RolloutWorld
@@ -57,8 +57,7 @@ def test_group_rewards_read_the_rollout_columns(world):
     from lerobot_mobilevla.rl.policy_bridge import bound_rewards
 
     cfg = GRPOConfig(num_generations=3, samples_per_step=2, max_completion_length=40, progress=False)
-    with torch_threads(1):
-        groups = world.generate_fn(world.policy.model, world.policy.tokenizer, next(world.start_source(2)), cfg)
+    groups = world.generate_fn(world.policy.model, world.policy.tokenizer, next(world.start_source(2)), cfg)
     assert len(groups.completions) == 6 and len(groups.reward_columns["progress"]) == 6
     starts = groups.reward_columns["start"]
     assert starts[0] is starts[2] and starts[3] is starts[5] and starts[0].seed != starts[3].seed  # groups share a start

@@ -18,7 +18,6 @@ from grpo_stage_helpers import (  # noqa: F401 (fixtures)
     expert_dataset,
     run_stage_cli,
     sft_checkpoint,
-    torch_threads,
 )
 from safetensors.torch import load_file
 
@@ -51,14 +50,13 @@ def format_rate(checkpoint, dataset_root, fresh_adapter: bool) -> float:
     from lerobot_mobilevla.rl.grpo import GRPOConfig, generate_groups, score_completions
     from lerobot_mobilevla.rl.policy_bridge import bound_rewards, frames_to_prompt_batch, load_for_grpo
 
-    with torch_threads(1):
-        torch.manual_seed(123)
-        policy, pre, _ = load_for_grpo(checkpoint, fresh_adapter=fresh_adapter)
-        dataset = LeRobotDataset(REPO_ID, root=dataset_root)
-        batch = frames_to_prompt_batch(policy, pre)([dataset[i] for i in range(len(dataset))])
-        cfg = GRPOConfig(num_generations=8, samples_per_step=len(dataset), max_completion_length=40, progress=False)
-        groups = generate_groups(policy.model, policy.tokenizer, batch, cfg)
-        return float(score_completions(bound_rewards(REWARD_FUNCTIONS, ["format"], policy), groups).mean())
+    torch.manual_seed(123)
+    policy, pre, _ = load_for_grpo(checkpoint, fresh_adapter=fresh_adapter)
+    dataset = LeRobotDataset(REPO_ID, root=dataset_root)
+    batch = frames_to_prompt_batch(policy, pre)([dataset[i] for i in range(len(dataset))])
+    cfg = GRPOConfig(num_generations=8, samples_per_step=len(dataset), max_completion_length=40, progress=False)
+    groups = generate_groups(policy.model, policy.tokenizer, batch, cfg)
+    return float(score_completions(bound_rewards(REWARD_FUNCTIONS, ["format"], policy), groups).mean())
 
 
 @pytest.fixture(scope="module")
@@ -164,8 +162,8 @@ def test_an_sft_adapter_is_merged_and_the_new_adapter_starts_as_the_sft_model(ex
     from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
     from lerobot_mobilevla.rl.policy_bridge import frames_to_prompt_batch, load_for_grpo
 
-    with torch_threads(1):  # an SFT run with LoRA (the paper's setting), its adapter trained away from zero
-        checkpoint = train_sft(expert_dataset, tmp_path / "sft_lora", steps=2, lr=5e-2, use_lora=True, lora_r=4, lora_alpha=8)
+    # an SFT run with LoRA (the paper's setting), its adapter trained away from zero
+    checkpoint = train_sft(expert_dataset, tmp_path / "sft_lora", steps=2, lr=5e-2, use_lora=True, lora_r=4, lora_alpha=8)
     sft = MobileVLAR1Policy.from_pretrained(checkpoint).eval()
     assert any(p.abs().max() > 0 for n, p in sft.named_parameters() if "lora_B" in n)
     policy, pre, _ = load_for_grpo(checkpoint, {"r": 8, "alpha": 16})
@@ -276,11 +274,10 @@ def test_a_policy_with_past_frames_gets_the_datasets_history_offline_and_is_refu
     from lerobot_mobilevla.rl.policy_bridge import frames_to_prompt_batch, load_for_grpo
     from lerobot_mobilevla.rl.stage import policy_dataset
 
-    with torch_threads(1):
-        checkpoint = train_sft(expert_dataset, tmp_path / "sft", steps=2, num_frames=2, frame_stride=3)
-        policy, pre, _ = load_for_grpo(checkpoint)
-        dataset = policy_dataset(policy.config, REPO_ID, expert_dataset)
-        batch = frames_to_prompt_batch(policy, pre)([dataset[i] for i in (0, 5)])
+    checkpoint = train_sft(expert_dataset, tmp_path / "sft", steps=2, num_frames=2, frame_stride=3)
+    policy, pre, _ = load_for_grpo(checkpoint)
+    dataset = policy_dataset(policy.config, REPO_ID, expert_dataset)
+    batch = frames_to_prompt_batch(policy, pre)([dataset[i] for i in (0, 5)])
     frames = batch.model_inputs["pixel_values"]
     assert frames.shape[:2] == (2, 2)
     assert torch.equal(frames[0, 0], frames[0, 1])  # the episode's first frame stands in for the one 3 steps before it

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from grpo_stage_helpers import WORLD_SMALL, REPO_ID, expert_dataset, run_stage_cli, reward_parts, run_world_mode, sft_checkpoint, torch_threads  # noqa: F401
+from grpo_stage_helpers import WORLD_SMALL, REPO_ID, expert_dataset, run_stage_cli, reward_parts, run_world_mode, sft_checkpoint  # noqa: F401
 
 from lerobot_mobilevla.rl.visited import VisitedSettings, VisitedStateSource
 
@@ -28,8 +28,7 @@ def source(sft_checkpoint):
 def test_a_round_runs_the_policy_and_labels_its_states_with_the_expert(source):
     from lerobot_mobilevla.envs import expert_rollout
 
-    with torch_threads(1):
-        states = source.run_round()
+    states = source.run_round()
     log = source.rounds_log[-1]
     assert log["episodes"] == 3 and 3 <= log["decisions"] <= 12
     assert 0 <= log["target_out_of_view"] <= log["decisions"]
@@ -194,8 +193,7 @@ def test_only_target_in_view_draws_prompts_where_the_frame_shows_the_target(sft_
     settings = VisitedSettings(task="go_to,unload", hold_steps=3, seed=10001, max_decisions=6, starts_per_episode=6,
                                only_target_in_view=True)
     source = VisitedStateSource(policy, pre, settings, samples_per_step=2)
-    with torch_threads(1):
-        states = source.run_round()
+    states = source.run_round()
     source.close()
     log = source.rounds_log[-1]
     assert all(state.target_in_view for state in states)
@@ -212,8 +210,7 @@ def test_a_policy_with_past_frames_reads_them_at_its_visited_states(sft_checkpoi
     policy.config.num_frames, policy.config.frame_stride = 2, 3  # as `--policy.path=<ckpt> --policy.num_frames=2` does
     settings = VisitedSettings(task="go_to", hold_steps=3, seed=7, max_decisions=3, starts_per_episode=3)
     source = VisitedStateSource(policy, pre, settings, samples_per_step=1)
-    with torch_threads(1):
-        states = sorted(source.run_round(), key=lambda state: state.decision)
+    states = sorted(source.run_round(), key=lambda state: state.decision)
     source.close()
     assert len(states) >= 2, "the episode must run past its first decision for this check"
     rgb = [state.observation["pixels"]["rgb"] for state in states]
