@@ -16,6 +16,15 @@ from lerobot_mobilevla.rl.grpo import GRPOConfig, effective_reward_weights, grou
 from lerobot_mobilevla.rl.stage import parse_stage_config
 
 
+def assert_past_frames_as_select_action_keeps_them(episode: SampledEpisode) -> None:
+    """Two past frames, a decision every 3 steps (= frame_stride): decision k reads decisions k-1 and k, the
+    first reads its own frame twice."""
+    rgb = [dec.observation["pixels"]["rgb"] for dec in episode.decisions]
+    np.testing.assert_array_equal(episode.decisions[0].past_rgb, np.stack([rgb[0], rgb[0]]))
+    for k in range(1, len(rgb)):
+        np.testing.assert_array_equal(episode.decisions[k].past_rgb, np.stack([rgb[k - 1], rgb[k]]))
+
+
 def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_checkpoint):
     from lerobot_mobilevla.rl.policy_bridge import load_for_grpo
 
@@ -48,12 +57,21 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
             assert e.success == 0.0 or e.stopped  # a success ends with the policy's stop
             assert e.failed_stop == float(e.stopped and e.success == 0.0)  # a time-out is not a failed stop
             assert e.end_distance == pytest.approx(world.env(e.start.task, copy).goal_distance())
-            # past frames as select_action keeps them: decision k reads decisions k-1 and k (decision every 3 steps)
-            rgb = [dec.observation["pixels"]["rgb"] for dec in e.decisions]
-            np.testing.assert_array_equal(e.decisions[0].past_rgb, np.stack([rgb[0], rgb[0]]))
-            for k in range(1, len(rgb)):
-                np.testing.assert_array_equal(e.decisions[k].past_rgb, np.stack([rgb[k - 1], rgb[k]]))
-    assert any(len(e.decisions) > 1 for e in episodes), "the episodes must run past their first decision"
+            assert_past_frames_as_select_action_keeps_them(e)
+    # a sampled first decision often stops (a malformed answer parses to stop), so one step may hold no episode
+    # past its first decision (CI met 6 of 6): more seeded steps until one does, each checked the same way
+    longer = [e for e in episodes if len(e.decisions) > 1]
+    for seed in range(100, 106):
+        if longer:
+            break
+        more_world = EpisodeWorld(policy, pre, EpisodeSettings(task="go_to,crawl", hold_steps=3, seed=seed,
+                                                               max_decisions=max_decisions, decisions_per_episode=d_count))
+        more = more_world.run_episodes(policy.model, policy.tokenizer, next(more_world.start_source(2)).reward_columns["start"], cfg)
+        more_world.close()
+        for e in more:
+            assert_past_frames_as_select_action_keeps_them(e)
+        longer = [e for e in more if len(e.decisions) > 1]
+    assert longer, "the episodes must run past their first decision"
 
     # rows ordered (start b, draw d, copy n): each group of n contiguous rows is one start's n episodes
     assert groups.completion_ids.shape[0] == 2 * d_count * n
