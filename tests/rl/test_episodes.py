@@ -31,8 +31,12 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
     policy, pre, _ = load_for_grpo(sft_checkpoint)
     policy.config.num_frames, policy.config.frame_stride = 2, 3  # as `--policy.path=<ckpt> --policy.num_frames=2` does
     n, d_count, max_decisions = 3, 3, 4
-    world = EpisodeWorld(policy, pre, EpisodeSettings(task="go_to,crawl", hold_steps=3, seed=7, max_decisions=max_decisions,
-                                                      decisions_per_episode=d_count))
+
+    def world_of(seed: int) -> EpisodeWorld:
+        return EpisodeWorld(policy, pre, EpisodeSettings(task="go_to,crawl", hold_steps=3, seed=seed, max_decisions=max_decisions,
+                                                         decisions_per_episode=d_count))
+
+    world = world_of(7)
     cfg = GRPOConfig(num_generations=n, samples_per_step=2, max_completion_length=40)
     starts = next(world.start_source(2)).reward_columns["start"]
     assert [(s.task, s.seed) for s in starts] == [("go_to", 7), ("crawl", 8)]
@@ -64,8 +68,7 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
     for seed in range(100, 106):
         if longer:
             break
-        more_world = EpisodeWorld(policy, pre, EpisodeSettings(task="go_to,crawl", hold_steps=3, seed=seed,
-                                                               max_decisions=max_decisions, decisions_per_episode=d_count))
+        more_world = world_of(seed)
         more = more_world.run_episodes(policy.model, policy.tokenizer, next(more_world.start_source(2)).reward_columns["start"], cfg)
         more_world.close()
         for e in more:
