@@ -520,6 +520,14 @@ def effective_reward_weights(cfg: GRPOConfig, n_funcs: int) -> Tensor:
     return torch.tensor([w if s else 0.0 for w, s in zip(weights, switches)], dtype=torch.float32)
 
 
+def total_rewards(rewards_per_func: Tensor, weights: Tensor) -> Tensor:
+    """(R, K) rewards per function and (K,) weights -> (R,) weighted sums; NaN where no function scored the row
+    (unscorable: advantage 0)."""
+    rewards = (rewards_per_func * weights).nansum(dim=1)
+    rewards[torch.isnan(rewards_per_func).all(dim=1)] = math.nan
+    return rewards
+
+
 # ----------------------------------------------------------------------------------------------------------
 # The loop
 # ----------------------------------------------------------------------------------------------------------
@@ -573,8 +581,7 @@ def train_grpo(
         groups = generate_fn(model, tokenizer, next(batches), cfg)
         generation_time_s = time.perf_counter() - t0
         rewards_per_func = score_completions(reward_funcs, groups)  # (B*N, K)
-        rewards = (rewards_per_func * weights).nansum(dim=1)
-        rewards[torch.isnan(rewards_per_func).all(dim=1)] = math.nan  # unscorable: advantage 0
+        rewards = total_rewards(rewards_per_func, weights)
 
         # 3. group-relative advantages
         advantages, reward_std = group_advantages(rewards, cfg.num_generations, cfg.scale_rewards)
