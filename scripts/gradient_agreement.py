@@ -26,9 +26,11 @@ K_bc = g_b . g_c:
 
 It also reports the measured cosine between the disjoint B-start steps (B = `samples_per_step`, in start order,
 as a run groups them), each step against the sum of all other starts, and a bootstrap over starts (5-95%).
-Signals: "total" (the configured reward weights: what a run trains on) and each enabled reward alone. Writes
-`gradient_agreement.json` (the figures, per-start tasks and successes) and `gram.npz` (the Gram matrices) in
-`--out`, and `episodes.jsonl` as a run does.
+Per task, the same estimate between the tasks' mean gradients (mu_t . mu_u and their cosine): whether one
+task's gradient works against another's. Signals: "total" (the configured reward weights: what a run trains on)
+and each enabled reward alone. Writes `gradient_agreement.json` (the figures, per-start tasks and successes) and
+`gram.npz` (the Gram matrices) in `--out`, and `episodes.jsonl` as a run does; `--reanalyse --out DIR`
+recomputes the figures from them.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from tqdm import tqdm
+
+REPORT_NAME, GRAM_NAME = "gradient_agreement.json", "gram.npz"
 
 
 def agreement(gram: np.ndarray, batch: int) -> dict[str, float | None]:
@@ -68,6 +72,25 @@ def agreement(gram: np.ndarray, batch: int) -> dict[str, float | None]:
             rest.append(dot / (np.sqrt(gram[np.ix_(s, s)].sum() * gram[np.ix_(others, others)].sum()) + 1e-30))
         out["measured_step_vs_rest_cosine"] = float(np.mean(rest))
     return out
+
+
+def task_agreement(gram: np.ndarray, tasks: list[str]) -> dict:
+    """Per task t, the mean gradient mu_t of its starts: {"tasks", "starts", "dot": [t][u] the unbiased estimate of
+    mu_t . mu_u (pairs of distinct starts), "cosine": [t][u] = dot / sqrt(dot_tt dot_uu), None unless both > 0}."""
+    names = sorted(set(tasks))
+    index = {t: np.flatnonzero(np.asarray(tasks) == t) for t in names}
+    dot = []
+    for t in names:
+        row = []
+        for u in names:
+            block = gram[np.ix_(index[t], index[u])]
+            row.append(float(block[~np.eye(len(index[t]), dtype=bool)].mean()) if t == u and len(index[t]) > 1
+                       else float(block.mean()) if t != u else None)
+        dot.append(row)
+    cosine = [[float(dot[i][j] / np.sqrt(dot[i][i] * dot[j][j]))
+               if dot[i][i] is not None and dot[j][j] is not None and dot[i][i] > 0 and dot[j][j] > 0 else None
+               for j in range(len(names))] for i in range(len(names))]
+    return {"tasks": names, "starts": [int(len(index[t])) for t in names], "dot": dot, "cosine": cosine}
 
 
 def bootstrap(gram: np.ndarray, batch: int, draws: int = 1000, seed: int = 0) -> dict[str, list[float]]:
@@ -158,11 +181,22 @@ def per_start_gradients(policy, world, rewards, settings, starts: int) -> tuple[
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="\n".join(__doc__.splitlines()[2:]))
-    parser.add_argument("--policy-path", required=True, help="the checkpoint (a pretrained_model directory)")
+    parser.add_argument("--policy-path", help="the checkpoint (a pretrained_model directory)")
     parser.add_argument("--config-json", default="{}", help="the GRPO stage's config (episodes mode) as JSON")
     parser.add_argument("--starts", type=int, default=64, help="starts to sample (N episodes each); >= 2 steps' worth")
     parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--reanalyse", action="store_true",
+                        help="sample nothing: recompute the figures of --out from its saved Gram matrices")
     args = parser.parse_args(argv)
+    out = Path(args.out)
+    if args.reanalyse:
+        for name in (REPORT_NAME, GRAM_NAME):
+            if not (out / name).is_file():
+                raise SystemExit(f"--reanalyse: {out / name} not found (run without --reanalyse first)")
+        write_report(out)
+        return
+    if args.policy_path is None:
+        raise SystemExit("--policy-path is required (unless --reanalyse)")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot_mobilevla.rl.episodes import EpisodeSettings, EpisodeWorld
     from lerobot_mobilevla.rl.policy_bridge import bound_rewards, load_for_grpo
@@ -175,7 +209,6 @@ def main(argv: list[str] | None = None) -> None:
     if args.starts < 2 * settings.grpo.samples_per_step:
         raise SystemExit(f"--starts={args.starts}: expected at least two steps' worth (2 x samples_per_step = "
                          f"{2 * settings.grpo.samples_per_step})")
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "episodes.jsonl").unlink(missing_ok=True)
     t0 = time.perf_counter()
@@ -186,27 +219,34 @@ def main(argv: list[str] | None = None) -> None:
     rewards = bound_rewards(reward_functions_for("episodes"), settings.reward_names, policy)
     grads, records = per_start_gradients(policy, world, rewards, settings, args.starts)
     world.close()
-    batch = settings.grpo.samples_per_step
     report = {"policy": args.policy_path, "config": json.loads(args.config_json), "starts": len(records),
-              "parameters": int(next(iter(grads.values())).shape[1]), "samples_per_step": batch,
+              "parameters": int(next(iter(grads.values())).shape[1]), "samples_per_step": settings.grpo.samples_per_step,
               "successes": sum(r["successes"] for r in records), "episodes": len(records) * settings.grpo.num_generations,
               "groups_without_success_spread": sum(r["successes"] in (0, settings.grpo.num_generations) for r in records),
-              "signals": {}, "per_start": records, "wall_s": None}
-    grams = {}
-    for name, g in grads.items():
-        gram = g.astype(np.float64) @ g.astype(np.float64).T
-        grams[name] = gram
-        report["signals"][name] = {**agreement(gram, batch), "bootstrap_5_95": bootstrap(gram, batch)}
-    np.savez(out / "gram.npz", **grams, tasks=np.array([r["task"] for r in records]))
-    report["wall_s"] = time.perf_counter() - t0
-    (out / "gradient_agreement.json").write_text(json.dumps(report, indent=2))
+              "per_start": records, "wall_s": time.perf_counter() - t0}
+    grams = {name: g.astype(np.float64) @ g.astype(np.float64).T for name, g in grads.items()}
+    np.savez(out / GRAM_NAME, **grams)
+    (out / REPORT_NAME).write_text(json.dumps(report, indent=2))
+    write_report(out)
+
+
+def write_report(out: Path) -> dict:
+    """Adds the figures of every signal (`agreement`, `bootstrap`, `task_agreement`) to `out`'s report from its
+    saved Gram matrices; prints a line per signal. -> the report."""
+    report = json.loads((out / REPORT_NAME).read_text())
+    batch, tasks = report["samples_per_step"], [r["task"] for r in report["per_start"]]
+    with np.load(out / GRAM_NAME) as saved:
+        grams = {name: saved[name] for name in saved.files if saved[name].ndim == 2}
+    report["signals"] = {name: {**agreement(gram, batch), "bootstrap_5_95": bootstrap(gram, batch),
+                                "tasks": task_agreement(gram, tasks)} for name, gram in grams.items()}
+    (out / REPORT_NAME).write_text(json.dumps(report, indent=2))
     for name, s in report["signals"].items():
         half = s["starts_for_cosine_half"]
         print(f"{name}: signal share per start {s['signal_share_per_start']}; expected cosine of two {batch}-start "
               f"steps {s[f'expected_cosine_{batch}']:.3f} (measured {s.get('measured_step_cosine', float('nan')):.3f}); "
               f"starts a step for cosine 0.5: {'none (no signal measured)' if half is None else round(half)}")
     print(f"{report['successes']} successes in {report['episodes']} episodes; {report['wall_s']:.0f} s; {out}")
-
+    return report
 
 if __name__ == "__main__":
     main()

@@ -33,6 +33,16 @@ def test_signal_and_noise_are_recovered_from_the_gram_matrix_of_known_gradients(
     low, high = agreement_script.bootstrap(grads @ grads.T, batch=4, draws=300)["expected_cosine_4"]
     assert low <= out["expected_cosine_4"] <= high
 
+    # two tasks pulling opposite ways: each task's mean gradient is found, and their cosine is about -1
+    tasks = ["crawl", "distinguish"] * (starts // 2)
+    pull = {"crawl": mu, "distinguish": -mu}
+    opposed = np.stack([pull[t] for t in tasks]) + rng.normal(size=(starts, dims))
+    by_task = agreement_script.task_agreement(opposed @ opposed.T, tasks)
+    assert by_task["tasks"] == ["crawl", "distinguish"] and by_task["starts"] == [32, 32]
+    assert by_task["dot"][0][0] == pytest.approx(mu2, rel=0.3) and by_task["dot"][0][1] == pytest.approx(-mu2, rel=0.3)
+    assert by_task["cosine"][0][1] == pytest.approx(-1.0, abs=0.3) and by_task["cosine"][0][0] == 1.0
+    assert agreement_script.agreement(opposed @ opposed.T, batch=4)["signal_mu2"] == pytest.approx(0.0, abs=0.3 * mu2)
+
     noise_only = rng.normal(size=(starts, dims))
     none = agreement_script.agreement(noise_only @ noise_only.T, batch=4)
     assert abs(none["measured_step_cosine"]) < 0.03 and abs(none["signal_mu2"]) < 0.05 * none["noise_sigma2"]
@@ -105,6 +115,18 @@ def test_cli_writes_the_figures_and_the_gram_matrices(sft_checkpoint, tmp_path):
         assert np.diag(gram).min() >= 0
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 2  # two 2-start batches, as a run logs them
     assert "starts a step for cosine 0.5" in done.stdout
+    assert report["signals"]["total"]["tasks"]["tasks"] == ["go_to"]
+
+    # the figures again from the saved Gram matrices alone, no policy
+    (out / "gradient_agreement.json").write_text(json.dumps({k: v for k, v in report.items() if k != "signals"}))
+    again = subprocess.run([sys.executable, str(SCRIPT), "--reanalyse", "--out", str(out)],
+                           capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
+    assert again.returncode == 0, again.stderr[-3000:]
+    recomputed = json.loads((out / "gradient_agreement.json").read_text())["signals"]
+    assert json.dumps(recomputed, sort_keys=True) == json.dumps(report["signals"], sort_keys=True)  # NaN-safe
+    missing = subprocess.run([sys.executable, str(SCRIPT), "--reanalyse", "--out", str(tmp_path / "nothing")],
+                             capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
+    assert missing.returncode != 0 and "nothing/gradient_agreement.json not found" in missing.stderr
 
     refused = subprocess.run([sys.executable, str(SCRIPT), "--policy-path", str(sft_checkpoint), "--starts", "3",
                               "--out", str(out), "--config-json", json.dumps(config)],
