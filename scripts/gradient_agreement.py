@@ -26,7 +26,8 @@ K_bc = g_b . g_c:
 
 It also reports the measured cosine between the disjoint B-start steps (B = `samples_per_step`, in start order,
 as a run groups them), each step against the sum of all other starts, and a bootstrap over starts (5-95%).
-Per task, the same estimate between the tasks' mean gradients (mu_t . mu_u and their cosine): whether one
+Each signal is also split by tokens: "think" (the reasoning before `<answer>`) and "answer" (from `<answer>` on):
+where in the completion the signal lies. Per task, the same estimate between the tasks' mean gradients (mu_t . mu_u and their cosine): whether one
 task's gradient works against another's. Signals: "total" (the configured reward weights: what a run trains on)
 and each enabled reward alone. Writes `gradient_agreement.json` (the figures, per-start tasks and successes) and
 `gram.npz` (the Gram matrices) in `--out`, and `episodes.jsonl` as a run does; `--reanalyse --out DIR`
@@ -118,9 +119,27 @@ def signal_advantages(per_func: torch.Tensor, signals: dict[str, torch.Tensor], 
     return {name: group_advantages(total_rewards(per_func, weights), n, scale_rewards)[0] for name, weights in signals.items()}
 
 
-def start_gradients(model, groups, advantages: dict[str, torch.Tensor], rows_per_start: int, cfg) -> dict[str, list[np.ndarray]]:
+def answer_spans(completion_ids: torch.Tensor, completion_mask: torch.Tensor, tokenizer) -> dict[str, torch.Tensor]:
+    """(R, C) masks that split each completion's tokens in two: "answer" from its first `<answer>` token on (EOS
+    included), "think" the tokens before it (all of a row without `<answer>`)."""
+    from lerobot_mobilevla import cot
+
+    answer_id = tokenizer.convert_tokens_to_ids(cot.ANSWER_OPEN)
+    if answer_id is None or answer_id == tokenizer.unk_token_id:
+        raise ValueError(f"the tokenizer has no {cot.ANSWER_OPEN!r} token: the answer span cannot be found")
+    is_open = completion_ids == answer_id
+    first = torch.where(is_open.any(dim=1), is_open.int().argmax(dim=1), torch.full_like(is_open[:, 0], completion_ids.shape[1], dtype=torch.long))
+    after = torch.arange(completion_ids.shape[1], device=completion_ids.device)[None, :] >= first[:, None]
+    mask = completion_mask.bool()
+    return {"think": (mask & ~after).to(completion_mask.dtype), "answer": (mask & after).to(completion_mask.dtype)}
+
+
+def start_gradients(model, groups, advantages: dict[str, torch.Tensor], rows_per_start: int, cfg,
+                    spans: dict[str, torch.Tensor] | None = None) -> dict[str, list[np.ndarray]]:
     """{signal: [g_b (P,) float32 for each start b of `groups`]}: the gradient over the trainable parameters of
-    sum over start b's rows and completion tokens of -A * log pi (the step's loss before its token normalizer)."""
+    sum over start b's rows and completion tokens of -A * log pi (the step's loss before its token normalizer).
+    With `spans` ({span: (R, C) mask}, a partition of the completion tokens), also "signal:span" over that span's
+    tokens only; "signal" is then their sum (the gradient is linear in the tokens)."""
     from lerobot_mobilevla.rl.grpo import _accepts_logits_to_keep, grpo_loss, token_logps
 
     params = [p for p in model.parameters() if p.requires_grad]
@@ -128,24 +147,33 @@ def start_gradients(model, groups, advantages: dict[str, torch.Tensor], rows_per
     input_ids = torch.cat([groups.prompt_ids, groups.completion_ids], dim=1)
     attention = torch.cat([groups.prompt_mask, groups.completion_mask], dim=1)
     width = groups.completion_ids.shape[1]
-    names = list(advantages)
-    grads: dict[str, list[np.ndarray]] = {name: [] for name in names}
+    masks = spans or {"": groups.completion_mask}
+    parts = [(name, span) for name in advantages for span in masks]
+    grads: dict[str, list[np.ndarray]] = {name: [] for name in advantages}
+    grads.update({f"{name}:{span}": [] for name, span in parts if span})
     for b in range(groups.prompt_ids.shape[0] // rows_per_start):
         rows = slice(b * rows_per_start, (b + 1) * rows_per_start)
         extras = {key: value[rows] for key, value in groups.extras.items()}
         logps = token_logps(model, input_ids[rows], attention[rows], extras, width, cfg.temperature, keep_logits)
-        for i, name in enumerate(names):
-            loss, _ = grpo_loss(logps, logps.detach(), None, advantages[name][rows], groups.completion_mask[rows],
+        whole = {name: 0.0 for name in advantages}
+        for i, (name, span) in enumerate(parts):
+            loss, _ = grpo_loss(logps, logps.detach(), None, advantages[name][rows], masks[span][rows],
                                 cfg.epsilon, 0.0, cfg.loss_type, normalizer=1.0)
-            g = torch.autograd.grad(loss, params, retain_graph=i < len(names) - 1, allow_unused=True)
-            grads[name].append(torch.cat([(x if x is not None else torch.zeros_like(p)).reshape(-1)
-                                          for x, p in zip(g, params)]).float().cpu().numpy())
+            g = torch.autograd.grad(loss, params, retain_graph=i < len(parts) - 1, allow_unused=True)
+            flat = torch.cat([(x if x is not None else torch.zeros_like(p)).reshape(-1) for x, p in zip(g, params)])
+            flat = flat.float().cpu().numpy()
+            whole[name] = whole[name] + flat
+            if span:
+                grads[f"{name}:{span}"].append(flat)
+        for name in advantages:
+            grads[name].append(whole[name])
     return grads
 
 
 def per_start_gradients(policy, world, rewards, settings, starts: int) -> tuple[dict[str, np.ndarray], list[dict]]:
     """-> ({signal: (G, P) float32 gradients}, per-start records) for `starts` starts of the world's seeds.
-    Signals: "total" (the configured reward weights) and each enabled reward alone."""
+    Signals: "total" (the configured reward weights) and each enabled reward alone, each also split into its
+    "think" and "answer" tokens ("total:think", "total:answer", ...)."""
     from lerobot_mobilevla.rl.grpo import effective_reward_weights, score_completions
 
     cfg = settings.grpo
@@ -156,7 +184,7 @@ def per_start_gradients(policy, world, rewards, settings, starts: int) -> tuple[
             signals[name] = torch.nn.functional.one_hot(torch.tensor(k), len(rewards)).float()
     n = cfg.num_generations
     rows_per_start = n * world.settings.decisions_per_episode
-    grads: dict[str, list[np.ndarray]] = {name: [] for name in signals}
+    grads: dict[str, list[np.ndarray]] = {}
     records: list[dict] = []
     source = world.start_source(cfg.samples_per_step)
     bar = tqdm(total=starts, desc="starts")
@@ -164,10 +192,11 @@ def per_start_gradients(policy, world, rewards, settings, starts: int) -> tuple[
     while len(records) < starts:
         groups = world.generate_fn(model, tokenizer, next(source), cfg)
         advantages = signal_advantages(score_completions(rewards, groups), signals, n, cfg.scale_rewards)
-        step = start_gradients(model, groups, advantages, rows_per_start, cfg)
+        spans = answer_spans(groups.completion_ids, groups.completion_mask, tokenizer)
+        step = start_gradients(model, groups, advantages, rows_per_start, cfg, spans)
         for b in range(min(len(step["total"]), starts - len(records))):
-            for name in signals:
-                grads[name].append(step[name][b])
+            for name in step:
+                grads.setdefault(name, []).append(step[name][b])
             rows = slice(b * rows_per_start, (b + 1) * rows_per_start)
             start = groups.reward_columns["start"][rows.start]
             success = groups.reward_columns["success"][rows][:n]  # draw 0's N rows: the N episodes

@@ -74,8 +74,16 @@ def test_the_per_start_gradients_add_up_to_the_steps_grpo_loss_gradient(sft_chec
     world.close()
     assert advantages["total"].abs().sum() > 0  # some group has a spread: the gradient is not trivially 0
     policy.model.eval()  # LoRA dropout off: the two ways of computing must see the same network
-    per_start = agreement_script.start_gradients(policy.model, groups, advantages, 3 * 2, cfg)["total"]
-    assert len(per_start) == 2
+    spans = agreement_script.answer_spans(groups.completion_ids, groups.completion_mask, policy.tokenizer)
+    assert torch.equal(spans["think"] + spans["answer"], groups.completion_mask)
+    answer_id = policy.tokenizer.convert_tokens_to_ids("<answer>")
+    for ids, think, answer in zip(groups.completion_ids, spans["think"], spans["answer"]):
+        if answer.any():  # the answer span opens with <answer>; no <answer> in the think
+            assert ids[answer.bool()][0] == answer_id and not (ids[think.bool()] == answer_id).any()
+    split = agreement_script.start_gradients(policy.model, groups, advantages, 3 * 2, cfg, spans)
+    per_start = split["total"]
+    assert len(per_start) == 2 and len(split["total:think"]) == len(split["total:answer"]) == 2
+    np.testing.assert_allclose(per_start[0], split["total:think"][0] + split["total:answer"][0], rtol=1e-5, atol=1e-9)
 
     model = policy.model
     params = [p for p in model.parameters() if p.requires_grad]
@@ -106,7 +114,8 @@ def test_cli_writes_the_figures_and_the_gram_matrices(sft_checkpoint, tmp_path):
     report = json.loads((out / "gradient_agreement.json").read_text())
     assert report["starts"] == 4 and report["episodes"] == 12
     assert [r["seed"] for r in report["per_start"]] == [5, 6, 7, 8]
-    assert set(report["signals"]) == {"total", "success", "progress"}
+    names = {"total", "success", "progress"}
+    assert set(report["signals"]) == names | {f"{n}:{span}" for n in names for span in ("think", "answer")}
     grams = np.load(out / "gram.npz")
     for name in ("total", "success", "progress"):
         gram = grams[name]
