@@ -38,7 +38,8 @@ starts only) and `generate_fn` the hook for `train_grpo(..., generate_fn=...)`; 
 the cost of stopping away from the goal, `stop_choice_reward` and `near_stop_reward` (all three opt-in: on only
 when the config's `rewards` names them). Each step appends one JSON line to `log_path`: its episodes, decisions,
 stops, successes, `missed_stops` (decisions that went on where stopping would have succeeded),
-`failed_stop_distance_m` (the mean d_end of its failed stops, null without one), starts ([task, seed] each) and
+`failed_stop_distance_m` (the mean d_end of its failed stops, null without one), `unparsable_stops` (episodes
+ended by the safe stop of an answer that did not parse), starts ([task, seed] each) and
 the seconds of its two parts.
 """
 
@@ -99,6 +100,7 @@ class Decision:
     completion_ids: torch.Tensor  # (L,) the sampled token ids, EOS included when generated
     completion: str
     stop_would_succeed: bool = False  # whether stopping at this decision's state would succeed (the task's check)
+    answer_parsed: bool = True  # False: the completion did not parse and the CoT contract sent its safe stop
 
 
 @dataclass
@@ -132,6 +134,12 @@ class SampledEpisode:
         """exp(-d_end / scale_m) when the episode ended with the policy's stop (1.0 at the goal point, 0.37 a
         scale away), 0.0 for a time-out: how near the goal the stop was, graded where `success` is 0 or 1."""
         return float(np.exp(-self.end_distance / scale_m)) if self.stopped else 0.0
+
+    @property
+    def unparsable_stop(self) -> bool:
+        """Whether the episode ended with the safe stop of an answer that did not parse (a failed stop that the
+        policy's command never chose)."""
+        return self.stopped and bool(self.decisions) and not self.decisions[-1].answer_parsed
 
     @property
     def missed_stops(self) -> int:
@@ -231,9 +239,10 @@ class EpisodeWorld:
             still = []
             for row, k in enumerate(running):
                 ids = groups.completion_ids[row][groups.completion_mask[row].bool()].cpu()
+                parsed = cot.parse_completion(groups.completions[row], config.actions, config.limits)
                 episodes[k].decisions.append(Decision(observations[k], pasts[row], ids, groups.completions[row],
-                                                      envs[k].success_if_stopped()))
-                command = cot.parse_completion(groups.completions[row], config.actions, config.limits).as_vector()
+                                                      envs[k].success_if_stopped(), parsed.ok))
+                command = parsed.as_vector()
                 ended = False
                 for _ in range(s.hold_steps):
                     observations[k], _, terminated, truncated, info = envs[k].step(command)
@@ -298,6 +307,7 @@ class EpisodeWorld:
                   "decisions": sum(len(e.decisions) for e in episodes), "stops": sum(e.stopped for e in episodes),
                   "successes": int(sum(e.success for e in episodes)),
                   "missed_stops": sum(e.missed_stops for e in episodes),
+                  "unparsable_stops": sum(e.unparsable_stop for e in episodes),
                   "failed_stop_distance_m": float(np.mean(failed_stop_distances)) if failed_stop_distances else None,
                   "progress": float(np.mean([e.progress for e in episodes])),
                   "starts": [[start.task, start.seed] for start in batch.reward_columns["start"]],

@@ -10,6 +10,7 @@ import pytest
 import torch
 from grpo_stage_helpers import WORLD_SMALL, expert_dataset, reward_parts, run_world_mode, sft_checkpoint, train_sft  # noqa: F401
 
+from lerobot_mobilevla import cot
 from lerobot_mobilevla.rl.episodes import (EPISODE_REWARD_FUNCTIONS, Decision, EpisodeSettings, EpisodeStart, EpisodeWorld, SampledEpisode,
                                            decision_picks)
 from lerobot_mobilevla.rl.grpo import GRPOConfig, effective_reward_weights, group_advantages
@@ -48,6 +49,10 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
     assert torch.equal(again.completion_ids, groups.completion_ids)
 
     assert len(episodes) == 2 * n
+    for e in episodes:  # each decision records whether its answer parsed (an unparsable one is the safe stop)
+        for dec in e.decisions:
+            assert dec.answer_parsed == cot.parse_completion(dec.completion, policy.config.actions, policy.config.limits).ok
+        assert e.unparsable_stop == (e.stopped and not e.decisions[-1].answer_parsed)
     for b, start in enumerate(starts):
         copies = episodes[b * n:(b + 1) * n]
         assert all(e.start == start for e in copies)
@@ -161,6 +166,12 @@ def test_stop_choice_credits_the_one_decision_that_stopped_wrongly_or_missed_the
     assert [good.stop_choice(k) for k in range(3)] == [1.0, 1.0, 1.0] and good.missed_stops == 0
     assert [early.stop_choice(k) for k in range(3)] == [1.0, 1.0, 0.0] and early.missed_stops == 0
     assert [missed.stop_choice(k) for k in range(3)] == [1.0, 0.0, 0.0] and missed.missed_stops == 2
+    assert not (good.unparsable_stop or early.unparsable_stop or missed.unparsable_stop)
+    garbled = episode([False, False], stopped=True)
+    garbled.decisions[-1].answer_parsed = False  # its last answer did not parse: the contract's safe stop ended it
+    assert garbled.unparsable_stop and garbled.failed_stop == 1.0
+    garbled.stopped = False  # an unparsable answer before a time-out ended nothing
+    assert not garbled.unparsable_stop
     assert EPISODE_REWARD_FUNCTIONS["stop_choice"]([""] * 2, [""] * 2, stop_choice=[1.0, 0.0]) == [1.0, 0.0]
     named = parse_stage_config({"rewards": ["success", "stop_choice"]}, mode="episodes")
     assert list(named.grpo.reward_switches) == [True, False, False, False, True, False]
@@ -199,7 +210,7 @@ def test_stage_cli_episodes_mode_with_past_frames_runs_and_saves(expert_dataset,
     steps = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert [s["step"] for s in steps] == [1, 2]
     assert all(s["episodes"] == 3 and 3 <= s["decisions"] <= 9 and 0 <= s["successes"] <= s["stops"] <= 3
-               and 0 <= s["missed_stops"] <= s["decisions"] for s in steps)
+               and 0 <= s["missed_stops"] <= s["decisions"] and 0 <= s["unparsable_stops"] <= s["stops"] for s in steps)
     # the mean distance of a step's failed stops (m), null in a step without one
     assert all((s["failed_stop_distance_m"] is None) == (s["stops"] == s["successes"]) for s in steps)
     assert all(s["failed_stop_distance_m"] is None or s["failed_stop_distance_m"] >= 0 for s in steps)
