@@ -123,6 +123,10 @@ class MobileVLAR1Config(PreTrainedConfig):
     # carries (duration_s * control_fps steps).
     n_action_steps: int = 1
     control_fps: float = 10.0
+    # A decision whose answer does not parse is sampled again, up to `answer_retries` more times, before the
+    # CoT contract's safe stop is sent (ours, not the paper's; needs `do_sample`: greedy decoding would repeat
+    # the same text). 0 = the safe stop at once.
+    answer_retries: int = 0
 
     # --- Fine-tuning (paper section 4.1: LoRA r=16, alpha=32 on attention and MLP projections) -------
     # None = the preset's choice: tiny trains its random LLM fully, paper uses LoRA.
@@ -167,6 +171,13 @@ class MobileVLAR1Config(PreTrainedConfig):
             raise ValueError(f"--policy.frame_stride={self.frame_stride}: expected at least 1 (control steps between frames)")
         if self.n_action_steps < 1:
             raise ValueError(f"--policy.n_action_steps={self.n_action_steps}: expected at least 1")
+        if self.answer_retries < 0:
+            raise ValueError(f"--policy.answer_retries={self.answer_retries}: expected >= 0 (0 = the safe stop at once)")
+        if self.answer_retries and not self.do_sample:
+            raise ValueError(
+                f"--policy.answer_retries={self.answer_retries} needs --policy.do_sample=true (greedy decoding would "
+                "generate the same unparsable text again)"
+            )
         if "stop" not in self.actions:
             raise ValueError(f"--policy.actions={self.actions}: the vocabulary must contain 'stop' (the safe command)")
         if self.goal_loss_weight < 0:

@@ -117,6 +117,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         self.stop_window_frames = round(config.stop_loss_window_s * dataset_meta.fps) if window_on else 0
         self.last_reasoning: list[str] = []
         self.last_decisions: list[cot.ParsedCommand] = []
+        self.last_attempts: list[int] = []  # generations each of the last decisions took (1 + its answer retries)
         self.reset()
 
     # ------------------------------------------------------------------------------------ save / load
@@ -344,8 +345,19 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         return [self.tokenizer.decode([t for t in row.tolist() if t not in drop], skip_special_tokens=False) for row in completion_ids]
 
     def _decide(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
+        """One decision per sample -> commands (B, 4) [vx m/s, vy m/s, wz rad/s, action id] and how many control
+        steps each is held (B,). A sample whose answer does not parse is generated again, up to
+        `answer_retries` times; one that never parses gets the CoT contract's safe stop."""
         texts = self.generate_completions(batch)
         parsed = [cot.parse_completion(t, self.config.actions, self.config.limits) for t in texts]
+        self.last_attempts = [1] * len(texts)
+        for _ in range(self.config.answer_retries):
+            failed = [i for i, p in enumerate(parsed) if not p.ok]
+            if not failed:
+                break
+            for i, text in zip(failed, self.generate_completions(_batch_rows(batch, failed, len(texts)))):
+                texts[i], parsed[i] = text, cot.parse_completion(text, self.config.actions, self.config.limits)
+                self.last_attempts[i] += 1
         self.last_reasoning, self.last_decisions = texts, parsed
         commands = torch.stack([torch.from_numpy(p.as_vector()) for p in parsed])
         holds = torch.tensor(
@@ -384,3 +396,17 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             self._remaining[due] = holds[due]
         self._remaining -= 1
         return self._held.clone().to(device)
+
+
+def _batch_rows(batch: dict[str, Any], rows: list[int], batch_size: int) -> dict[str, Any]:
+    """The samples `rows` of a policy batch: every tensor or list with `batch_size` entries is indexed along its
+    first dimension; anything else (a task string shared by all, a scalar) is kept as it is."""
+    picked: dict[str, Any] = {}
+    for key, value in batch.items():
+        if isinstance(value, Tensor) and value.dim() > 0 and value.shape[0] == batch_size:
+            picked[key] = value[torch.tensor(rows, device=value.device)]
+        elif isinstance(value, (list, tuple)) and len(value) == batch_size:
+            picked[key] = [value[i] for i in rows]
+        else:
+            picked[key] = value
+    return picked

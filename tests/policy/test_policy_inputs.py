@@ -122,6 +122,58 @@ def test_untrusted_output_never_reaches_the_env_unsafe():
     assert action[1].tolist() == [1.0, -0.5, 1.5, float(DEFAULT_ACTIONS.index("dance"))]
 
 
+class QueuedTextPolicy(MobileVLAR1Policy):
+    """The real policy whose generations come from a queue of text lists, one list per call; each call records
+    the rows' instructions it was asked for."""
+
+    queue: list[list[str]] = []
+    asked: list[list[str]] = []
+
+    def generate_completions(self, batch, **overrides):
+        type(self).asked.append(list(batch["task"]))
+        return list(type(self).queue.pop(0))
+
+
+MOVE = '<think>ahead</think><answer>{"velocity": [0.4, 0.0, 0.0], "action": "move"}</answer>'
+
+
+def test_an_unparsable_answer_is_sampled_again_for_its_row_only_then_safe_stop():
+    cfg = make_config(do_sample=True, answer_retries=2)
+    policy = QueuedTextPolicy(cfg)
+    pre, _ = make_mobilevla_r1_pre_post_processors(cfg)
+    batch = pre(observation(batch=3))
+    batch["task"] = ["go to the red cube", "crawl under the bar", "go through the gate"]
+    QueuedTextPolicy.asked = []
+    QueuedTextPolicy.queue = [["I am pass oversing onto", MOVE, "[0.0,3, 0.0, 0.23]"], [MOVE, "no answer"], ["still none"]]
+    action = policy.select_action(batch)
+    # the first retry asks for rows 0 and 2 only; the second for row 2, which never parses
+    assert QueuedTextPolicy.asked[1:] == [["go to the red cube", "go through the gate"], ["go through the gate"]]
+    assert policy.last_attempts == [2, 1, 3]
+    assert action[0].tolist() == pytest.approx([0.4, 0.0, 0.0, float(DEFAULT_ACTIONS.index("move"))])
+    assert action[2].tolist() == [0.0, 0.0, 0.0, float(DEFAULT_ACTIONS.index("stop"))]
+    assert policy.last_reasoning[0] == MOVE and policy.last_reasoning[2] == "still none"
+
+
+def test_answer_retries_with_the_real_untrained_model_end_in_the_safe_stop():
+    """The random tiny LLM almost never writes a parsable answer: each row is generated 1 + 2 times, and a row
+    that parsed on the way keeps what it parsed."""
+    cfg = make_config(do_sample=True, answer_retries=2, max_new_tokens=8)
+    policy = MobileVLAR1Policy(cfg)
+    pre, _ = make_mobilevla_r1_pre_post_processors(cfg)
+    action = policy.select_action(pre(observation()))
+    for row, (attempts, parsed) in enumerate(zip(policy.last_attempts, policy.last_decisions)):
+        assert attempts == 3 or (parsed.ok and attempts <= 3)
+        if not parsed.ok:
+            assert action[row].tolist() == [0.0, 0.0, 0.0, float(DEFAULT_ACTIONS.index("stop"))]
+
+
+def test_answer_retries_need_sampling():
+    with pytest.raises(ValueError, match=r"--policy.answer_retries=2 needs --policy.do_sample=true"):
+        make_config(answer_retries=2)
+    with pytest.raises(ValueError, match=r"--policy.answer_retries=-1: expected >= 0"):
+        make_config(answer_retries=-1, do_sample=True)
+
+
 @pytest.mark.parametrize(
     "mutate, message",
     [
