@@ -12,7 +12,9 @@ its 95% interval. With `--endings`, a second table counts
 how each policy's QUARD episodes ended, pooled: successes / failed stops (`stop` away from the goal) /
 time-outs, per task and over all tasks, from the run folders beside each results.csv (`runs/<policy>/<task>/`:
 `run.json` and the env's `episodes.jsonl`), and a third the median distance from the goal point where the
-failed stops ended (m; from the records that log `goal_distance_m`).
+failed stops ended (m; from the records that log `goal_distance_m`). With `--along POLICY`, a table of each
+policy's per-task change from the first and how it lines up with POLICY's change (for example: does a GRPO run
+move the tasks the way greedy decoding of its SFT does?).
 """
 
 from __future__ import annotations
@@ -129,12 +131,40 @@ def markdown(pooled: dict[str, dict[str, float]], found: dict[str, int], episode
     return "\n".join(lines)
 
 
+def along_markdown(pooled: dict[str, dict[str, float]], reference: str) -> str:
+    """How each policy's per-task change from the first policy lines up with `reference`'s change: the change
+    d_p (success points per task), its cosine with d_ref and its projection (d_p . d_ref) / |d_ref|^2 (1 = as far
+    along d_ref as `reference` itself). ValueError when `reference` is not pooled or did not change."""
+    names = list(pooled)
+    if reference not in pooled or reference == names[0]:
+        raise ValueError(f"--along {reference}: expected one of the pooled policies after the first {names[:1]}, got {names}")
+    tasks = [t for t in TASK_ORDER if all(t in row for row in pooled.values())]
+
+    def change(policy: str) -> list[float]:
+        return [pooled[policy][t] - pooled[names[0]][t] for t in tasks]
+
+    d_ref = change(reference)
+    ref_norm2 = sum(x * x for x in d_ref)
+    if ref_norm2 == 0:
+        raise ValueError(f"--along {reference}: its per-task successes equal {names[0]}'s, so there is no direction")
+    lines = [f"| policy (change from {names[0]}, points) | " + " | ".join(tasks) + f" | cosine with {reference}'s | along {reference}'s |",
+             "|---" * (len(tasks) + 3) + "|"]
+    for policy in names[1:]:
+        d = change(policy)
+        dot, norm = sum(x * y for x, y in zip(d, d_ref)), sum(x * x for x in d) ** 0.5
+        cosine = f"{dot / (norm * ref_norm2 ** 0.5):+.2f}" if norm else "-"
+        lines.append(f"| {policy} | " + " | ".join(f"{100 * x:+.1f}" for x in d) + f" | {cosine} | {dot / ref_norm2:+.2f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="\n".join(__doc__.splitlines()[2:]))
     parser.add_argument("results", nargs="+", type=Path, help="eval.py results.csv files (one per seed set)")
     parser.add_argument("--endings", action="store_true",
                         help="also count successes / failed stops / time-outs per task from the runs beside each results.csv")
+    parser.add_argument("--along", metavar="POLICY",
+                        help="also compare every policy's per-task change from the first with POLICY's change (cosine, projection)")
     args = parser.parse_args(argv)
     for path in args.results:
         if not path.is_file():
@@ -144,7 +174,14 @@ def main(argv: list[str] | None = None) -> None:
         endings, stop_distances = pool_endings(args.results) if args.endings else (None, None)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
+    try:
+        along = along_markdown(pooled, args.along) if args.along else None
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
     print(markdown(pooled, found, episodes))
+    if along is not None:
+        print()
+        print(along)
     if endings is not None:
         print()
         print(endings_markdown(endings, [p for p in pooled if p in endings]))

@@ -291,6 +291,25 @@ def test_pool_eval_pools_seed_sets_weighted_by_episodes(tmp_path):
     assert refused.returncode != 0 and f"{bad}: no 'value' column" in refused.stderr
 
 
+def test_pool_eval_along_gives_each_change_its_cosine_and_projection_on_a_reference_change(tmp_path):
+    header = "policy,table,metric,value,episodes\n"
+    results = tmp_path / "results.csv"
+    rows = {"sft": (0.5, 0.5), "greedy": (0.7, 0.3), "grpo": (0.6, 0.5), "flat": (0.5, 0.5)}
+    results.write_text(header + "".join(f"{p},quard,Go to,{a},8\n{p},quard,Crawl,{c},8\n" for p, (a, c) in rows.items()))
+    script = [sys.executable, str(ROOT / "scripts" / "pool_eval.py"), str(results), "--along"]
+    done = subprocess.run([*script, "greedy"], capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "| policy (change from sft, points) | Go to | Crawl | cosine with greedy's | along greedy's |" in done.stdout
+    assert "| greedy | +20.0 | -20.0 | +1.00 | +1.00 |" in done.stdout
+    # grpo (+10, 0) against greedy (+20, -20): cosine 200 / (10 * 28.28) = 0.71, projection 200 / 800 = 0.25
+    assert "| grpo | +10.0 | +0.0 | +0.71 | +0.25 |" in done.stdout
+    assert "| flat | +0.0 | +0.0 | - | +0.00 |" in done.stdout
+    for bad, message in (("nobody", "--along nobody: expected one of the pooled policies after the first"),
+                         ("flat", "--along flat: its per-task successes equal sft's, so there is no direction")):
+        refused = subprocess.run([*script, bad], capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
+        assert refused.returncode != 0 and message in refused.stderr
+
+
 def test_pool_eval_endings_count_successes_failed_stops_and_time_outs_from_the_run_folders(tmp_path):
     def run_folder(out, policy, task, seeds, records):
         run = out / "runs" / policy / task
