@@ -127,6 +127,10 @@ class MobileVLAR1Config(PreTrainedConfig):
     # CoT contract's safe stop is sent (ours, not the paper's; needs `do_sample`: greedy decoding would repeat
     # the same text). 0 = the safe stop at once.
     answer_retries: int = 0
+    # Seed of the policy's own random stream for sampled decoding, apart from the env's (None: torch's global
+    # stream, which `lerobot-eval --seed` seeds together with the envs). Another value re-draws the sampling on the
+    # same episodes.
+    sampling_seed: int | None = None
 
     # --- Fine-tuning (paper section 4.1: LoRA r=16, alpha=32 on attention and MLP projections) -------
     # None = the preset's choice: tiny trains its random LLM fully, paper uses LoRA.

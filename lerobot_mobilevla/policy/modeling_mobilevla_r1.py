@@ -335,9 +335,18 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         settings = {"max_new_tokens": self.config.max_new_tokens, "do_sample": self.config.do_sample,
                     "temperature": self.config.temperature, "top_p": self.config.top_p, "use_cache": self.config.use_cache}
         settings.update(overrides)
+        if settings["do_sample"] and self.config.sampling_seed is not None:
+            settings.setdefault("generator", self._sampling_generator(ids.device))
         out = self.model.generate(input_ids=ids, attention_mask=mask, eos_token_id=self.tokenizer.eos_token_id,
                                   pad_token_id=self.tokenizer.pad_token_id, **inputs, **settings)
         return self.decode(out[:, ids.shape[1]:])
+
+    def _sampling_generator(self, device: torch.device) -> torch.Generator:
+        """The policy's own random stream (`sampling_seed`), made on first use on `device` and kept for the
+        policy's life (across episodes, as the global stream is)."""
+        if getattr(self, "_generator", None) is None or self._generator.device != device:
+            self._generator = torch.Generator(device=device).manual_seed(int(self.config.sampling_seed))
+        return self._generator
 
     def decode(self, completion_ids: Tensor) -> list[str]:
         """Token ids -> text, keeping the CoT tags (special tokens) and dropping pad/eos/bos."""

@@ -167,6 +167,27 @@ def test_answer_retries_with_the_real_untrained_model_end_in_the_safe_stop():
             assert action[row].tolist() == [0.0, 0.0, 0.0, float(DEFAULT_ACTIONS.index("stop"))]
 
 
+def test_sampling_seed_gives_the_policy_its_own_stream_apart_from_torchs_global_one():
+    pre = make_mobilevla_r1_pre_post_processors(make_config())[0]
+    batch = pre(observation())
+
+    def sample(seed, global_seed):
+        cfg = make_config(do_sample=True, max_new_tokens=12, sampling_seed=seed)
+        torch.manual_seed(0)
+        policy = MobileVLAR1Policy(cfg)  # the same random weights for every call
+        torch.manual_seed(global_seed)
+        return policy.generate_completions(batch), torch.rand(1).item()
+
+    first, after_first = sample(seed=7, global_seed=1)
+    again, after_again = sample(seed=7, global_seed=2)
+    other, _ = sample(seed=8, global_seed=1)
+    global_only, _ = sample(seed=None, global_seed=1)
+    assert first == again  # the global seed does not touch the policy's stream
+    assert after_first != after_again and first != other and first != global_only
+    torch.manual_seed(1)
+    assert after_first == torch.rand(1).item()  # sampling with its own stream left the global one untouched
+
+
 def test_answer_retries_need_sampling():
     with pytest.raises(ValueError, match=r"--policy.answer_retries=2 needs --policy.do_sample=true"):
         make_config(answer_retries=2)
