@@ -118,6 +118,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         self.last_reasoning: list[str] = []
         self.last_decisions: list[cot.ParsedCommand] = []
         self.last_attempts: list[int] = []  # generations each of the last decisions took (1 + its answer retries)
+        self._generator: torch.Generator | None = None  # the sampling_seed stream, made on first use
         self.reset()
 
     # ------------------------------------------------------------------------------------ save / load
@@ -344,7 +345,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
     def _sampling_generator(self, device: torch.device) -> torch.Generator:
         """The policy's own random stream (`sampling_seed`), made on first use on `device` and kept for the
         policy's life (across episodes, as the global stream is)."""
-        if getattr(self, "_generator", None) is None or self._generator.device != device:
+        if self._generator is None or self._generator.device != device:
             self._generator = torch.Generator(device=device).manual_seed(int(self.config.sampling_seed))
         return self._generator
 
