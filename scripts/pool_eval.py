@@ -172,9 +172,6 @@ def main(argv: list[str] | None = None) -> None:
     try:
         pooled, found, episodes = pool(args.results)
         endings, stop_distances = pool_endings(args.results) if args.endings else (None, None)
-    except ValueError as exc:
-        raise SystemExit(str(exc)) from exc
-    try:
         along = along_markdown(pooled, args.along) if args.along else None
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc

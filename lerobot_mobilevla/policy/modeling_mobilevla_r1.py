@@ -358,15 +358,18 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         """One decision per sample -> commands (B, 4) [vx m/s, vy m/s, wz rad/s, action id] and how many control
         steps each is held (B,). A sample whose answer does not parse is generated again, up to
         `answer_retries` times; one that never parses gets the CoT contract's safe stop."""
+        def parse(text: str) -> cot.ParsedCommand:
+            return cot.parse_completion(text, self.config.actions, self.config.limits)
+
         texts = self.generate_completions(batch)
-        parsed = [cot.parse_completion(t, self.config.actions, self.config.limits) for t in texts]
+        parsed = [parse(t) for t in texts]
         self.last_attempts = [1] * len(texts)
         for _ in range(self.config.answer_retries):
             failed = [i for i, p in enumerate(parsed) if not p.ok]
             if not failed:
                 break
             for i, text in zip(failed, self.generate_completions(_batch_rows(batch, failed, len(texts)))):
-                texts[i], parsed[i] = text, cot.parse_completion(text, self.config.actions, self.config.limits)
+                texts[i], parsed[i] = text, parse(text)
                 self.last_attempts[i] += 1
         self.last_reasoning, self.last_decisions = texts, parsed
         commands = torch.stack([torch.from_numpy(p.as_vector()) for p in parsed])
