@@ -119,21 +119,6 @@ def signal_advantages(per_func: torch.Tensor, signals: dict[str, torch.Tensor], 
     return {name: group_advantages(total_rewards(per_func, weights), n, scale_rewards)[0] for name, weights in signals.items()}
 
 
-def answer_spans(completion_ids: torch.Tensor, completion_mask: torch.Tensor, tokenizer) -> dict[str, torch.Tensor]:
-    """(R, C) masks that split each completion's tokens in two: "answer" from its first `<answer>` token on (EOS
-    included), "think" the tokens before it (all of a row without `<answer>`)."""
-    from lerobot_mobilevla import cot
-
-    answer_id = tokenizer.convert_tokens_to_ids(cot.ANSWER_OPEN)
-    if answer_id is None or answer_id == tokenizer.unk_token_id:
-        raise ValueError(f"the tokenizer has no {cot.ANSWER_OPEN!r} token: the answer span cannot be found")
-    is_open = completion_ids == answer_id
-    first = torch.where(is_open.any(dim=1), is_open.int().argmax(dim=1), torch.full_like(is_open[:, 0], completion_ids.shape[1], dtype=torch.long))
-    after = torch.arange(completion_ids.shape[1], device=completion_ids.device)[None, :] >= first[:, None]
-    mask = completion_mask.bool()
-    return {"think": (mask & ~after).to(completion_mask.dtype), "answer": (mask & after).to(completion_mask.dtype)}
-
-
 def start_gradients(model, groups, advantages: dict[str, torch.Tensor], rows_per_start: int, cfg,
                     spans: dict[str, torch.Tensor] | None = None) -> dict[str, list[np.ndarray]]:
     """{signal: [g_b (P,) float32 for each start b of `groups`]}: the gradient over the trainable parameters of
@@ -174,10 +159,11 @@ def per_start_gradients(policy, world, rewards, settings, starts: int) -> tuple[
     """-> ({signal: (G, P) float32 gradients}, per-start records) for `starts` starts of the world's seeds.
     Signals: "total" (the configured reward weights) and each enabled reward alone, each also split into its
     "think" and "answer" tokens ("total:think", "total:answer", ...)."""
-    from lerobot_mobilevla.rl.grpo import effective_reward_weights, score_completions
+    from lerobot_mobilevla.rl.grpo import answer_spans, answer_token_id, effective_reward_weights, score_completions
 
     cfg = settings.grpo
     model, tokenizer = policy.model, policy.tokenizer
+    answer_id = answer_token_id(tokenizer)
     signals = {"total": effective_reward_weights(cfg, len(rewards))}
     for k, (name, on) in enumerate(zip(settings.reward_names, cfg.reward_switches)):
         if on:
@@ -192,7 +178,7 @@ def per_start_gradients(policy, world, rewards, settings, starts: int) -> tuple[
     while len(records) < starts:
         groups = world.generate_fn(model, tokenizer, next(source), cfg)
         advantages = signal_advantages(score_completions(rewards, groups), signals, n, cfg.scale_rewards)
-        spans = answer_spans(groups.completion_ids, groups.completion_mask, tokenizer)
+        spans = answer_spans(groups.completion_ids, groups.completion_mask, answer_id)
         step = start_gradients(model, groups, advantages, rows_per_start, cfg, spans)
         for b in range(min(len(step["total"]), starts - len(records))):
             for name in step:

@@ -18,7 +18,8 @@ One step, for `samples_per_step` prompts (B) and `num_generations` responses eac
 5. `num_iterations` times: `ratio = exp(logps - old_logps)` per completion token, the clipped objective
    `min(ratio * A, clip(ratio, 1 - epsilon, 1 + epsilon) * A)`, the k3 KL
    `exp(ref - logps) - (ref - logps) - 1`, `per_token_loss = -(objective - beta * kl)`, reduced by
-   `loss_type`, backward, gradient clipping, one AdamW step.
+   `loss_type` over the completion tokens (`loss_tokens="answer"`: only each completion's answer span),
+   backward, gradient clipping, one AdamW step.
 
 Loss reduction (`loss_type`, TRL's definitions, single process):
 - "dapo" (TRL's default, ours too): sum of `per_token_loss` over every completion token of the generation
@@ -53,6 +54,7 @@ from tqdm.auto import tqdm
 RewardFunc = Callable[..., list]
 
 LOSS_TYPES = ("dapo", "grpo")
+LOSS_TOKENS = ("all", "answer")
 SCALE_REWARDS = ("group", "batch", "none")
 STD_EPS = 1e-4  # TRL's epsilon in the advantage denominator
 
@@ -77,6 +79,9 @@ class GRPOConfig:
     loss_type: str = "dapo"  # see the module docstring
     scale_rewards: str = "group"  # "group": divide by the group's std; "batch": by the batch std; "none"
     num_iterations: int = 1  # optimiser steps per generation batch (TRL's mu)
+    # which completion tokens the loss (objective and KL) is taken over: "all" (TRL's, the paper's), or "answer"
+    # (ours, opt-in): from each completion's first `<answer>` token on (`answer_spans`), the reasoning left out
+    loss_tokens: str = "all"
 
     # Rewards: weights (default 1 each) and switches (False = logged but left out of the total: the ablation)
     reward_weights: Sequence[float] | None = None
@@ -99,6 +104,8 @@ class GRPOConfig:
     def __post_init__(self) -> None:
         if self.loss_type not in LOSS_TYPES:
             raise ValueError(f"GRPOConfig.loss_type={self.loss_type!r}: expected one of {LOSS_TYPES}")
+        if self.loss_tokens not in LOSS_TOKENS:
+            raise ValueError(f"GRPOConfig.loss_tokens={self.loss_tokens!r}: expected one of {LOSS_TOKENS}")
         if self.scale_rewards not in SCALE_REWARDS:
             raise ValueError(f"GRPOConfig.scale_rewards={self.scale_rewards!r}: expected one of {SCALE_REWARDS}")
         for name in ("num_generations", "samples_per_step", "max_completion_length", "num_iterations"):
@@ -321,6 +328,30 @@ def completion_mask(completion_ids: Tensor, eos_token_ids: Sequence[int]) -> Ten
     first_eos = torch.where(is_eos.any(dim=1), is_eos.int().argmax(dim=1), completion_ids.shape[1])
     positions = torch.arange(completion_ids.shape[1], device=completion_ids.device)
     return (positions.unsqueeze(0) <= first_eos.unsqueeze(1)).long()
+
+
+def answer_token_id(tokenizer: Any) -> int:
+    """The id of the CoT contract's `<answer>` token (error if the tokenizer does not have it as one token)."""
+    from lerobot_mobilevla import cot
+
+    token_id = tokenizer.convert_tokens_to_ids(cot.ANSWER_OPEN)
+    if token_id is None or token_id == tokenizer.unk_token_id:
+        raise ValueError(
+            f"{type(tokenizer).__name__} has no {cot.ANSWER_OPEN!r} token: the answer span cannot be found "
+            "(loss_tokens='answer' needs the CoT tokenizer)"
+        )
+    return int(token_id)
+
+
+def answer_spans(completion_ids: Tensor, completion_mask: Tensor, answer_id: int) -> dict[str, Tensor]:
+    """(B, C) masks that split each completion's tokens (`completion_mask`) in two: "answer" from its first
+    `answer_id` token on (EOS included), "think" the tokens before it (all of a row without one)."""
+    is_open = completion_ids == answer_id
+    width = completion_ids.shape[1]
+    first = torch.where(is_open.any(dim=1), is_open.int().argmax(dim=1), torch.full_like(is_open[:, 0], width, dtype=torch.long))
+    after = torch.arange(width, device=completion_ids.device)[None, :] >= first[:, None]
+    mask = completion_mask.bool()
+    return {"think": (mask & ~after).to(completion_mask.dtype), "answer": (mask & after).to(completion_mask.dtype)}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -569,6 +600,7 @@ def train_grpo(
     )
     reference = Reference(model, reference_model) if cfg.beta != 0.0 else None
     keep_logits = _accepts_logits_to_keep(model)
+    answer_id = answer_token_id(tokenizer) if cfg.loss_tokens == "answer" else None
     log_file = _open_log(cfg.log_path)
     batches = iter(prompt_source)
     history: list[dict[str, float]] = []
@@ -590,6 +622,8 @@ def train_grpo(
         input_ids = torch.cat([groups.prompt_ids, groups.completion_ids], dim=1)
         attention_mask = torch.cat([groups.prompt_mask, groups.completion_mask], dim=1)
         mask = groups.completion_mask
+        if answer_id is not None:  # loss_tokens="answer": the loss's tokens are each completion's answer span
+            mask = answer_spans(groups.completion_ids, mask, answer_id)["answer"]
         n_tokens = groups.completion_ids.shape[1]
         chunks = _chunks(input_ids.shape[0], cfg.micro_batch_size)
 
@@ -640,7 +674,8 @@ def train_grpo(
             frac_reward_zero_std=_zero_std_share(rewards, cfg.num_generations),
             kl=totals["kl"],
             clip_ratio=totals["clipped"],
-            completion_length=float(mask.sum(dim=1).float().mean()),
+            completion_length=float(groups.completion_mask.sum(dim=1).float().mean()),
+            loss_length=float(mask.sum(dim=1).float().mean()),  # tokens a completion gives the loss
             loss=totals["loss"],
             grad_norm=totals["grad_norm"],
             step_time_s=time.perf_counter() - t0,

@@ -52,7 +52,7 @@ def test_the_per_start_gradients_add_up_to_the_steps_grpo_loss_gradient(sft_chec
     """On real sampled episodes: sum_b g_b / tokens is the gradient of `grpo_loss` over the whole step, its KL term
     included (0 at the checkpoint: the fresh adapter is the reference)."""
     from lerobot_mobilevla.rl.episodes import EpisodeSettings, EpisodeWorld
-    from lerobot_mobilevla.rl.grpo import Reference, grpo_loss, score_completions, token_logps
+    from lerobot_mobilevla.rl.grpo import Reference, answer_spans, answer_token_id, grpo_loss, score_completions, token_logps
     from lerobot_mobilevla.rl.policy_bridge import bound_rewards, load_for_grpo
     from lerobot_mobilevla.rl.stage import parse_stage_config, reward_functions_for
 
@@ -74,7 +74,7 @@ def test_the_per_start_gradients_add_up_to_the_steps_grpo_loss_gradient(sft_chec
     world.close()
     assert advantages["total"].abs().sum() > 0  # some group has a spread: the gradient is not trivially 0
     policy.model.eval()  # LoRA dropout off: the two ways of computing must see the same network
-    spans = agreement_script.answer_spans(groups.completion_ids, groups.completion_mask, policy.tokenizer)
+    spans = answer_spans(groups.completion_ids, groups.completion_mask, answer_token_id(policy.tokenizer))
     assert torch.equal(spans["think"] + spans["answer"], groups.completion_mask)
     answer_id = policy.tokenizer.convert_tokens_to_ids("<answer>")
     for ids, think, answer in zip(groups.completion_ids, spans["think"], spans["answer"]):
