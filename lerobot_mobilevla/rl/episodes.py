@@ -194,11 +194,17 @@ class EpisodeWorld:
         self.first_step = first_step
 
     def env(self, task: str, copy: int) -> Any:
-        """The `copy`-th env of `task` (a step's N episodes of one start each have their own)."""
+        """The `copy`-th env of `task`."""
         key = (task, copy)
         if key not in self.envs:
             self.envs[key] = env_for_policy(self.policy.config, self.settings.suite, task, self.settings.image_size)
         return self.envs[key]
+
+    def step_envs(self, starts: list[EpisodeStart], n: int) -> list[Any]:
+        """The B*N envs of a step's episodes, start b's N at b*N .. b*N+N-1, every episode its own env also when
+        several starts of the step share a task: the j-th start of a task gets that task's copies j*N .. j*N+N-1."""
+        earlier = [[s.task for s in starts[:b]].count(start.task) for b, start in enumerate(starts)]
+        return [self.env(start.task, earlier[b] * n + copy) for b, start in enumerate(starts) for copy in range(n)]
 
     def start_source(self, samples_per_step: int, first_start: int = 0) -> Iterator[PromptBatch]:
         """Endless `PromptBatch`es naming `samples_per_step` starts (no model inputs: `generate_fn` runs them)."""
@@ -219,7 +225,7 @@ class EpisodeWorld:
     def run_episodes(self, model: Any, tokenizer: Any, starts: list[EpisodeStart], cfg: GRPOConfig) -> list[SampledEpisode]:
         """N sampled episodes per start, all in lockstep -> B*N episodes, start b's copies at b*N .. b*N+N-1."""
         config, s, n = self.policy.config, self.settings, cfg.num_generations
-        envs = [self.env(start.task, copy) for start in starts for copy in range(n)]
+        envs = self.step_envs(starts, n)
         episodes = [SampledEpisode(start, "") for start in starts for _ in range(n)]
         observations = [env.reset(seed=episode.start.seed)[0] for env, episode in zip(envs, episodes)]
         frames = [EpisodeFrames(config) for _ in envs]

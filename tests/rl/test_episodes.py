@@ -65,7 +65,7 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
             assert e.success in (0.0, 1.0) and -1.0 <= e.progress <= 1.0
             assert e.success == 0.0 or e.stopped  # a success ends with the policy's stop
             assert e.failed_stop == float(e.stopped and e.success == 0.0)  # a time-out is not a failed stop
-            assert e.end_distance == pytest.approx(world.env(e.start.task, copy).goal_distance())
+            assert e.end_distance == pytest.approx(world.step_envs(starts, n)[b * n + copy].goal_distance())
             assert_past_frames_as_select_action_keeps_them(e)
     # a sampled first decision often stops (a malformed answer parses to stop), so one step may hold no episode
     # past its first decision (CI met 6 of 6): more seeded steps until one does, each checked the same way
@@ -122,6 +122,33 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
             episode, row = episodes[b * n + copy], b * d_count * n + copy  # draw 0 of (start b, copy)
             if episode.stopped:
                 assert torch.equal(kept.completion_ids[row][kept.completion_mask[row].bool()], episode.decisions[-1].completion_ids)
+
+
+def test_starts_of_one_task_in_one_step_each_get_their_own_envs(sft_checkpoint):
+    """Two starts of one task in a step: each of the 2*N episodes runs in an env of its own, reset to its own
+    seed (they shared the task's N envs once, each env stepped by two episodes, the first start's reading the
+    second's scene)."""
+    from lerobot_mobilevla.rl.policy_bridge import load_for_grpo
+
+    policy, pre, _ = load_for_grpo(sft_checkpoint)
+    n = 2
+    world = EpisodeWorld(policy, pre, EpisodeSettings(task="crawl", hold_steps=3, seed=11, max_decisions=3))
+    starts = next(world.start_source(2)).reward_columns["start"]
+    assert [(s.task, s.seed) for s in starts] == [("crawl", 11), ("crawl", 12)]
+    envs = world.step_envs(starts, n)
+    assert len({id(env) for env in envs}) == 2 * n
+    assert world.step_envs(starts, n) == envs  # the same envs step after step
+    episodes = world.run_episodes(policy.model, policy.tokenizer, starts, GRPOConfig(num_generations=n, max_completion_length=40))
+    for k, (env, episode) in enumerate(zip(envs, episodes)):
+        assert env.episode.seed == episode.start.seed == starts[k // n].seed
+        assert episode.end_distance == pytest.approx(env.goal_distance())
+        assert episode.instruction == env.episode.instruction
+    # each start's first frame is its own scene's: the two seeds' differ, the copies of one start agree
+    first = [e.decisions[0].observation["pixels"]["rgb"] for e in episodes]
+    np.testing.assert_array_equal(first[0], first[1])
+    np.testing.assert_array_equal(first[2], first[3])
+    assert not np.array_equal(first[0], first[2])
+    world.close()
 
 
 def test_decision_picks_draw_uniformly_or_keep_the_last_decision_first():
