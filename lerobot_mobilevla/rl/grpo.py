@@ -338,7 +338,7 @@ def answer_token_id(tokenizer: Any) -> int:
     if token_id is None or token_id == tokenizer.unk_token_id:
         raise ValueError(
             f"{type(tokenizer).__name__} has no {cot.ANSWER_OPEN!r} token: the answer span cannot be found "
-            "(loss_tokens='answer' needs the CoT tokenizer)"
+            "(loss_tokens='answer' and the think / answer split need the CoT tokenizer)"
         )
     return int(token_id)
 
