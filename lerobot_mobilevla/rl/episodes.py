@@ -9,7 +9,8 @@ group's mean as baseline, as GRPO for multi-turn agents does).
 One GRPO step (B = `samples_per_step` starts, N = `num_generations` episodes per start):
 
 1. Start i (the step's b-th: i = step index * B + b) is episode `seed + i` of task `tasks[i mod len(tasks)]`;
-   its N copies are reset with that seed (the same scene, the same body pose).
+   its N copies are reset with that seed (the same scene, the same body pose), each in an env of its own, also
+   when the step holds several starts of one task (`EpisodeWorld.step_envs`).
 2. The B*N episodes run in lockstep: at each decision, one SAMPLED completion per live episode (one
    `generate` call for all of them, the GRPO temperature), parsed by the CoT contract (an unparsable one is
    `stop`, as on the robot) and held for `hold_steps` control steps, until the episode ends (`stop`, the time
