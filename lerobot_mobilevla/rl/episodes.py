@@ -61,7 +61,7 @@ from lerobot_mobilevla.evaluation import episode_ending
 
 from .grpo import GRPOConfig, Groups, PromptBatch, generate_groups, pad_token_id
 from .policy_bridge import observation_prompt_batch
-from .rollouts import ONLINE_REWARD_FUNCTIONS, ClosedLoopSettings, EpisodeFrames, env_for_policy, env_observations_to_batch
+from .rollouts import ONLINE_REWARD_FUNCTIONS, ClosedLoopSettings, EnvPool, EpisodeFrames, env_observations_to_batch
 
 
 @dataclass
@@ -189,23 +189,15 @@ class EpisodeWorld:
                  first_step: int = 1) -> None:
         self.policy, self.preprocessor, self.settings = policy, preprocessor, settings
         self.use_points = policy.config.has_points_input
-        self.envs: dict[tuple[str, int], Any] = {}
+        self.env_pool = EnvPool(policy.config, settings.suite, settings.image_size)
         self.log_path = Path(log_path) if log_path is not None else None
         self.steps_log: list[dict] = []  # per GRPO step (numbered from `first_step`): episodes, stops, successes
         self.first_step = first_step
 
-    def env(self, task: str, copy: int) -> Any:
-        """The `copy`-th env of `task`."""
-        key = (task, copy)
-        if key not in self.envs:
-            self.envs[key] = env_for_policy(self.policy.config, self.settings.suite, task, self.settings.image_size)
-        return self.envs[key]
-
     def step_envs(self, starts: list[EpisodeStart], n: int) -> list[Any]:
         """The B*N envs of a step's episodes, start b's N at b*N .. b*N+N-1, every episode its own env also when
-        several starts of the step share a task: the j-th start of a task gets that task's copies j*N .. j*N+N-1."""
-        earlier = [[s.task for s in starts[:b]].count(start.task) for b, start in enumerate(starts)]
-        return [self.env(start.task, earlier[b] * n + copy) for b, start in enumerate(starts) for copy in range(n)]
+        several starts of the step share a task (`EnvPool.take`)."""
+        return self.env_pool.take([start.task for start in starts for _ in range(n)])
 
     def start_source(self, samples_per_step: int, first_start: int = 0) -> Iterator[PromptBatch]:
         """Endless `PromptBatch`es naming `samples_per_step` starts (no model inputs: `generate_fn` runs them)."""
@@ -326,5 +318,4 @@ class EpisodeWorld:
         return groups
 
     def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
+        self.env_pool.close()

@@ -23,6 +23,7 @@ Design (short horizon, one decision per group member):
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -221,6 +222,32 @@ def env_for_policy(config: Any, suite: str, task: str, image_size: int | None = 
     points = features.get(config.points_key)
     return MobileVLAEnv(suite=suite, task=task, image_size=image_size or (int(rgb.shape[-1]) if rgb is not None else 128),
                         num_points=int(points.shape[0]) if points is not None else 256, fps=int(config.control_fps))
+
+
+class EnvPool:
+    """The envs of a closed-loop world, made on first use (`env_for_policy`) and kept for the world's life.
+
+    `take(tasks)` -> one env per entry of `tasks`, all distinct: the j-th entry naming a task gets that task's
+    j-th env, so a call that names one task several times (several starts or slots of it) gives each its own,
+    and the same call gives the same envs every time."""
+
+    def __init__(self, config: Any, suite: str, image_size: int | None = None) -> None:
+        self.config, self.suite, self.image_size = config, suite, image_size
+        self.envs: dict[tuple[str, int], MobileVLAEnv] = {}
+
+    def take(self, tasks: list[str]) -> list[MobileVLAEnv]:
+        taken, seen = [], Counter()
+        for task in tasks:
+            key = (task, seen[task])
+            seen[task] += 1
+            if key not in self.envs:
+                self.envs[key] = env_for_policy(self.config, self.suite, task, self.image_size)
+            taken.append(self.envs[key])
+        return taken
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
 
 
 def env_observations_to_batch(observations: list[dict], instructions: list[str], depth_unit: str, use_points: bool,

@@ -47,7 +47,7 @@ from lerobot_mobilevla import cot
 
 from .grpo import PromptBatch
 from .policy_bridge import observation_prompt_batch
-from .rollouts import ClosedLoopSettings, EpisodeFrames, env_for_policy, env_observations_to_batch
+from .rollouts import ClosedLoopSettings, EnvPool, EpisodeFrames, env_observations_to_batch
 
 
 @dataclass
@@ -98,16 +98,9 @@ class VisitedStateSource:
         self.samples_per_step = samples_per_step
         self.use_points = policy.config.has_points_input
         self.round = first_round
-        self.envs: dict[tuple[str, int], Any] = {}
+        self.env_pool = EnvPool(policy.config, settings.suite, settings.image_size)
         self.rounds_log: list[dict] = []  # per round: episodes, decisions, policy stops and successes, expert stops
         self.log_path = Path(log_path) if log_path is not None else None
-
-    def env(self, task: str, copy: int) -> Any:
-        """The `copy`-th env of `task` (several slots of one round may share a task)."""
-        key = (task, copy)
-        if key not in self.envs:
-            self.envs[key] = env_for_policy(self.policy.config, self.settings.suite, task, self.settings.image_size)
-        return self.envs[key]
 
     @torch.no_grad()
     def decide(self, observations: list[dict], instructions: list[str], past_rgb: list[np.ndarray] | None = None) -> np.ndarray:
@@ -129,7 +122,7 @@ class VisitedStateSource:
         s, b, tasks = self.settings, self.samples_per_step, self.settings.tasks
         indices = [self.round * b + i for i in range(b)]
         slot_tasks = [tasks[i % len(tasks)] for i in indices]
-        envs = [self.env(task, slot_tasks[:j].count(task)) for j, task in enumerate(slot_tasks)]
+        envs = self.env_pool.take(slot_tasks)
         observations = [env.reset(seed=s.seed + i)[0] for env, i in zip(envs, indices)]
         frames = [EpisodeFrames(self.policy.config) for _ in range(b)]
         for j in range(b):
@@ -202,5 +195,4 @@ class VisitedStateSource:
             yield self.prompt_batch(batch)
 
     def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
+        self.env_pool.close()

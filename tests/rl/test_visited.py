@@ -42,9 +42,10 @@ def test_a_round_runs_the_policy_and_labels_its_states_with_the_expert(source):
     for group in by_seed.values():
         assert sorted(s.decision for s in group) == list(range(len(group)))
     # two go_to slots in one round ran in two envs of their own
-    assert ("go_to", 0) in source.envs and ("go_to", 1) in source.envs
+    assert ("go_to", 0) in source.env_pool.envs and ("go_to", 1) in source.env_pool.envs
+    assert source.env_pool.envs[("go_to", 0)] is not source.env_pool.envs[("go_to", 1)]
     # at decision 0 the body is where the episode starts, so the label is the expert's own first command
-    first = next(expert_rollout(source.env("go_to", 0), 7))
+    first = next(expert_rollout(source.env_pool.take(["go_to"])[0], 7))
     start = next(s for s in by_seed[7] if s.decision == 0)
     np.testing.assert_allclose(start.expert_command, first.action, atol=1e-6)
     np.testing.assert_array_equal(start.observation["pixels"]["rgb"], first.observation["pixels"]["rgb"])
@@ -62,7 +63,7 @@ def test_the_label_is_stop_where_stopping_succeeds_else_the_replanned_expert(sou
     from lerobot_mobilevla.envs.expert import ScriptedExpert
     from lerobot_mobilevla.rl.visited import expert_label
 
-    env = source.env("go_to", 0)
+    env = source.env_pool.take(["go_to"])[0]
     records = list(expert_rollout(env, 4, with_snapshots=True))
     actions, limits = source.policy.config.actions, source.policy.config.limits
     stop_id = actions.index("stop")
