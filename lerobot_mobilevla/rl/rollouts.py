@@ -135,8 +135,12 @@ class RolloutWorld:
         require_one_frame(policy.config)
         self.policy, self.preprocessor, self.settings = policy, preprocessor, settings
         self.use_points = policy.config.has_points_input
-        self.envs = {task: env_for_policy(policy.config, settings.suite, task, settings.image_size) for task in settings.tasks}
-        self.env = self.envs[settings.tasks[0]]  # the env of the latest start made or restored
+        self.env_pool = EnvPool(policy.config, settings.suite, settings.image_size)  # one env per task: one start at a time
+        self.env = self.task_env(settings.tasks[0])  # the env of the latest start made or restored
+
+    def task_env(self, task: str) -> MobileVLAEnv:
+        """The world's env of `task` (the same one every time)."""
+        return self.env_pool.take([task])[0]
 
     # ------------------------------------------------------------------------------------------ starts
     def make_start(self, seed: int, task: str | None = None) -> tuple[Start, dict]:
@@ -146,14 +150,14 @@ class RolloutWorld:
         from lerobot_mobilevla.envs import expert_rollout
 
         task = task or self.settings.tasks[0]
-        self.env = self.envs[task]
+        self.env = self.task_env(task)
         records = list(expert_rollout(self.env, seed, with_snapshots=True))
         k = int(np.random.default_rng((self.settings.seed, seed)).integers(0, len(records)))
         return Start(records[k].snapshot, self.env.episode.instruction, task), records[k].observation
 
     def restore(self, start: Start) -> None:
         """Put the env back in the state of `start` (its snapshot; the scene is rebuilt only for a new seed)."""
-        self.env = self.envs[start.task]
+        self.env = self.task_env(start.task)
         self.env.restore(start.snapshot)
 
     def prompt_batch(self, starts: list[Start], observations: list[dict]) -> PromptBatch:
@@ -199,8 +203,7 @@ class RolloutWorld:
         return groups._replace(reward_columns=columns)
 
     def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
+        self.env_pool.close()
 
 
 def require_one_frame(config: Any) -> None:

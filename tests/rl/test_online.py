@@ -95,7 +95,7 @@ def test_starts_take_the_tasks_in_turn_and_restore_their_own_scene(sft_checkpoin
         first = w.rollout(starts[0], forward)
         w.rollout(starts[1], forward)  # the other task's env and scene in between
         assert w.rollout(starts[0], forward) == first
-        assert w.env is w.envs["go_to"] and w.env.episode.seed == starts[0].seed
+        assert w.env is w.task_env("go_to") and w.env.episode.seed == starts[0].seed
     finally:
         w.close()
 
