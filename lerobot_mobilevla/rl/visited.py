@@ -20,7 +20,12 @@ One round (B = `samples_per_step` slots; start i of round r is episode `seed + r
    check, looser than the expert's 0.15 m arrival), which is labelled `stop` (`expert_label`).
 3. `starts_per_episode` of each episode's decision states, drawn at random (with `only_target_in_view`,
    among those whose frame shows the target), become prompts, shuffled across slots; B per GRPO step, so
-   one round feeds about `starts_per_episode` steps. The next round runs the policy as it is then.
+   one round feeds about `starts_per_episode` steps. The next round runs the policy as it is then. With
+   `deciding_states_first`, the states that decide how an episode ends are drawn before the others: the
+   decision whose `stop` ended it (a failed stop is labelled with the expert's move there), then the states
+   where stopping would have succeeded (labelled `stop`), then the rest at random (`draw_states`). Random
+   draws rarely pick them (about 1 state in 13 carries the stop label, one decision per episode is its stop),
+   and a group of one state only has a reward spread where the policy hesitates between stopping and going.
 
 `VisitedStateSource(policy, preprocessor, settings, samples_per_step, log_path=...)` is the `PromptSource`;
 the group generation and the rewards are the offline mode's (`grpo.generate_groups`, `REWARD_FUNCTIONS`).
@@ -57,6 +62,7 @@ class VisitedSettings(ClosedLoopSettings):
 
     starts_per_episode: int = 8
     only_target_in_view: bool = False  # draw prompts only from states whose frame shows the target
+    deciding_states_first: bool = False  # draw the policy's ending stop and the stop-labelled states first
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -77,6 +83,7 @@ class VisitedState:
     target_in_view: bool = True  # the target within the camera's field of view (`MobileVLAEnv.target_in_view`)
     policy_command: np.ndarray | None = None  # (4,) the greedy command the policy sent from this state
     past_rgb: np.ndarray | None = None  # (T, H, W, 3) uint8 frames the policy read here, oldest first (num_frames > 1)
+    ended_by_stop: bool = False  # the policy's `stop` from this state ended the episode
 
 
 def expert_label(env: Any, expert: Any, actions: list[str], limits: Any) -> np.ndarray:
@@ -87,6 +94,24 @@ def expert_label(env: Any, expert: Any, actions: list[str], limits: Any) -> np.n
         return np.array(cot.stop_command(actions).as_vector(), dtype=np.float32)
     expert.path = None  # re-plan from where the policy has taken the body
     return np.asarray(cot.safe_command(expert.act().tolist(), actions, limits), dtype=np.float32)
+
+
+def draw_states(states: list[VisitedState], count: int, stop_id: int, deciding_first: bool,
+                rng: np.random.Generator) -> list[VisitedState]:
+    """`count` of an episode's states without replacement (all of them if it has fewer). At random, or with
+    `deciding_first` in this order: the state whose stop ended the episode, the states labelled `stop`
+    (action id `stop_id`) in random order, then the others in random order."""
+    count = min(count, len(states))
+    if not deciding_first:
+        return [states[i] for i in rng.choice(len(states), size=count, replace=False)]
+
+    def rank(i: int) -> int:
+        if states[i].ended_by_stop:
+            return 0
+        return 1 if int(round(states[i].expert_command[3])) == stop_id else 2
+
+    order = sorted((int(i) for i in rng.permutation(len(states))), key=rank)  # stable: random within a rank
+    return [states[i] for i in order[:count]]
 
 
 class VisitedStateSource:
@@ -153,27 +178,29 @@ class VisitedStateSource:
                     frames[j].seen(observations[j])
                     if terminated or truncated:
                         running[j] = False
+                        visited[j][-1].ended_by_stop = bool(terminated)
                         policy_stops += int(terminated)
                         successes += int(bool(info.get("is_success", False)))
                         break
         self.round += 1
         stop_id = self.policy.config.actions.index("stop")
-        self.rounds_log.append({
-            "round": self.round, "episodes": b, "decisions": sum(len(v) for v in visited),
-            "expert_stops": sum(int(round(state.expert_command[3])) == stop_id for v in visited for state in v),
-            "policy_stops": policy_stops, "successes": successes,
-            "target_out_of_view": out_of_view,  # decision states whose target the single frame cannot show
-        })
-        if self.log_path is not None:
-            with self.log_path.open("a") as f:
-                f.write(json.dumps(self.rounds_log[-1]) + "\n")
         rng = np.random.default_rng((s.seed, self.round))  # a stream per round, independent of the rounds before
         drawn = []
         for states in visited:
             if s.only_target_in_view:  # out of view, one frame cannot tell which way the expert turns
                 states = [state for state in states if state.target_in_view]
-            k = min(s.starts_per_episode, len(states))
-            drawn += [states[i] for i in rng.choice(len(states), size=k, replace=False)]
+            drawn += draw_states(states, s.starts_per_episode, stop_id, s.deciding_states_first, rng)
+        self.rounds_log.append({
+            "round": self.round, "episodes": b, "decisions": sum(len(v) for v in visited),
+            "expert_stops": sum(int(round(state.expert_command[3])) == stop_id for v in visited for state in v),
+            "policy_stops": policy_stops, "successes": successes,
+            "target_out_of_view": out_of_view,  # decision states whose target the single frame cannot show
+            "drawn": len(drawn), "drawn_policy_stops": sum(state.ended_by_stop for state in drawn),
+            "drawn_expert_stops": sum(int(round(state.expert_command[3])) == stop_id for state in drawn),
+        })
+        if self.log_path is not None:
+            with self.log_path.open("a") as f:
+                f.write(json.dumps(self.rounds_log[-1]) + "\n")
         rng.shuffle(drawn)
         return drawn
 

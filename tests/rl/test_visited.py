@@ -11,7 +11,7 @@ import pytest
 import torch
 from grpo_stage_helpers import WORLD_SMALL, REPO_ID, expert_dataset, run_stage_cli, reward_parts, run_world_mode, sft_checkpoint  # noqa: F401
 
-from lerobot_mobilevla.rl.visited import VisitedSettings, VisitedStateSource
+from lerobot_mobilevla.rl.visited import VisitedSettings, VisitedState, VisitedStateSource, draw_states
 
 
 @pytest.fixture
@@ -51,11 +51,40 @@ def test_a_round_runs_the_policy_and_labels_its_states_with_the_expert(source):
     np.testing.assert_array_equal(start.observation["pixels"]["rgb"], first.observation["pixels"]["rgb"])
     # an episode shorter than max_decisions ended: by the policy's stop or its time limit
     assert log["policy_stops"] <= sum(len(g) < 4 for g in by_seed.values())
+    # the state whose stop ended an episode is marked: its last decision, one per stopped episode
+    ended = [s for s in states if s.ended_by_stop]
+    assert len(ended) == log["policy_stops"] == log["drawn_policy_stops"] and log["drawn"] == len(states)
+    assert all(s.decision == max(t.decision for t in by_seed[s.seed]) for s in ended)
+    assert all(int(s.policy_command[3]) == source.policy.config.actions.index("stop") for s in ended)
     # the prompts carry the paper's reward columns
     batch = source.prompt_batch(states[:2])
     assert batch.model_inputs["input_ids"].shape[0] == 2
     assert [len(v) for v in batch.reward_columns["velocity"]] == [3, 3]
     assert all(label in source.policy.config.actions for label in batch.reward_columns["action"])
+
+
+def _state(decision: int, action_id: int, ended_by_stop: bool = False) -> VisitedState:
+    return VisitedState({}, "go", np.array([0.0, 0.0, 0.0, action_id], dtype=np.float32), "go_to", 0, decision,
+                        ended_by_stop=ended_by_stop)
+
+
+def test_deciding_states_first_draws_the_ending_stop_then_the_stop_labels_then_the_rest():
+    stop, move = 0, 1
+    # decisions 0-5 move, 6 and 7 labelled stop (the policy walked on), 8 its failed stop (labelled move)
+    states = [_state(d, move) for d in range(6)] + [_state(6, stop), _state(7, stop), _state(8, move, True)]
+    for seed in range(20):
+        drawn = draw_states(states, 4, stop, True, np.random.default_rng(seed))
+        assert [s.decision for s in drawn[:3]] in ([8, 6, 7], [8, 7, 6])
+        assert drawn[3].decision < 6 and len({s.decision for s in drawn}) == 4
+    assert [s.decision for s in draw_states(states, 2, stop, True, np.random.default_rng(0))][0] == 8
+    # at random the deciding states are drawn about as often as any other (4 of 9 states each draw)
+    counts = np.zeros(9)
+    for seed in range(900):
+        for s in draw_states(states, 4, stop, False, np.random.default_rng(seed)):
+            counts[s.decision] += 1
+    assert counts.sum() == 3600 and np.all(np.abs(counts / 900 - 4 / 9) < 0.08), counts
+    # an episode with fewer states than asked gives them all, once each
+    assert sorted(s.decision for s in draw_states(states[:3], 4, stop, True, np.random.default_rng(0))) == [0, 1, 2]
 
 
 def test_the_label_is_stop_where_stopping_succeeds_else_the_replanned_expert(source):
