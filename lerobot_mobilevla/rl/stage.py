@@ -29,7 +29,8 @@
   with it disabled) or "all" (every weight, the RGB / depth / point towers and the projector too; the
   reference is a frozen copy of the SFT model, also on resume).
 - `online`: `rollouts.OnlineSettings` fields (`suite`, `task`: a QUARD task, a comma-separated list or "all", `hold_steps`, `seed`);
-  in visited and mixed mode also `max_decisions`, `starts_per_episode`, `only_target_in_view` and `deciding_states_first` (`visited.VisitedSettings`);
+  in visited and mixed mode also `max_decisions`, `starts_per_episode`, `only_target_in_view`,
+  `deciding_states_first` and `rollout_temperature` (`visited.VisitedSettings`);
   in episodes mode `max_decisions`, `decisions_per_episode`, `keep_last_decision` and `near_stop_scale_m`
   (`episodes.EpisodeSettings`).
 - `device`: where to train (default: the checkpoint's).

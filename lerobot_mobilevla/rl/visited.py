@@ -9,9 +9,10 @@ policy that hedges (wz = 0) on expert frames loses nothing there. Here the promp
 One round (B = `samples_per_step` slots; start i of round r is episode `seed + r * B + i` of task
 `tasks[(r * B + i) mod len(tasks)]`):
 
-1. Each slot's episode is run by the policy itself: a greedy decision (its own decoding settings, one
-   batched `generate` for all slots still running) held for `hold_steps` control steps, until the episode
-   ends (a `stop`, the time limit) or `max_decisions` decisions.
+1. Each slot's episode is run by the policy itself: a decision (decoded as the policy's config says, greedy
+   unless it sets `do_sample`, or sampled at `rollout_temperature` where that is set; one batched
+   `generate` for all slots still running) held for `hold_steps` control steps, until the episode ends (a
+   `stop`, the time limit) or `max_decisions` decisions.
 2. The scripted expert runs beside it: `ScriptedExpert.act()` at every control step keeps its stage machine
    in step with the world (a stage ends when the body reaches its target, whoever drove it there). At each
    decision the expert re-plans its A* path from where the body is; its command there is the ground truth
@@ -63,11 +64,15 @@ class VisitedSettings(ClosedLoopSettings):
     starts_per_episode: int = 8
     only_target_in_view: bool = False  # draw prompts only from states whose frame shows the target
     deciding_states_first: bool = False  # draw the policy's ending stop and the stop-labelled states first
+    rollout_temperature: float | None = None  # sample the policy's own episodes at this temperature (None: its config's decoding)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.starts_per_episode < 1:
             raise ValueError(f"online starts_per_episode={self.starts_per_episode}: expected >= 1")
+        if self.rollout_temperature is not None and not self.rollout_temperature > 0:
+            raise ValueError(f"online rollout_temperature={self.rollout_temperature}: expected > 0 (or null: "
+                             "decode as the policy's config says)")
 
 
 @dataclass
@@ -81,7 +86,7 @@ class VisitedState:
     seed: int
     decision: int  # index of the decision in its episode
     target_in_view: bool = True  # the target within the camera's field of view (`MobileVLAEnv.target_in_view`)
-    policy_command: np.ndarray | None = None  # (4,) the greedy command the policy sent from this state
+    policy_command: np.ndarray | None = None  # (4,) the command the policy sent from this state
     past_rgb: np.ndarray | None = None  # (T, H, W, 3) uint8 frames the policy read here, oldest first (num_frames > 1)
     ended_by_stop: bool = False  # the policy's `stop` from this state ended the episode
 
@@ -129,13 +134,18 @@ class VisitedStateSource:
 
     @torch.no_grad()
     def decide(self, observations: list[dict], instructions: list[str], past_rgb: list[np.ndarray] | None = None) -> np.ndarray:
-        """The policy's greedy commands for B env observations (and their past frames, `past_rgb`, as
-        `env_observations_to_batch` takes them) -> (B, 4), parsed and clamped by the CoT contract."""
+        """The policy's commands for B env observations (and their past frames, `past_rgb`, as
+        `env_observations_to_batch` takes them) -> (B, 4), parsed and clamped by the CoT contract; decoded as
+        its config says, or sampled at `rollout_temperature` (the config is restored after)."""
         batch = env_observations_to_batch(observations, instructions, self.policy.config.depth_unit, self.use_points, past_rgb)
-        was_training = self.policy.training
+        config, was_training = self.policy.config, self.policy.training
+        decoding = config.do_sample, config.temperature
+        if self.settings.rollout_temperature is not None:
+            config.do_sample, config.temperature = True, self.settings.rollout_temperature
         try:
             commands = self.policy.predict_action_chunk(self.preprocessor(batch))[:, 0]
         finally:
+            config.do_sample, config.temperature = decoding
             self.policy.train(was_training)
         return commands.cpu().numpy()
 

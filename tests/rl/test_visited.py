@@ -231,6 +231,25 @@ def test_only_target_in_view_draws_prompts_where_the_frame_shows_the_target(sft_
     assert len(states) == log["decisions"] - log["target_out_of_view"]  # every in-view state drawn, no other
 
 
+def test_rollout_temperature_samples_the_policys_own_decisions_and_leaves_its_config(sft_checkpoint):
+    from lerobot_mobilevla.rl.policy_bridge import load_for_grpo
+
+    policy, pre, _ = load_for_grpo(sft_checkpoint)
+    assert policy.config.do_sample is False  # the checkpoint decodes greedily
+    commands = {}
+    for temperature in (None, 1.5):
+        settings = VisitedSettings(task="go_to", hold_steps=3, seed=7, max_decisions=3, rollout_temperature=temperature)
+        source = VisitedStateSource(policy, pre, settings, samples_per_step=1)
+        observation = source.env_pool.take(["go_to"])[0].reset(seed=7)[0]
+        commands[temperature] = source.decide([observation] * 8, ["go to the red ball"] * 8)
+        source.close()
+        assert policy.config.do_sample is False and policy.config.temperature == 1.0  # restored
+    assert len({tuple(c) for c in commands[None]}) == 1  # greedy: one command for 8 copies of a state
+    assert len({tuple(c) for c in commands[1.5]}) > 1  # sampled: the copies differ
+    with pytest.raises(ValueError, match="rollout_temperature=0"):
+        VisitedSettings(rollout_temperature=0)
+
+
 def test_a_policy_with_past_frames_reads_them_at_its_visited_states(sft_checkpoint):
     """num_frames=2, frame_stride=3, a decision every 3 control steps: at decision k the policy reads the frames
     of decisions k-1 and k (the start frame twice at decision 0), and the prompts carry the same frames."""
