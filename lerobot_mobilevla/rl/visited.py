@@ -90,6 +90,11 @@ class VisitedState:
     past_rgb: np.ndarray | None = None  # (T, H, W, 3) uint8 frames the policy read here, oldest first (num_frames > 1)
     ended_by_stop: bool = False  # the policy's `stop` from this state ended the episode
 
+    @property
+    def expert_action_id(self) -> int:
+        """The index of the expert's discrete action here in the policy's `actions`."""
+        return int(round(float(self.expert_command[3])))
+
 
 def expert_label(env: Any, expert: Any, actions: list[str], limits: Any) -> np.ndarray:
     """The ground-truth command at the env's current state -> (4,) [vx, vy, wz, action_id]: `stop` where
@@ -113,7 +118,7 @@ def draw_states(states: list[VisitedState], count: int, stop_id: int, deciding_f
     def rank(i: int) -> int:
         if states[i].ended_by_stop:
             return 0
-        return 1 if int(round(states[i].expert_command[3])) == stop_id else 2
+        return 1 if states[i].expert_action_id == stop_id else 2
 
     order = sorted((int(i) for i in rng.permutation(len(states))), key=rank)  # stable: random within a rank
     return [states[i] for i in order[:count]]
@@ -202,11 +207,11 @@ class VisitedStateSource:
             drawn += draw_states(states, s.starts_per_episode, stop_id, s.deciding_states_first, rng)
         self.rounds_log.append({
             "round": self.round, "episodes": b, "decisions": sum(len(v) for v in visited),
-            "expert_stops": sum(int(round(state.expert_command[3])) == stop_id for v in visited for state in v),
+            "expert_stops": sum(state.expert_action_id == stop_id for v in visited for state in v),
             "policy_stops": policy_stops, "successes": successes,
             "target_out_of_view": out_of_view,  # decision states whose target the single frame cannot show
             "drawn": len(drawn), "drawn_policy_stops": sum(state.ended_by_stop for state in drawn),
-            "drawn_expert_stops": sum(int(round(state.expert_command[3])) == stop_id for state in drawn),
+            "drawn_expert_stops": sum(state.expert_action_id == stop_id for state in drawn),
         })
         if self.log_path is not None:
             with self.log_path.open("a") as f:
