@@ -236,16 +236,18 @@ def test_rollout_temperature_samples_the_policys_own_decisions_and_leaves_its_co
 
     policy, pre, _ = load_for_grpo(sft_checkpoint)
     assert policy.config.do_sample is False  # the checkpoint decodes greedily
-    commands = {}
-    for temperature in (None, 1.5):
+    texts = {}
+    for temperature in (None, 1.0):
         settings = VisitedSettings(task="go_to", hold_steps=3, seed=7, max_decisions=3, rollout_temperature=temperature)
         source = VisitedStateSource(policy, pre, settings, samples_per_step=1)
         observation = source.env_pool.take(["go_to"])[0].reset(seed=7)[0]
-        commands[temperature] = source.decide([observation] * 8, ["go to the red ball"] * 8)
+        commands = source.decide([observation] * 8, ["go to the red ball"] * 8)
         source.close()
+        assert commands.shape == (8, 4) and np.isfinite(commands).all()
+        texts[temperature] = list(policy.last_reasoning)  # the 8 completions the commands were parsed from
         assert policy.config.do_sample is False and policy.config.temperature == 1.0  # restored
-    assert len({tuple(c) for c in commands[None]}) == 1  # greedy: one command for 8 copies of a state
-    assert len({tuple(c) for c in commands[1.5]}) > 1  # sampled: the copies differ
+    assert len(set(texts[None])) == 1  # greedy: one completion for 8 copies of a state
+    assert len(set(texts[1.0])) > 1  # sampled: the copies' completions differ (their commands may still agree)
     with pytest.raises(ValueError, match="rollout_temperature=0"):
         VisitedSettings(rollout_temperature=0)
 
