@@ -45,7 +45,7 @@ def summarize(states: list) -> dict[str, dict[str, float | int | None]]:
         rm = [velocity_cosine(s.policy_command[:3], s.expert_command[:3]) for s in group]
         in_view = [r for r, s in zip(rm, group) if s.target_in_view]
         out_view = [r for r, s in zip(rm, group) if not s.target_in_view]
-        action = [int(round(float(s.policy_command[3]))) == int(round(float(s.expert_command[3]))) for s in group]
+        action = [int(round(float(s.policy_command[3]))) == s.expert_action_id for s in group]
         table[task] = {"decisions": len(group), "out_of_view": len(out_view) / len(group), "movement_in_view": mean(in_view),
                        "movement_out_of_view": mean(out_view), "action_agrees": mean([float(a) for a in action])}
     return table

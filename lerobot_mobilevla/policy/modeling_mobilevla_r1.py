@@ -354,21 +354,22 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         drop = {self.tokenizer.pad_token_id, self.tokenizer.eos_token_id, self.tokenizer.bos_token_id}
         return [self.tokenizer.decode([t for t in row.tolist() if t not in drop], skip_special_tokens=False) for row in completion_ids]
 
-    def _decide(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
+    def _decide(self, batch: dict[str, Any], **decoding: Any) -> tuple[Tensor, Tensor]:
         """One decision per sample -> commands (B, 4) [vx m/s, vy m/s, wz rad/s, action id] and how many control
         steps each is held (B,). A sample whose answer does not parse is generated again, up to
-        `answer_retries` times; one that never parses gets the CoT contract's safe stop."""
+        `answer_retries` times; one that never parses gets the CoT contract's safe stop. `decoding` overrides
+        the config's generation settings (`generate_completions`)."""
         def parse(text: str) -> cot.ParsedCommand:
             return cot.parse_completion(text, self.config.actions, self.config.limits)
 
-        texts = self.generate_completions(batch)
+        texts = self.generate_completions(batch, **decoding)
         parsed = [parse(t) for t in texts]
         self.last_attempts = [1] * len(texts)
         for _ in range(self.config.answer_retries):
             failed = [i for i, p in enumerate(parsed) if not p.ok]
             if not failed:
                 break
-            for i, text in zip(failed, self.generate_completions(_batch_rows(batch, failed, len(texts)))):
+            for i, text in zip(failed, self.generate_completions(_batch_rows(batch, failed, len(texts)), **decoding)):
                 texts[i], parsed[i] = text, parse(text)
                 self.last_attempts[i] += 1
         self.last_reasoning, self.last_decisions = texts, parsed
@@ -379,10 +380,11 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         return commands, holds
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
-        """One fresh decision per sample -> (B, 1, 4)."""
+    def predict_action_chunk(self, batch: dict[str, Any], decoding: dict[str, Any] | None = None, **kwargs: Any) -> Tensor:
+        """One fresh decision per sample -> (B, 1, 4); `decoding` overrides the config's generation settings
+        (e.g. `{"do_sample": True, "temperature": 0.7}`)."""
         self.eval()
-        commands, _ = self._decide(batch)
+        commands, _ = self._decide(batch, **(decoding or {}))
         return commands.unsqueeze(1).to(batch[self.config.resolved_rgb_key].device)
 
     @torch.no_grad()

@@ -141,16 +141,14 @@ class VisitedStateSource:
     def decide(self, observations: list[dict], instructions: list[str], past_rgb: list[np.ndarray] | None = None) -> np.ndarray:
         """The policy's commands for B env observations (and their past frames, `past_rgb`, as
         `env_observations_to_batch` takes them) -> (B, 4), parsed and clamped by the CoT contract; decoded as
-        its config says, or sampled at `rollout_temperature` (the config is restored after)."""
+        its config says, or sampled at `rollout_temperature`."""
         batch = env_observations_to_batch(observations, instructions, self.policy.config.depth_unit, self.use_points, past_rgb)
-        config, was_training = self.policy.config, self.policy.training
-        decoding = config.do_sample, config.temperature
-        if self.settings.rollout_temperature is not None:
-            config.do_sample, config.temperature = True, self.settings.rollout_temperature
+        temperature = self.settings.rollout_temperature
+        decoding = None if temperature is None else {"do_sample": True, "temperature": temperature}
+        was_training = self.policy.training
         try:
-            commands = self.policy.predict_action_chunk(self.preprocessor(batch))[:, 0]
+            commands = self.policy.predict_action_chunk(self.preprocessor(batch), decoding=decoding)[:, 0]
         finally:
-            config.do_sample, config.temperature = decoding
             self.policy.train(was_training)
         return commands.cpu().numpy()
 

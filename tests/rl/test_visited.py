@@ -245,7 +245,7 @@ def test_rollout_temperature_samples_the_policys_own_decisions_and_leaves_its_co
         source.close()
         assert commands.shape == (8, 4) and np.isfinite(commands).all()
         texts[temperature] = list(policy.last_reasoning)  # the 8 completions the commands were parsed from
-        assert policy.config.do_sample is False and policy.config.temperature == 1.0  # restored
+        assert policy.config.do_sample is False and policy.config.temperature == 1.0  # untouched
     assert len(set(texts[None])) == 1  # greedy: one completion for 8 copies of a state
     assert len(set(texts[1.0])) > 1  # sampled: the copies' completions differ (their commands may still agree)
     with pytest.raises(ValueError, match="rollout_temperature=0"):
