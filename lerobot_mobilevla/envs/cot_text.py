@@ -12,6 +12,8 @@ Wording varies through a seeded `numpy` generator, so the same seed gives the sa
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -62,6 +64,32 @@ def _motion(action: np.ndarray) -> str:
         parts.append(f"turning {'left' if wz > 0 else 'right'} at {abs(wz):.2f} rad/s")
     verb = "crawl" if label == "crawl" else "move"
     return f"so I {verb} " + (", ".join(parts) if parts else "in place and hold still")
+
+
+_SIDE = r"(straight ahead|(\d+(?:\.\d+)?) degrees to my (left|right))"
+_STATED_GOAL = (
+    re.compile(r"The goal point is (\d+(?:\.\d+)?) m away, " + _SIDE),
+    re.compile(r"My goal lies " + _SIDE + r", (\d+(?:\.\d+)?) m from me"),
+)
+
+
+def stated_goal(text: object) -> tuple[float, float] | None:
+    """The goal geometry a step-level reasoning states (the sentence `step_completion` writes) ->
+    (distance m, bearing deg, left positive; 0 for "straight ahead"), or None where the text has no such
+    sentence. Reads untrusted model output: never raises, and gives only finite values."""
+    if not isinstance(text, str):
+        return None
+    for k, pattern in enumerate(_STATED_GOAL):
+        m = pattern.search(text)
+        if m is None:
+            continue
+        groups = m.groups()
+        distance, side = (groups[0], groups[1:]) if k == 0 else (groups[3], groups[:3])
+        bearing = 0.0 if side[0] == "straight ahead" else float(side[1]) * (1 if side[2] == "left" else -1)
+        distance_m = float(distance)
+        if math.isfinite(distance_m) and math.isfinite(bearing):
+            return distance_m, bearing
+    return None
 
 
 def step_completion(episode: Episode, facts: dict, action: np.ndarray, rng: np.random.Generator) -> str:

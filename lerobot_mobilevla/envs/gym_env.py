@@ -177,9 +177,19 @@ class MobileVLAEnv(gym.Env):
         if self.episode is None:
             raise RuntimeError("call reset() before target_in_view()")
         target = self.episode.landmarks.get(self.episode.target_phrase, self.episode.goal_xy)
+        return abs(self._bearing_to(target)) <= math.radians(self.config.camera.fovy_deg) / 2
+
+    def goal_bearing_deg(self) -> float:
+        """The bearing of the goal point `goal_xy` from the body's heading (degrees, left positive, in
+        [-180, 180]): the quantity the step-level CoT states beside `goal_distance`."""
+        if self.episode is None:
+            raise RuntimeError("call reset() before goal_bearing_deg()")
+        return math.degrees(self._bearing_to(self.episode.goal_xy))
+
+    def _bearing_to(self, xy) -> float:
+        """The bearing of the point `xy` (2,) m from the body's heading (rad, left positive)."""
         x, y, yaw = self.world.pose
-        bearing = wrap_angle(math.atan2(float(target[1]) - y, float(target[0]) - x) - yaw)
-        return abs(bearing) <= math.radians(self.config.camera.fovy_deg) / 2
+        return wrap_angle(math.atan2(float(xy[1]) - y, float(xy[0]) - x) - yaw)
 
     def snapshot(self) -> EnvSnapshot:
         """The current episode's state, for `restore` (also after episodes of other seeds ran)."""

@@ -22,7 +22,9 @@
   `reward_weights` {"failed_stop": 0.5} a failed stop scores -0.5, a time-out 0, a success 1) and
   "stop_choice" (per decision: 1 for a stop where stopping succeeds or going on where it would not, 0 for a
   stop away from the goal or a missed stop) and "near_stop" (exp(-d / near_stop_scale_m) for an episode that
-  ended with a stop d m from the goal, 0 for a time-out).
+  ended with a stop d m from the goal, 0 for a time-out); visited: the paper's three (default) and the opt-in
+  "stated_distance" (exp(-|error| / 1 m) of the goal distance the reasoning states against the true one) and
+  "stated_bearing" (exp(-|error| / 30 degrees) of its stated bearing), see `visited`.
 - `reward_weights`: `{name: weight}` (default 1 each).
 - `lora`: `{"r", "alpha", "dropout", "target_modules"}` of the NEW adapter (default r=16, alpha=32, 0.05).
 - `trainable`: "adapter" (default, the paper's: only a new LoRA adapter on the LLM; the reference is the model
@@ -70,13 +72,14 @@ EPISODES_LOG_NAME = "episodes.jsonl"  # episodes mode: one line per step's sampl
 
 
 #: Rewards computed and logged but enabled only when the config's "rewards" names them.
-OPT_IN_REWARDS = ("failed_stop", "stop_choice", "near_stop")
+OPT_IN_REWARDS = ("failed_stop", "stop_choice", "near_stop", "stated_distance", "stated_bearing")
 
 
 def reward_functions_for(mode: str) -> dict:
     """The reward functions a mode computes, by name in log order: the paper's three where the ground truth is
-    an expert command (offline frames, visited states); success, progress and format online; those,
-    failed_stop, stop_choice and near_stop in episodes mode."""
+    an expert command (offline and mixed: the dataset's frames; visited: the states the policy reaches, plus
+    stated_distance and stated_bearing); success, progress and format online; those, failed_stop,
+    stop_choice and near_stop in episodes mode."""
     if mode == "episodes":
         from .episodes import EPISODE_REWARD_FUNCTIONS
 
@@ -85,6 +88,10 @@ def reward_functions_for(mode: str) -> dict:
         from .rollouts import ONLINE_REWARD_FUNCTIONS
 
         return ONLINE_REWARD_FUNCTIONS
+    if mode == "visited":
+        from .visited import VISITED_REWARD_FUNCTIONS
+
+        return VISITED_REWARD_FUNCTIONS
     from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
 
     return REWARD_FUNCTIONS

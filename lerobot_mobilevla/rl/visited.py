@@ -29,7 +29,18 @@ One round (B = `samples_per_step` slots; start i of round r is episode `seed + r
    and a group of one state only has a reward spread where the policy hesitates between stopping and going.
 
 `VisitedStateSource(policy, preprocessor, settings, samples_per_step, log_path=...)` is the `PromptSource`;
-the group generation and the rewards are the offline mode's (`grpo.generate_groups`, `REWARD_FUNCTIONS`).
+the group generation and the rewards are the offline mode's (`grpo.generate_groups`, `REWARD_FUNCTIONS`),
+plus two opt-in rewards on what the reasoning says it sees (`VISITED_REWARD_FUNCTIONS`): each state keeps
+the true goal geometry (`goal_distance` m, `goal_bearing_deg`), and the step-level reasoning states it
+("The goal point is 2.4 m away, 16 degrees to my left", read by `envs.cot_text.stated_goal`):
+
+    R_dist    = exp(-|d_stated - d_true| / STATED_DISTANCE_SCALE_M)
+    R_bearing = exp(-|theta_stated - theta_true| / STATED_BEARING_SCALE_DEG)   (theta_true 0 within 5 degrees,
+                                                                             as the CoT writes "straight ahead")
+
+both 0 for a completion without the sentence. They reward the reasoning's grounding at the states the policy
+reaches, where the supervised data never showed it the true distance (its failed stops state about 0.5 m
+while they are 2-3 m from the goal: `scripts/visited_diagnosis.py`).
 Each round appends one JSON line to `log_path`: its episodes, decisions, the policy's stops and successes
 (the closed-loop record of the policy as it trains), the expert's stop labels, and the decision states
 whose target lies outside the camera's view (`MobileVLAEnv.target_in_view`): there a policy reading one frame
@@ -41,6 +52,7 @@ cannot say which way to turn, so the expert's label is not learnable from it. A 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,6 +62,7 @@ import numpy as np
 import torch
 
 from lerobot_mobilevla import cot
+from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
 
 from .grpo import PromptBatch
 from .policy_bridge import observation_prompt_batch
@@ -89,11 +102,53 @@ class VisitedState:
     policy_command: np.ndarray | None = None  # (4,) the command the policy sent from this state
     past_rgb: np.ndarray | None = None  # (T, H, W, 3) uint8 frames the policy read here, oldest first (num_frames > 1)
     ended_by_stop: bool = False  # the policy's `stop` from this state ended the episode
+    goal_distance: float = float("nan")  # the body's true distance to the goal point here (m)
+    goal_bearing_deg: float = float("nan")  # the goal point's true bearing here (degrees, left positive)
+    reasoning: str = ""  # the reasoning the policy wrote for `policy_command`
 
     @property
     def expert_action_id(self) -> int:
         """The index of the expert's discrete action here in the policy's `actions`."""
         return int(round(float(self.expert_command[3])))
+
+
+STATED_DISTANCE_SCALE_M = 1.0  # R_dist falls to 1/e at a 1 m error in the stated goal distance
+STATED_BEARING_SCALE_DEG = 30.0  # R_bearing falls to 1/e at a 30-degree error in the stated bearing
+STRAIGHT_AHEAD_DEG = 5.0  # the CoT writes "straight ahead" (bearing 0) within this
+
+
+def stated_distance_reward(prompts, completions, goal_distance, **_) -> list[float]:
+    """R_dist per completion: exp(-|d_stated - d_true| / STATED_DISTANCE_SCALE_M); 0 where the reasoning
+    states no goal distance. `goal_distance`: the state's true distance (m) per completion."""
+    from lerobot_mobilevla.envs.cot_text import stated_goal
+
+    stated = [stated_goal(cot.completion_text(c)) for c in completions]
+    return [0.0 if g is None else math.exp(-abs(g[0] - float(d)) / STATED_DISTANCE_SCALE_M)
+            for g, d in zip(stated, goal_distance, strict=True)]
+
+
+def stated_bearing_reward(prompts, completions, goal_bearing_deg, **_) -> list[float]:
+    """R_bearing per completion: exp(-|theta_stated - theta_true| / STATED_BEARING_SCALE_DEG), angles in degrees
+    (the difference wrapped to [-180, 180], theta_true 0 within STRAIGHT_AHEAD_DEG); 0 where the reasoning
+    states no bearing."""
+    from lerobot_mobilevla.envs.cot_text import stated_goal
+
+    out = []
+    for completion, true_deg in zip(completions, goal_bearing_deg, strict=True):
+        g = stated_goal(cot.completion_text(completion))
+        if g is None:
+            out.append(0.0)
+            continue
+        truth = 0.0 if abs(float(true_deg)) < STRAIGHT_AHEAD_DEG else float(true_deg)
+        error = abs((g[1] - truth + 180.0) % 360.0 - 180.0)
+        out.append(math.exp(-error / STATED_BEARING_SCALE_DEG))
+    return out
+
+
+#: The visited mode's reward functions by name, in log order: the paper's three and the two opt-in rewards on the
+#: reasoning's stated goal geometry.
+VISITED_REWARD_FUNCTIONS = {**REWARD_FUNCTIONS, "stated_distance": stated_distance_reward,
+                            "stated_bearing": stated_bearing_reward}
 
 
 def expert_label(env: Any, expert: Any, actions: list[str], limits: Any) -> np.ndarray:
@@ -179,11 +234,15 @@ class VisitedStateSource:
                 out_of_view += int(not in_view)
                 label = expert_label(envs[j], experts[j], self.policy.config.actions, self.policy.config.limits)
                 visited[j].append(VisitedState(observations[j], envs[j].episode.instruction, label,
-                                               slot_tasks[j], s.seed + indices[j], decision, in_view, past_rgb=pasts[j]))
+                                               slot_tasks[j], s.seed + indices[j], decision, in_view, past_rgb=pasts[j],
+                                               goal_distance=envs[j].goal_distance(),
+                                               goal_bearing_deg=envs[j].goal_bearing_deg()))
             commands = self.decide([observations[j] for j in live], [envs[j].episode.instruction for j in live],
                                    [pasts[j] for j in live])
-            for j, command in zip(live, commands):
+            reasoning = list(self.policy.last_reasoning)
+            for k, (j, command) in enumerate(zip(live, commands)):
                 visited[j][-1].policy_command = command
+                visited[j][-1].reasoning = reasoning[k] if k < len(reasoning) else ""
                 for step in range(s.hold_steps):
                     if step:
                         experts[j].act()  # keeps the expert's stages in step with the world
@@ -223,7 +282,9 @@ class VisitedStateSource:
                                           self.policy.config.depth_unit, self.use_points, [v.past_rgb for v in states])
         actions = self.policy.config.actions
         columns = {"velocity": [[float(x) for x in v.expert_command[:3]] for v in states],
-                   "action": [cot.action_label(v.expert_command[3], actions) for v in states]}
+                   "action": [cot.action_label(v.expert_command[3], actions) for v in states],
+                   "goal_distance": [float(v.goal_distance) for v in states],
+                   "goal_bearing_deg": [float(v.goal_bearing_deg) for v in states]}
         return observation_prompt_batch(self.policy, self.preprocessor(batch), columns)
 
     def __iter__(self) -> Iterator[PromptBatch]:

@@ -150,3 +150,27 @@ def test_target_in_view_follows_the_camera_field_of_view():
     env.close()
     with pytest.raises(RuntimeError, match="reset"):
         MobileVLAEnv(task="go_to", image_size=32).target_in_view()
+
+
+def test_stated_goal_reads_back_what_the_step_cot_writes_and_never_raises():
+    from lerobot_mobilevla.envs.cot_text import stated_goal
+
+    env = MobileVLAEnv(task="go_to", image_size=32)
+    records = list(expert_rollout(env, 3))
+    recorder = CoTRecorder(env.episode, 10, np.random.default_rng(0))
+    for i, r in enumerate(records):
+        recorder.add_step(i, r.facts, r.action)
+    steps = [row for row in recorder.finish(True, len(records)) if row["style"] == "cot_step"]
+    env.close()
+    phrasings = set()
+    for row, rec in zip(steps, records, strict=True):
+        distance, bearing = stated_goal(row["content"])
+        phrasings.add(row["content"].split("</think>")[0].split(". ")[1][:8])
+        assert distance == pytest.approx(rec.facts["goal_distance"], abs=0.05 + 1e-9)
+        true_bearing = rec.facts["goal_bearing_deg"]
+        assert bearing == (0.0 if abs(true_bearing) < 5 else pytest.approx(true_bearing, abs=0.5 + 1e-9))
+    assert len(phrasings) == 2  # both of the writer's sentences were read
+    assert stated_goal("The goal point is 1.5 m away, 30 degrees to my right.") == (1.5, -30.0)
+    assert stated_goal("My goal lies straight ahead, 0.4 m from me.") == (0.4, 0.0)
+    for junk in (None, 3, "", "The goal point is far away.", "The goal point is nan m away, straight ahead"):
+        assert stated_goal(junk) is None

@@ -56,6 +56,18 @@ def test_a_round_runs_the_policy_and_labels_its_states_with_the_expert(source):
     assert len(ended) == log["policy_stops"] == log["drawn_policy_stops"] and log["drawn"] == len(states)
     assert all(s.decision == max(t.decision for t in by_seed[s.seed]) for s in ended)
     assert all(int(s.policy_command[3]) == source.policy.config.actions.index("stop") for s in ended)
+    # each state keeps the true goal geometry and the reasoning its command was parsed from
+    env = source.env_pool.take(["go_to"])[0]
+    env.reset(seed=7)
+    assert start.goal_distance == pytest.approx(env.goal_distance()) and start.goal_bearing_deg == pytest.approx(env.goal_bearing_deg())
+    assert all(np.isfinite(s.goal_distance) and -180 <= s.goal_bearing_deg <= 180 for s in states)
+    from lerobot_mobilevla import cot
+
+    for s in states:
+        parsed = cot.parse_completion(s.reasoning, source.policy.config.actions, source.policy.config.limits)
+        if parsed.ok:  # a text that never parsed was sent as the contract's safe stop
+            np.testing.assert_allclose(parsed.as_vector(), s.policy_command, atol=1e-6)
+    assert all(isinstance(s.reasoning, str) and s.reasoning for s in states)
     # the prompts carry the paper's reward columns
     batch = source.prompt_batch(states[:2])
     assert batch.model_inputs["input_ids"].shape[0] == 2
@@ -123,12 +135,40 @@ def test_stage_cli_visited_mode_runs_and_saves(sft_checkpoint, tmp_path):
     assert len(records) == 2
     for movement, action, format_ in reward_parts(records, ("movement", "action", "format")):
         assert -1.0 <= movement <= 1.0 and 0.0 <= action <= 1.0 and 0.0 <= format_ <= 1.0
+    # the stated-geometry rewards are computed and logged, and off unless named
+    assert all(0.0 <= r["rewards/stated_distance_reward"] <= 1.0 and 0.0 <= r["rewards/stated_bearing_reward"] <= 1.0
+               for r in records)
     summary = json.loads((out / "grpo_summary.json").read_text())
     assert summary["mode"] == "visited" and summary["rewards_enabled"] == ["movement", "action", "format"]
     assert (out / "pretrained_model" / "model.safetensors").is_file()
     rounds = [json.loads(line) for line in (out / "visited_rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rounds] == [1, 2]  # one state per episode and 2 per step: a round per step
     assert all(r["episodes"] == 2 and 2 <= r["decisions"] <= 6 and 0 <= r["successes"] <= r["episodes"] for r in rounds)
+
+
+def test_stated_geometry_rewards_score_the_reasoning_against_the_true_goal():
+    import math
+
+    from lerobot_mobilevla.rl.stage import parse_stage_config
+    from lerobot_mobilevla.rl.visited import stated_bearing_reward, stated_distance_reward
+
+    def text(sentence):
+        return f"<think>I am heading for the red ball. {sentence} So I move forward at 0.30 m/s.</think><answer>[0.3, 0.0, 0.0, move]</answer>"
+
+    completions = [text("The goal point is 2.4 m away, 20 degrees to my left."),  # distance right, bearing 10 degrees off
+                   text("My goal lies straight ahead, 0.4 m from me."),  # 2 m short; true bearing 3 deg counts as ahead
+                   [{"role": "assistant", "content": text("The goal point is 3.4 m away, 170 degrees to my right.")}],
+                   text("No geometry at all.")]
+    distance = stated_distance_reward(None, completions, goal_distance=[2.4, 2.4, 2.4, 2.4])
+    assert distance == pytest.approx([1.0, math.exp(-2.0), math.exp(-1.0), 0.0])
+    bearing = stated_bearing_reward(None, completions, goal_bearing_deg=[30.0, 3.0, 170.0, 0.0])
+    # the third: -170 against +170 is 20 degrees apart across the back
+    assert bearing == pytest.approx([math.exp(-10 / 30), 1.0, math.exp(-20 / 30), 0.0])
+    settings = parse_stage_config({"rewards": ["stated_distance", "format"]}, mode="visited")
+    assert [n for n, on in zip(settings.reward_names, settings.grpo.reward_switches) if on] == ["format", "stated_distance"]
+    assert settings.reward_names[-2:] == ("stated_distance", "stated_bearing")
+    with pytest.raises(ValueError, match="stated_distance"):  # the offline frames carry no true geometry per state
+        parse_stage_config({"rewards": ["stated_distance"]}, mode="offline")
 
 
 def test_interleaved_source_takes_the_sources_in_turn():
@@ -191,6 +231,35 @@ def test_visited_diagnosis_splits_the_movement_reward_by_whether_the_target_is_i
     assert "| go_to | 2 | 0.50 | 1.00 | -1.00 | 1.00 |" in diagnosis.markdown(table)
 
 
+def test_visited_diagnosis_reads_the_stated_goal_against_the_true_one_at_stops():
+    from pathlib import Path
+
+    from cli_env import load_script
+
+    diagnosis = load_script(Path(__file__).resolve().parents[2] / "scripts" / "visited_diagnosis.py", "visited_diagnosis")
+    stop, move = 1, 0
+
+    def state(true_m, stated, policy_id, expert_id, ended=False):
+        text = "no geometry here" if stated is None else f"<think>The goal point is {stated:.1f} m away, straight ahead.</think>"
+        return VisitedState({}, "go", np.array([0, 0, 0, expert_id], dtype=np.float32), "go_to", 0, 0,
+                            policy_command=np.array([0, 0, 0, policy_id], dtype=np.float32), ended_by_stop=ended,
+                            goal_distance=true_m, goal_bearing_deg=3.0, reasoning=text)
+
+    table = diagnosis.stated_geometry([
+        state(3.0, 2.0, move, move),  # far: error 1.0
+        state(2.5, 0.5, stop, move, ended=True),  # a failed stop that thinks it is 0.5 m away: far error 2.0
+        state(0.6, 0.4, stop, stop, ended=True),  # a successful stop: near error 0.2
+        state(0.8, None, move, stop),  # stop-labelled, the policy moved on; no stated goal
+    ], stop)["go_to"]
+    assert table["stated_share"] == 0.75 and table["distance_error_near"] == pytest.approx(0.2)
+    assert table["distance_error_far"] == pytest.approx(1.5) and table["bearing_error"] == pytest.approx(3.0)
+    assert (table["failed_stops"], table["failed_true"], table["failed_stated"]) == (1, 2.5, 0.5)
+    assert (table["successful_stops"], table["successful_true"], table["successful_stated"]) == (1, 0.6, 0.4)
+    assert table["stop_labelled"] == 2 and table["stopped_where_labelled"] == 0.5
+    assert "| go_to | 0.75 | 0.20 | 1.50 | 3.00 | 1 / 2.50 / 0.50 | 1 / 0.60 / 0.40 | 2 / 0.50 |" in diagnosis.stated_markdown(
+        {"go_to": table, "all": table})
+
+
 def test_visited_diagnosis_cli_on_a_checkpoint(sft_checkpoint, tmp_path):
     import subprocess
     import sys
@@ -210,6 +279,8 @@ def test_visited_diagnosis_cli_on_a_checkpoint(sft_checkpoint, tmp_path):
     assert table["all"]["decisions"] == table["go_to"]["decisions"] + table["crawl"]["decisions"]
     assert 2 <= table["all"]["decisions"] <= 6 and 0.0 <= table["all"]["out_of_view"] <= 1.0
     assert "| all |" in done.stdout and 0.0 <= result["expert_out_of_view"] <= 1.0
+    stated = result["stated_geometry"]["all"]
+    assert stated["decisions"] == table["all"]["decisions"] and 0.0 <= stated["stated_share"] <= 1.0
     bad = subprocess.run([sys.executable, str(script), f"--policy-path={tmp_path}"], capture_output=True, text=True,
                          env=cli_env(tmp_path), timeout=300)
     assert bad.returncode != 0 and "not a pretrained_model directory" in bad.stderr
