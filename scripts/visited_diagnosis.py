@@ -62,7 +62,8 @@ def stated_geometry(states: list, stop_id: int) -> dict[str, dict[str, float | i
     """Visited states with `reasoning` -> {task and "all": the share of reasoning texts that state the goal's
     distance; the median |stated - true| distance (m) at near (< NEAR_M) and far states and the median
     |stated - true| bearing (deg); the policy's ending stops that failed and that succeeded (the state is
-    labelled `stop`): their count and median true and stated distance (m); how many states are labelled
+    labelled `stop`): their count and median true and stated distance (m), and for the failed ones the share
+    whose frame shows the target (`VisitedState.target_in_view`); how many states are labelled
     `stop` and the share of them where the policy stopped}. A median over no state is None."""
     from lerobot_mobilevla.envs.cot_text import stated_goal
 
@@ -89,7 +90,8 @@ def stated_geometry(states: list, stop_id: int) -> dict[str, dict[str, float | i
         table[task] = {
             "decisions": len(group), "stated_share": len(read) / len(group),
             "distance_error_near": median(near), "distance_error_far": median(far), "bearing_error": median(bearing),
-            "failed_stops": len(failed), "failed_true": median([s.goal_distance for s in failed]),
+            "failed_stops": len(failed), "failed_in_view": float(np.mean([s.target_in_view for s in failed])) if failed else None,
+            "failed_true": median([s.goal_distance for s in failed]),
             "failed_stated": median([stated[id(s)] for s in failed if id(s) in stated]),
             "successful_stops": len(succeeded), "successful_true": median([s.goal_distance for s in succeeded]),
             "successful_stated": median([stated[id(s)] for s in succeeded if id(s) in stated]),
@@ -135,12 +137,13 @@ def stated_markdown(table: dict[str, dict]) -> str:
         return "-" if value is None else (str(value) if isinstance(value, int) else f"{value:.2f}")
 
     lines = [f"| task | states stating the goal | distance error, goal < {NEAR_M:g} m (m) | farther (m) | bearing error (deg) | "
-             "failed stops: n / true / stated (m) | successful stops: n / true / stated (m) | stop-labelled states: n / policy stopped |",
+             "failed stops: n / target in view / true / stated (m) | successful stops: n / true / stated (m) | stop-labelled states: n / policy stopped |",
              "|---|---|---|---|---|---|---|---|"]
     for task in [t for t in table if t != "all"] + ["all"]:
         r = table[task]
         lines.append(f"| {task} | {cell(r['stated_share'])} | {cell(r['distance_error_near'])} | {cell(r['distance_error_far'])} | "
-                     f"{cell(r['bearing_error'])} | {r['failed_stops']} / {cell(r['failed_true'])} / {cell(r['failed_stated'])} | "
+                     f"{cell(r['bearing_error'])} | {r['failed_stops']} / {cell(r['failed_in_view'])} / {cell(r['failed_true'])} / "
+                     f"{cell(r['failed_stated'])} | "
                      f"{r['successful_stops']} / {cell(r['successful_true'])} / {cell(r['successful_stated'])} | "
                      f"{r['stop_labelled']} / {cell(r['stopped_where_labelled'])} |")
     return "\n".join(lines)
