@@ -103,76 +103,96 @@ def _check_resume(root: Path, settings: dict) -> None:
             raise SystemExit(f"{path}: dataset was generated with {old}, not {settings}; use another --root")
 
 
+class EpisodeWriter:
+    """A generator dataset opened for writing (created, or resumed when `root` has one made with the same
+    `settings`): whole episodes in, each with its CoT rows; `close` finalizes it and writes the language
+    columns. Shared by this expert generator and the policy-driven one (`rl.visited_dataset`)."""
+
+    def __init__(self, root: Path, repo_id: str, settings: dict, env: MobileVLAEnv, use_depth: bool = True,
+                 use_points: bool = True) -> None:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        self.root, self.repo_id = Path(root), repo_id
+        self.features = dataset_features(env, use_depth, use_points)
+        self.fps = env.config.fps
+        if (self.root / "meta" / "info.json").exists():
+            _check_resume(self.root, settings)
+            self.dataset = LeRobotDataset.resume(repo_id, root=self.root)
+        else:
+            self.dataset = LeRobotDataset.create(repo_id, fps=self.fps, features=self.features, root=self.root,
+                                                 robot_type="mobilevla_sim_go2", use_videos=True,
+                                                 video_files_size_in_mb=ONE_FILE_PER_EPISODE_MB)
+        self.done = self.dataset.meta.total_episodes  # episodes already saved (a resumed run skips them)
+        # a resumed dataset already has language columns (written at close); add_frame must be given them, and
+        # LeRobot drops what it is given there: write_cot_rows fills them in for every episode at the end
+        self._language_keys = [k for k in ("language_persistent", "language_events") if k in self.dataset.features]
+        (self.root / COT_DIR).mkdir(parents=True, exist_ok=True)
+        episodes = settings.get("episodes", 0)
+        per_task = self.done // max(len(settings.get("tasks", [])), 1)
+        (self.root / GENERATOR_META).write_text(json.dumps({**settings, "episodes": max(episodes, per_task)}, indent=1))
+
+    def write(self, records: list[StepRecord], task_description: str, rows: list[dict], where: str) -> None:
+        """One episode: a frame per record (`expert_frame`) and its CoT rows, each verified against the CoT
+        contract first (`where` names the episode in the error)."""
+        for row in rows:
+            ok, reason = verify_completion(row["content"])
+            if not ok:
+                raise RuntimeError(f"{where}: generated CoT fails verification ({reason}): {row['content']}")
+        for rec in records:
+            frame = {**expert_frame(rec, task_description), **{k: None for k in self._language_keys}}
+            self.dataset.add_frame({k: v for k, v in frame.items()
+                                    if k in self.features or k == "task" or k in self._language_keys})
+        self.dataset.save_episode()
+        (self.root / COT_DIR / f"episode_{self.done:06d}.json").write_text(json.dumps(rows))
+        self.done += 1
+
+    def close(self, push_to_hub: bool = False) -> None:
+        """Finalize the dataset, write every episode's CoT rows into the language columns, push if asked."""
+        from lerobot_mobilevla.data.language import write_cot_rows
+
+        self.dataset.finalize()
+        rows_by_episode = {
+            int(p.stem.split("_")[1]): json.loads(p.read_text()) for p in sorted((self.root / COT_DIR).glob("episode_*.json"))
+        }
+        write_cot_rows(self.root, rows_by_episode)
+        if push_to_hub:
+            from lerobot_mobilevla.hub import push_dataset
+
+            push_dataset(self.root, self.repo_id)
+
+
 def generate(
     tasks: list[str], episodes: int, root: Path, repo_id: str, seed: int, image_size: int = 128,
     num_points: int = 256, push_to_hub: bool = False, progress: bool = True, use_depth: bool = True,
     use_points: bool = True,
 ) -> dict:
     """Generate (or resume) the dataset; returns {"episodes": total, "frames": added, "success": {...}}."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    from lerobot_mobilevla.data.language import write_cot_rows
-
     settings = {"tasks": tasks, "seed": seed, "image_size": image_size, "num_points": num_points,
                 "depth": use_depth, "points": use_points, "episodes": episodes}
     envs = {t: MobileVLAEnv(suite="vln" if t == "vln" else "quard", task=t,
                             image_size=image_size, num_points=num_points) for t in tasks}
-    features = dataset_features(next(iter(envs.values())), use_depth, use_points)
-    fps = next(iter(envs.values())).config.fps
-    if (root / "meta" / "info.json").exists():
-        _check_resume(root, settings)
-        dataset = LeRobotDataset.resume(repo_id, root=root)
-    else:
-        dataset = LeRobotDataset.create(repo_id, fps=fps, features=features, root=root, robot_type="mobilevla_sim_go2", use_videos=True,
-                                         video_files_size_in_mb=ONE_FILE_PER_EPISODE_MB)
-    done = dataset.meta.total_episodes
-    # a resumed dataset already has language columns (written below); add_frame must be given them, and
-    # LeRobot drops what it is given there: write_cot_rows fills them in for every episode at the end
-    language_keys = [k for k in ("language_persistent", "language_events") if k in dataset.features]
+    writer = EpisodeWriter(root, repo_id, settings, next(iter(envs.values())), use_depth, use_points)
+    done = writer.done
     todo = jobs(tasks, episodes, seed)[done:]
-    (root / COT_DIR).mkdir(parents=True, exist_ok=True)
-    (root / GENERATOR_META).write_text(json.dumps({**settings, "episodes": max(episodes, done // len(tasks))}, indent=1))
     frames, results = 0, []
     bar = tqdm(todo, desc="expert episodes", unit="ep", disable=not progress)
-    for k, (task, ep_seed) in enumerate(bar):
+    for task, ep_seed in bar:
         env = envs[task]
         cot_rng = np.random.default_rng([ep_seed, ALL_TASKS.index(task), 7])
-        recorder: CoTRecorder | None = None
-        n = 0
-        for rec in expert_rollout(env, ep_seed):
-            if recorder is None:  # the env has reset: its episode is this job's
-                assert env.episode is not None
-                recorder = CoTRecorder(env.episode, fps, cot_rng)
-            frame = {**expert_frame(rec, env.task_description), **{k: None for k in language_keys}}
-            dataset.add_frame({k: v for k, v in frame.items() if k in features or k == "task" or k in language_keys})
+        records = list(expert_rollout(env, ep_seed))
+        assert env.episode is not None
+        recorder = CoTRecorder(env.episode, writer.fps, cot_rng)
+        for n, rec in enumerate(records):
             recorder.add_step(n, rec.facts, rec.action)
-            n += 1
-            last = rec
-        success = bool(last.info["is_success"])
-        assert recorder is not None
-        rows = recorder.finish(success, n)
-        for row in rows:
-            ok, reason = verify_completion(row["content"])
-            if not ok:
-                raise RuntimeError(f"{task} seed {ep_seed}: generated CoT fails verification ({reason}): {row['content']}")
-        dataset.save_episode()
-        (root / COT_DIR / f"episode_{done + k:06d}.json").write_text(json.dumps(rows))
-        frames += n
+        success = bool(records[-1].info["is_success"])
+        writer.write(records, env.task_description, recorder.finish(success, len(records)), f"{task} seed {ep_seed}")
+        frames += len(records)
         results.append((task, success))
         bar.set_postfix(task=task, ok=success)
-    dataset.finalize()
+    writer.close(push_to_hub)
     for env in envs.values():
         env.close()
-    rows_by_episode = {
-        int(p.stem.split("_")[1]): json.loads(p.read_text()) for p in sorted((root / COT_DIR).glob("episode_*.json"))
-    }
-    write_cot_rows(root, rows_by_episode)
-    if push_to_hub:
-        from lerobot_mobilevla.hub import push_dataset
-
-        push_dataset(root, repo_id)
-    total = done + len(todo)
-    return {"episodes": total, "frames": frames, "success": results}
+    return {"episodes": done + len(todo), "frames": frames, "success": results}
 
 
 def main(argv: list[str] | None = None) -> None:
