@@ -39,8 +39,9 @@ the true goal geometry (`goal_distance` m, `goal_bearing_deg`), and the step-lev
                                                                              as the CoT writes "straight ahead")
 
 both 0 for a completion without the sentence. They reward the reasoning's grounding at the states the policy
-reaches, where the supervised data never showed it the true distance (its failed stops state about 0.5 m
-while they are 2-3 m from the goal: `scripts/visited_diagnosis.py`).
+reaches, where the supervised data never showed it the true distance (at its failed stops the reasoning
+states the distance the expert stops at, 0.1-0.8 m by task, while they are about 2 m from the goal:
+`scripts/visited_diagnosis.py`).
 Each round appends one JSON line to `log_path`: its episodes, decisions, the policy's stops and successes
 (the closed-loop record of the policy as it trains), the expert's stop labels, and the decision states
 whose target lies outside the camera's view (`MobileVLAEnv.target_in_view`): there a policy reading one frame
