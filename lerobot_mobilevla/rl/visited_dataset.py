@@ -4,7 +4,7 @@ episodes never go.
 
     python -m lerobot_mobilevla.rl.visited_dataset --policy-path checkpoints/tiny_scenes_stop_sft \\
         --root outputs/dagger/data --repo-id local/dagger_sim --episodes 20 --task all --seed 50000 \\
-        [--temperature 0.7] [--slots 12] [--hold-steps 5] [--push-to-hub]
+        [--temperature 0.7] [--slots 12] [--hold-steps 5] [--max-decisions N] [--push-to-hub]
 
 The policy drives (`--slots` episodes side by side, one batched decision for all of them, held
 `--hold-steps` control steps, decoded as its config says or sampled at `--temperature`); the scripted
@@ -39,10 +39,11 @@ MIN_EPISODE_FRAMES = 2  # LeRobot's per-episode statistics need this many frames
 
 
 def policy_episodes(policy: Any, preprocessor: Any, envs: list, seeds: list[int], hold_steps: int,
-                    decoding: dict | None = None) -> list[list]:
+                    decoding: dict | None = None, max_decisions: int | None = None) -> list[list]:
     """Run one episode per env (`envs[j]` reset with `seeds[j]`) with the policy deciding for all the running
-    ones at once, the expert labelling every control step -> per env its `StepRecord`s (observation the
-    policy read, the expert's label as `action`, the expert's facts, the step's outcome)."""
+    ones at once, the expert labelling every control step, until the episode ends (a stop, the env's time
+    limit) or after `max_decisions` decisions -> per env its `StepRecord`s (observation the policy read, the
+    expert's label as `action`, the expert's facts, the step's outcome)."""
     from lerobot_mobilevla.envs.expert import ScriptedExpert
     from lerobot_mobilevla.envs.rollout import StepRecord
 
@@ -57,7 +58,9 @@ def policy_episodes(policy: Any, preprocessor: Any, envs: list, seeds: list[int]
         frames[j].seen(obs)
     records: list[list] = [[] for _ in envs]
     running = list(range(len(envs)))
-    while running:
+    decisions = 0
+    while running and (max_decisions is None or decisions < max_decisions):
+        decisions += 1
         batch = env_observations_to_batch([observations[j] for j in running], [envs[j].episode.instruction for j in running],
                                           cfg.depth_unit, cfg.has_points_input, [frames[j].past() for j in running])
         with torch.no_grad():
@@ -80,7 +83,8 @@ def policy_episodes(policy: Any, preprocessor: Any, envs: list, seeds: list[int]
 
 
 def generate(policy_path: Path, root: Path, repo_id: str, tasks: list[str], episodes: int, seed: int, slots: int = 12,
-             hold_steps: int = 5, temperature: float | None = None, push_to_hub: bool = False, progress: bool = True) -> dict:
+             hold_steps: int = 5, temperature: float | None = None, push_to_hub: bool = False, progress: bool = True,
+             max_decisions: int | None = None) -> dict:
     """Write (or resume) the dataset -> {"episodes": total written, "frames": added, "success": [(task, policy
     success)] of the jobs this run ran, "skipped": its one-frame episodes}."""
     from lerobot_mobilevla.envs.cot_text import CoTRecorder
@@ -95,6 +99,8 @@ def generate(policy_path: Path, root: Path, repo_id: str, tasks: list[str], epis
     pool = EnvPool(cfg, "vln" if tasks == ["vln"] else "quard")
     settings = {"tasks": tasks, "seed": seed, "policy": str(Path(policy_path).resolve()), "hold_steps": hold_steps,
                 "temperature": temperature, "episodes": episodes}
+    if max_decisions is not None:  # keeps the identity of the datasets made before the option existed
+        settings["max_decisions"] = max_decisions
     writer = EpisodeWriter(root, repo_id, settings, pool.take([tasks[0]])[0], use_depth=cfg.resolved_depth_key is not None,
                            use_points=cfg.has_points_input)
     jobs_path = Path(root) / JOBS_FILE
@@ -108,7 +114,7 @@ def generate(policy_path: Path, root: Path, repo_id: str, tasks: list[str], epis
         for start in range(0, len(todo), slots):
             chunk = todo[start:start + slots]
             envs = pool.take([task for task, _ in chunk])
-            runs = policy_episodes(policy, preprocessor, envs, [s for _, s in chunk], hold_steps, decoding)
+            runs = policy_episodes(policy, preprocessor, envs, [s for _, s in chunk], hold_steps, decoding, max_decisions)
             for (task, ep_seed), env, records in zip(chunk, envs, runs):  # in job order
                 success = bool(records[-1].info.get("is_success", False))
                 if len(records) < MIN_EPISODE_FRAMES:
@@ -144,6 +150,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=50000, help="episode seeds seed, seed + 1, ... (keep them off the eval seeds)")
     parser.add_argument("--slots", type=int, default=12, help="episodes run side by side (one batched decision)")
     parser.add_argument("--hold-steps", type=int, default=5, help="control steps each decision is held (eval.py's n_action_steps)")
+    parser.add_argument("--max-decisions", type=int, default=None,
+                        help="end an episode after this many decisions (default: at the policy's stop or the env's time limit)")
     parser.add_argument("--temperature", type=float, default=None,
                         help="sample the policy's decisions at this temperature (default: as its config says)")
     parser.add_argument("--push-to-hub", action="store_true")
@@ -151,6 +159,8 @@ def main(argv: list[str] | None = None) -> None:
     for name in ("episodes", "slots", "hold_steps"):
         if getattr(args, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} {getattr(args, name)}: expected at least 1")
+    if args.max_decisions is not None and args.max_decisions < 1:
+        raise SystemExit(f"--max-decisions {args.max_decisions}: expected at least 1 (or leave it out)")
     if args.temperature is not None and not args.temperature > 0:
         raise SystemExit(f"--temperature {args.temperature}: expected > 0 (or leave it out)")
     tasks = [t for t in parse_tasks(args.task) if t != "vln"] if args.task == "all" else parse_tasks(args.task)
@@ -160,7 +170,7 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.WARNING)
     try:
         out = generate(args.policy_path, args.root, args.repo_id, tasks, args.episodes, args.seed, args.slots,
-                       args.hold_steps, args.temperature, args.push_to_hub)
+                       args.hold_steps, args.temperature, args.push_to_hub, max_decisions=args.max_decisions)
     except FileNotFoundError as exc:
         raise SystemExit(f"--policy-path: {exc}") from exc
     ok = sum(s for _, s in out["success"])

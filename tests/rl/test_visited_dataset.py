@@ -30,7 +30,7 @@ def test_policy_episodes_are_written_with_the_experts_labels_and_true_geometry(s
 
     root = tmp_path / "dagger"
     args = [f"--policy-path={sft_checkpoint}", f"--root={root}", f"--repo-id={REPO}", "--task=go_to",
-            "--episodes=1", "--slots=1", "--seed=7", "--hold-steps=3"]  # greedy: this checkpoint's episode runs on
+            "--episodes=1", "--slots=1", "--seed=7", "--hold-steps=3", "--max-decisions=8"]  # greedy: it runs on
     done = run_generator(args, tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "this run ran 1 policy episodes" in done.stdout and "wrote 1 of them" in done.stdout
@@ -51,8 +51,8 @@ def test_policy_episodes_are_written_with_the_experts_labels_and_true_geometry(s
         assert ok, reason
         distance, _ = stated_goal(row["content"])
         assert distance == pytest.approx(float(item["expert.goal"][0]), abs=0.05 + 1e-6)
-    # the policy drove: the expert's own episode of this seed is another one
-    assert len(first) != len(list(expert_rollout(MobileVLAEnv(task="go_to", image_size=32, num_points=64), 7)))
+    # the policy drove, 8 decisions of 3 steps at most (the expert's own episode of this seed is far longer)
+    assert 8 < len(first) <= 24
 
     again = run_generator(args, tmp_path)
     assert again.returncode == 0 and "this run ran 0 policy episodes" in again.stdout
