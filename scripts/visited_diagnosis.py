@@ -61,11 +61,12 @@ NEAR_M = 2.0  # goal distances below this count as near in the stated-geometry t
 def stated_geometry(states: list, stop_id: int) -> dict[str, dict[str, float | int | None]]:
     """Visited states with `reasoning` -> {task and "all": the share of reasoning texts that state the goal's
     distance; the median |stated - true| distance (m) at near (< NEAR_M) and far states and the median
-    |stated - true| bearing (deg); the policy's ending stops that failed and that succeeded (the state is
+    bearing error (deg, `visited.bearing_error_deg`); the policy's ending stops that failed and that succeeded (the state is
     labelled `stop`): their count and median true and stated distance (m), and for the failed ones the share
     whose frame shows the target (`VisitedState.target_in_view`); how many states are labelled
     `stop` and the share of them where the policy stopped}. A median over no state is None."""
     from lerobot_mobilevla.envs.cot_text import stated_goal
+    from lerobot_mobilevla.rl.visited import bearing_error_deg
 
     def median(values: list[float]) -> float | None:
         return float(np.median(values)) if values else None
@@ -80,7 +81,7 @@ def stated_geometry(states: list, stop_id: int) -> dict[str, dict[str, float | i
         read = [(s, g) for s, g in read if g is not None]
         near = [abs(g[0] - s.goal_distance) for s, g in read if s.goal_distance < NEAR_M]
         far = [abs(g[0] - s.goal_distance) for s, g in read if s.goal_distance >= NEAR_M]
-        bearing = [abs((g[1] - s.goal_bearing_deg + 180) % 360 - 180) for s, g in read]
+        bearing = [bearing_error_deg(g[1], s.goal_bearing_deg) for s, g in read]
         stated = {id(s): g[0] for s, g in read}
         stops = [s for s in group if s.ended_by_stop]
         failed = [s for s in stops if s.expert_action_id != stop_id]

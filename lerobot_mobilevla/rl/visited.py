@@ -134,16 +134,16 @@ def stated_bearing_reward(prompts, completions, goal_bearing_deg, **_) -> list[f
     states no bearing."""
     from lerobot_mobilevla.envs.cot_text import stated_goal
 
-    out = []
-    for completion, true_deg in zip(completions, goal_bearing_deg, strict=True):
-        g = stated_goal(cot.completion_text(completion))
-        if g is None:
-            out.append(0.0)
-            continue
-        truth = 0.0 if abs(float(true_deg)) < STRAIGHT_AHEAD_DEG else float(true_deg)
-        error = abs((g[1] - truth + 180.0) % 360.0 - 180.0)
-        out.append(math.exp(-error / STATED_BEARING_SCALE_DEG))
-    return out
+    stated = [stated_goal(cot.completion_text(c)) for c in completions]
+    return [0.0 if g is None else math.exp(-bearing_error_deg(g[1], float(t)) / STATED_BEARING_SCALE_DEG)
+            for g, t in zip(stated, goal_bearing_deg, strict=True)]
+
+
+def bearing_error_deg(stated_deg: float, true_deg: float) -> float:
+    """|stated - true| bearing in degrees, wrapped to [0, 180], the true bearing read as 0 within
+    STRAIGHT_AHEAD_DEG (where the CoT writes "straight ahead")."""
+    truth = 0.0 if abs(true_deg) < STRAIGHT_AHEAD_DEG else true_deg
+    return abs((stated_deg - truth + 180.0) % 360.0 - 180.0)
 
 
 #: The visited mode's reward functions by name, in log order: the paper's three and the two opt-in rewards on the
@@ -180,6 +180,23 @@ def draw_states(states: list[VisitedState], count: int, stop_id: int, deciding_f
     return [states[i] for i in order[:count]]
 
 
+@torch.no_grad()
+def policy_decisions(policy: Any, preprocessor: Any, observations: list[dict], instructions: list[str],
+                     past_rgb: list[np.ndarray | None] | None = None, decoding: dict | None = None) -> np.ndarray:
+    """The policy's commands for B env observations (and their past frames, `past_rgb`, as
+    `env_observations_to_batch` takes them) in one batched decision -> (B, 4), parsed and clamped by the CoT
+    contract; decoded as its config says unless `decoding` overrides it (`predict_action_chunk`); the
+    reasoning texts are left in `policy.last_reasoning`; the policy's train / eval mode is kept."""
+    batch = env_observations_to_batch(observations, instructions, policy.config.depth_unit, policy.config.has_points_input,
+                                      past_rgb)
+    was_training = policy.training
+    try:
+        commands = policy.predict_action_chunk(preprocessor(batch), decoding=decoding)[:, 0]
+    finally:
+        policy.train(was_training)
+    return commands.cpu().numpy()
+
+
 class VisitedStateSource:
     """Endless `PromptBatch`es of `samples_per_step` states the policy visits (see the module docstring)."""
 
@@ -193,20 +210,11 @@ class VisitedStateSource:
         self.rounds_log: list[dict] = []  # per round: episodes, decisions, policy stops and successes, expert stops
         self.log_path = Path(log_path) if log_path is not None else None
 
-    @torch.no_grad()
     def decide(self, observations: list[dict], instructions: list[str], past_rgb: list[np.ndarray] | None = None) -> np.ndarray:
-        """The policy's commands for B env observations (and their past frames, `past_rgb`, as
-        `env_observations_to_batch` takes them) -> (B, 4), parsed and clamped by the CoT contract; decoded as
-        its config says, or sampled at `rollout_temperature`."""
-        batch = env_observations_to_batch(observations, instructions, self.policy.config.depth_unit, self.use_points, past_rgb)
+        """`policy_decisions` for B env observations, sampled at `rollout_temperature` where that is set."""
         temperature = self.settings.rollout_temperature
         decoding = None if temperature is None else {"do_sample": True, "temperature": temperature}
-        was_training = self.policy.training
-        try:
-            commands = self.policy.predict_action_chunk(self.preprocessor(batch), decoding=decoding)[:, 0]
-        finally:
-            self.policy.train(was_training)
-        return commands.cpu().numpy()
+        return policy_decisions(self.policy, self.preprocessor, observations, instructions, past_rgb, decoding)
 
     def run_round(self) -> list[VisitedState]:
         """Run one episode per slot with the current policy (lockstep), the expert beside it -> the
@@ -240,10 +248,9 @@ class VisitedStateSource:
                                                goal_bearing_deg=envs[j].goal_bearing_deg()))
             commands = self.decide([observations[j] for j in live], [envs[j].episode.instruction for j in live],
                                    [pasts[j] for j in live])
-            reasoning = list(self.policy.last_reasoning)
-            for k, (j, command) in enumerate(zip(live, commands)):
+            for j, command, reasoning in zip(live, commands, list(self.policy.last_reasoning), strict=True):
                 visited[j][-1].policy_command = command
-                visited[j][-1].reasoning = reasoning[k] if k < len(reasoning) else ""
+                visited[j][-1].reasoning = reasoning
                 for step in range(s.hold_steps):
                     if step:
                         experts[j].act()  # keeps the expert's stages in step with the world

@@ -47,8 +47,8 @@ def policy_episodes(policy: Any, preprocessor: Any, envs: list, seeds: list[int]
     from lerobot_mobilevla.envs.expert import ScriptedExpert
     from lerobot_mobilevla.envs.rollout import StepRecord
 
-    from .rollouts import EpisodeFrames, env_observations_to_batch
-    from .visited import expert_label
+    from .rollouts import EpisodeFrames
+    from .visited import expert_label, policy_decisions
 
     cfg = policy.config
     observations = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
@@ -61,10 +61,8 @@ def policy_episodes(policy: Any, preprocessor: Any, envs: list, seeds: list[int]
     decisions = 0
     while running and (max_decisions is None or decisions < max_decisions):
         decisions += 1
-        batch = env_observations_to_batch([observations[j] for j in running], [envs[j].episode.instruction for j in running],
-                                          cfg.depth_unit, cfg.has_points_input, [frames[j].past() for j in running])
-        with torch.no_grad():
-            commands = policy.predict_action_chunk(preprocessor(batch), decoding=decoding)[:, 0].cpu().numpy()
+        commands = policy_decisions(policy, preprocessor, [observations[j] for j in running],
+                                    [envs[j].episode.instruction for j in running], [frames[j].past() for j in running], decoding)
         still = []
         for j, command in zip(running, commands):
             for _ in range(hold_steps):

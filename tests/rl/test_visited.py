@@ -243,7 +243,7 @@ def test_visited_diagnosis_reads_the_stated_goal_against_the_true_one_at_stops()
         text = "no geometry here" if stated is None else f"<think>The goal point is {stated:.1f} m away, straight ahead.</think>"
         return VisitedState({}, "go", np.array([0, 0, 0, expert_id], dtype=np.float32), "go_to", 0, 0, in_view,
                             policy_command=np.array([0, 0, 0, policy_id], dtype=np.float32), ended_by_stop=ended,
-                            goal_distance=true_m, goal_bearing_deg=3.0, reasoning=text)
+                            goal_distance=true_m, goal_bearing_deg=8.0, reasoning=text)
 
     table = diagnosis.stated_geometry([
         state(3.0, 2.0, move, move),  # far: error 1.0
@@ -252,11 +252,11 @@ def test_visited_diagnosis_reads_the_stated_goal_against_the_true_one_at_stops()
         state(0.8, None, move, stop),  # stop-labelled, the policy moved on; no stated goal
     ], stop)["go_to"]
     assert table["stated_share"] == 0.75 and table["distance_error_near"] == pytest.approx(0.2)
-    assert table["distance_error_far"] == pytest.approx(1.5) and table["bearing_error"] == pytest.approx(3.0)
+    assert table["distance_error_far"] == pytest.approx(1.5) and table["bearing_error"] == pytest.approx(8.0)
     assert (table["failed_stops"], table["failed_in_view"], table["failed_true"], table["failed_stated"]) == (1, 0.0, 2.5, 0.5)
     assert (table["successful_stops"], table["successful_true"], table["successful_stated"]) == (1, 0.6, 0.4)
     assert table["stop_labelled"] == 2 and table["stopped_where_labelled"] == 0.5
-    assert "| go_to | 0.75 | 0.20 | 1.50 | 3.00 | 1 / 0.00 / 2.50 / 0.50 | 1 / 0.60 / 0.40 | 2 / 0.50 |" in diagnosis.stated_markdown(
+    assert "| go_to | 0.75 | 0.20 | 1.50 | 8.00 | 1 / 0.00 / 2.50 / 0.50 | 1 / 0.60 / 0.40 | 2 / 0.50 |" in diagnosis.stated_markdown(
         {"go_to": table, "all": table})
 
 
