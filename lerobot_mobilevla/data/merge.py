@@ -8,8 +8,9 @@ LeRobot 0.6.1's merge writes each data file from a pandas frame without a schema
 two or more dimensions such as our point cloud `observation.points` [N, 3] (huggingface/lerobot#2445:
 "Conversion failed for column observation.points"). While it runs, this module has that one writer go through
 `datasets` with the dataset's feature types, as LeRobot's recorder does; everything else (episode and task re-indexing,
-video files, statistics) is LeRobot's. The sources are left as they are; `meta/mobilevla_merge.json` in the
-output records which source each episode range came from.
+statistics) is LeRobot's. Each source data file becomes one output file (re-indexed) and each source video file
+is copied as it is, not packed into larger files. The sources are left as they are; `meta/mobilevla_merge.json`
+in the output records which source each episode range came from.
 """
 
 from __future__ import annotations
@@ -74,8 +75,11 @@ def merge(roots: list[Path], out_root: Path, repo_id: str) -> dict:
             raise SystemExit(f"--root {root}: its features differ from {roots[0]}'s; only datasets of the same "
                              f"features merge: {sorted(ds.meta.features)} against {sorted(datasets[0].meta.features)}")
     with typed_data_writer(datasets[0].meta.features):
-        # one data file per source file: pandas cannot concatenate `datasets`' Array2D columns either
-        merged = merge_datasets(datasets, output_repo_id=repo_id, output_dir=out_root, concatenate_data=False)
+        # one data file per source file: pandas cannot concatenate `datasets`' Array2D columns either; and one
+        # video file per source file, copied: concatenating re-muxes the growing output once per source file
+        # (818 episodes, 1,636 video files: 20 min beside an SFT run)
+        merged = merge_datasets(datasets, output_repo_id=repo_id, output_dir=out_root, concatenate_data=False,
+                                concatenate_videos=False)
     out = {"episodes": merged.meta.total_episodes, "frames": merged.meta.total_frames, "sources": sources}
     (out_root / MERGE_META).write_text(json.dumps(out, indent=1))
     return out
