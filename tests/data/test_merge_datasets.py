@@ -1,6 +1,7 @@
 """Merging generator datasets (DAgger's aggregation) through LeRobot's merge: every frame of each source comes
 back in the merged dataset, its point cloud, action, task, CoT rows and camera frames included."""
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -51,6 +52,14 @@ def test_the_merged_dataset_holds_every_source_frame_in_order(sources, tmp_path)
             assert got[key].shape == want[key].shape
             assert torch.allclose(got[key].float(), want[key].float(), atol=0.02 * float(want[key].float().abs().max()) + 1e-6), key
         assert merged_targets.target_for(j, got["task"]) == targets.target_for(i, want["task"])
+    # the video files are the sources' own, copied (LeRobot's concatenated files of an 818-episode merge failed its
+    # frame-timestamp check at training)
+    assert video_digests(out_root) == sorted(video_digests(a_root) + video_digests(b_root))
+
+
+def video_digests(root) -> list[str]:
+    """The sha256 of every mp4 under `root`/videos, sorted."""
+    return sorted(hashlib.sha256(path.read_bytes()).hexdigest() for path in (root / "videos").rglob("*.mp4"))
 
 
 def test_bad_sources_are_refused_and_nothing_is_overwritten(sources, tmp_path):
