@@ -86,8 +86,9 @@ def merge(roots: list[Path], out_root: Path, repo_id: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="\n".join(__doc__.splitlines()[2:]))
+    summary, _, details = __doc__.partition("\n\n")
+    parser = argparse.ArgumentParser(description=summary, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog=details)
     parser.add_argument("--root", type=Path, action="append", required=True,
                         help="a source dataset's folder; give it once per dataset, in the order wanted")
     parser.add_argument("--out-root", type=Path, required=True, help="the merged dataset's folder (new or empty)")

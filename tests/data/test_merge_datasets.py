@@ -74,3 +74,10 @@ def test_bad_sources_are_refused_and_nothing_is_overwritten(sources, tmp_path):
     run = subprocess.run(cmd + ["--root", str(a_root), "--root", str(tmp_path / "nowhere"), "--out-root", str(tmp_path / "m")],
                          capture_output=True, text=True)
     assert run.returncode != 0 and "nowhere: no meta/info.json there" in run.stderr
+
+
+def test_help_explains_the_merge():
+    run = subprocess.run([sys.executable, "-m", "lerobot_mobilevla.data.merge", "--help"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "policy-visited ones in one training set" in run.stdout  # the whole summary, not its first line
+    assert "--out-root" in run.stdout and "huggingface/lerobot#2445" in run.stdout
