@@ -38,7 +38,12 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lerobot_mobilevla import evaluation
-from lerobot_mobilevla.envs.generate_dataset import ALL_TASKS, GENERATOR_META, parse_tasks
+from lerobot_mobilevla.cli import docstring_parser
+from lerobot_mobilevla.envs.generate_dataset import (
+    ALL_TASKS,
+    GENERATOR_META,
+    parse_tasks,
+)
 
 BIN = Path(sys.executable).parent
 EXPERT_IMAGE_SIZE = 32  # the expert reads the simulator's state, not the pixels
@@ -189,7 +194,7 @@ def header_line(args, episodes: dict[str, int], policies: dict[str, Path]) -> st
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = docstring_parser(__doc__)
     p.add_argument("--policy", action="append", default=[], metavar="NAME=CHECKPOINT",
                    help="a checkpoint to evaluate (repeat); names like grpo[movement,action] make the reward ablation table")
     p.add_argument("--out", type=Path, default=Path("outputs/eval"))

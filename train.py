@@ -25,7 +25,6 @@ The final checkpoint is printed, a few of its decisions (reasoning text and comm
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -33,6 +32,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from lerobot_mobilevla.cli import docstring_parser
 
 BIN = Path(sys.executable).parent
 DONE = "stage_done.json"
@@ -257,8 +258,7 @@ def show_decisions(checkpoint: Path, data_root: Path, repo_id: str, count: int =
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="\n".join(__doc__.splitlines()[2:]))
+    parser = docstring_parser(__doc__)
     parser.add_argument("--config", type=Path, required=True, help="a preset JSON in policy_configs/ (tiny.json, paper.json)")
     parser.add_argument("--output-dir", type=Path, default=None, help="default: outputs/<preset name>")
     parser.add_argument("--push-to-hub", metavar="REPO_ID", default=None, help="upload the final checkpoint with a model card")

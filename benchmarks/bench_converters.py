@@ -11,7 +11,6 @@ Usage: ``OMP_NUM_THREADS=1 python benchmarks/bench_converters.py [--episodes 4 -
 
 from __future__ import annotations
 
-import argparse
 import shutil
 import sys
 import tempfile
@@ -24,6 +23,7 @@ from converter_helpers import make_quard_tree  # noqa: E402
 
 from dataset_converters import quard  # noqa: E402
 from dataset_converters.writer import ConversionWriter  # noqa: E402
+from lerobot_mobilevla.cli import docstring_parser
 
 
 def dir_size(path: Path, only: tuple[str, ...] = ("data", "videos", "meta")) -> int:
@@ -47,7 +47,7 @@ def raw_write(root: Path, conversion, frames_by_episode) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = docstring_parser(__doc__)
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--size", default="160x120")

@@ -10,7 +10,6 @@ cache speed-up, plus the process CPU time and the load average (the machine may 
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS, build_user_prompt, format_completion
 from lerobot_mobilevla.model import MobileVLAModel, load_tiny_tokenizer, tiny
 
@@ -72,7 +72,7 @@ def summarise(times: tuple[list[float], list[float]], new_tokens: int) -> dict[s
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = docstring_parser(__doc__)
     parser.add_argument("--decisions", type=int, default=30)
     parser.add_argument("--new-tokens", type=int, default=64)
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")

@@ -10,7 +10,6 @@ substeps per frame as the env. Prints one JSON object.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -19,6 +18,7 @@ import time
 import mujoco
 import numpy as np
 
+from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.envs import MobileVLAEnv
 from lerobot_mobilevla.envs.camera import RGBDRenderer
 
@@ -99,7 +99,7 @@ def vector_rate(task: str, size: int, n_envs: int, steps: int) -> float:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = docstring_parser(__doc__)
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--task", default="go_to")

@@ -11,7 +11,6 @@ Prints one JSON object.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import tempfile
@@ -19,6 +18,7 @@ import time
 from pathlib import Path
 
 from lerobot_mobilevla import metrics
+from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.envs import MobileVLAEnv, expert_rollout
 from lerobot_mobilevla.envs.generate_dataset import generate, parse_tasks
 
@@ -58,7 +58,7 @@ def generation_rate(tasks: list[str], episodes: int, image_size: int) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = docstring_parser(__doc__)
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--tasks", default="all")
     p.add_argument("--image-size", type=int, default=32)

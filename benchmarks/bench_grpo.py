@@ -17,7 +17,6 @@ Runs offline: nothing is downloaded (random init, the shipped tiny tokenizer).
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import tempfile
@@ -28,8 +27,15 @@ import torch
 from peft import LoraConfig, get_peft_model
 from transformers import LlamaConfig, LlamaForCausalLM, TrainerCallback
 
+from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.model.tokenizer import load_tiny_tokenizer
-from lerobot_mobilevla.rl.grpo import FramePromptSource, GRPOConfig, generate_groups, text_prompt_batcher, train_grpo
+from lerobot_mobilevla.rl.grpo import (
+    FramePromptSource,
+    GRPOConfig,
+    generate_groups,
+    text_prompt_batcher,
+    train_grpo,
+)
 
 INSTRUCTIONS = [
     "go to the red cube",
@@ -166,7 +172,7 @@ def generation_times(tokenizer, args) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = docstring_parser(__doc__)
     parser.add_argument("--prompts", type=int, default=5, help="prompts per step (paper: 5)")
     parser.add_argument("--generations", type=int, default=8, help="responses per prompt (paper: 8)")
     parser.add_argument("--completion-length", type=int, default=32, help="tokens per response")

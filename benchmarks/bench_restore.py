@@ -10,12 +10,12 @@ both are checked to give the observation the expert saw there. Prints one JSON o
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 
 import numpy as np
 
+from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.envs import QUARD_TASKS, MobileVLAEnv, expert_rollout
 
 
@@ -27,7 +27,7 @@ def expert_start(env: MobileVLAEnv, seed: int) -> tuple[list[np.ndarray], object
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = docstring_parser(__doc__)
     p.add_argument("--starts", type=int, default=12, help="starts per task")
     p.add_argument("--tasks", default="all", help="comma-separated QUARD tasks or 'all'")
     p.add_argument("--image-size", type=int, default=64)

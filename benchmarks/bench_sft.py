@@ -11,7 +11,6 @@ Inference peak memory: a process that loads the checkpoint and runs `select_acti
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -23,6 +22,8 @@ import time
 from pathlib import Path
 
 import psutil
+
+from lerobot_mobilevla.cli import docstring_parser
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
@@ -87,7 +88,7 @@ for _ in range(5):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = docstring_parser(__doc__)
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--episodes", type=int, default=1, help="expert episodes per task (7 tasks)")

@@ -9,7 +9,6 @@ Prints one JSON object.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -17,6 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.envs import MobileVLAEnv
 from lerobot_mobilevla.robots import (
     MobileVLAScriptedTeleop,
@@ -59,7 +59,7 @@ def env_rate(task: str, image_size: int, frames: int) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = docstring_parser(__doc__)
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--task", default="go_to")

@@ -10,8 +10,10 @@ import argparse
 import importlib
 import logging
 import sys
-from .errors import SourceError
 
+from lerobot_mobilevla.cli import docstring_parser
+
+from .errors import SourceError
 
 # format name -> (help, module, variant passed to from_args or None)
 FORMATS: dict[str, tuple[str, str, str | None]] = {
@@ -45,8 +47,7 @@ def _common_arguments(parser: argparse.ArgumentParser) -> None:
 
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     """The CLI; only the ``selected`` format's module is imported (its options are added)."""
-    parser = argparse.ArgumentParser(prog="python -m dataset_converters", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = docstring_parser(__doc__, prog="python -m dataset_converters")
     sub = parser.add_subparsers(dest="format", required=True, metavar="<format>")
     for name, (help_text, _, _) in FORMATS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)

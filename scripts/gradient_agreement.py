@@ -36,7 +36,6 @@ recomputes the figures from them.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
@@ -45,6 +44,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from tqdm import tqdm
+
+from lerobot_mobilevla.cli import docstring_parser
 
 REPORT_NAME, GRAM_NAME = "gradient_agreement.json", "gram.npz"
 
@@ -125,7 +126,11 @@ def start_gradients(model, groups, advantages: dict[str, torch.Tensor], rows_per
     sum over start b's rows and completion tokens of -A * log pi (the step's loss before its token normalizer).
     With `spans` ({span: (R, C) mask}, a partition of the completion tokens), also "signal:span" over that span's
     tokens only; "signal" is then their sum (the gradient is linear in the tokens)."""
-    from lerobot_mobilevla.rl.grpo import _accepts_logits_to_keep, grpo_loss, token_logps
+    from lerobot_mobilevla.rl.grpo import (
+        _accepts_logits_to_keep,
+        grpo_loss,
+        token_logps,
+    )
 
     params = [p for p in model.parameters() if p.requires_grad]
     keep_logits = _accepts_logits_to_keep(model)
@@ -159,7 +164,12 @@ def per_start_gradients(policy, world, rewards, settings, starts: int) -> tuple[
     """-> ({signal: (G, P) float32 gradients}, per-start records) for `starts` starts of the world's seeds.
     Signals: "total" (the configured reward weights) and each enabled reward alone, each also split into its
     "think" and "answer" tokens ("total:think", "total:answer", ...)."""
-    from lerobot_mobilevla.rl.grpo import answer_spans, answer_token_id, effective_reward_weights, score_completions
+    from lerobot_mobilevla.rl.grpo import (
+        answer_spans,
+        answer_token_id,
+        effective_reward_weights,
+        score_completions,
+    )
 
     cfg = settings.grpo
     model, tokenizer = policy.model, policy.tokenizer
@@ -194,8 +204,7 @@ def per_start_gradients(policy, world, rewards, settings, starts: int) -> tuple[
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="\n".join(__doc__.splitlines()[2:]))
+    parser = docstring_parser(__doc__)
     parser.add_argument("--policy-path", help="the checkpoint (a pretrained_model directory)")
     parser.add_argument("--config-json", default="{}", help="the GRPO stage's config (episodes mode) as JSON")
     parser.add_argument("--starts", type=int, default=64, help="starts to sample (N episodes each); >= 2 steps' worth")

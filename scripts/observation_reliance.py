@@ -17,7 +17,6 @@ the constant; a policy that steers by the instruction alone is not. With a goal 
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import random
@@ -25,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from lerobot_mobilevla.cli import docstring_parser
 
 TURNING_WZ = 0.2  # rad/s: frames turning at least this fast count for the wz sign agreement
 
@@ -39,8 +40,7 @@ def command_errors(commands: np.ndarray, truth: np.ndarray) -> dict[str, float]:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="\n".join(__doc__.splitlines()[2:]))
+    p = docstring_parser(__doc__)
     p.add_argument("--policy-path", type=Path, required=True, help="a mobilevla_r1 pretrained_model directory")
     p.add_argument("--dataset-root", type=Path, required=True, help="a LeRobotDataset root with RGB (and depth / points)")
     p.add_argument("--repo-id", required=True, help="its repo id")

@@ -19,14 +19,19 @@ move the tasks the way greedy decoding of its SFT does?).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import statistics
 from collections import defaultdict
 from pathlib import Path
 
 from lerobot_mobilevla import metrics
-from lerobot_mobilevla.evaluation import ENDINGS, QUARD_COLUMNS, RUN_SETTINGS, episode_endings
+from lerobot_mobilevla.cli import docstring_parser
+from lerobot_mobilevla.evaluation import (
+    ENDINGS,
+    QUARD_COLUMNS,
+    RUN_SETTINGS,
+    episode_endings,
+)
 
 TASK_ORDER = tuple(c for c in QUARD_COLUMNS if c != "Average")  # the paper's task columns
 
@@ -158,8 +163,7 @@ def along_markdown(pooled: dict[str, dict[str, float]], reference: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="\n".join(__doc__.splitlines()[2:]))
+    parser = docstring_parser(__doc__)
     parser.add_argument("results", nargs="+", type=Path, help="eval.py results.csv files (one per seed set)")
     parser.add_argument("--endings", action="store_true",
                         help="also count successes / failed stops / time-outs per task from the runs beside each results.csv")

@@ -14,17 +14,16 @@ Interrupted: run it again; finished variants and evaluation runs are skipped.
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import train  # noqa: E402  (the run layout and the GRPO stage call live in train.py)
+from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.evaluation import REWARDS  # noqa: E402
 
 
@@ -44,8 +43,7 @@ def reuse_main_runs(run_dir: Path, out: Path, names: list[str]) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="\n".join(__doc__.splitlines()[2:]))
+    parser = docstring_parser(__doc__)
     parser.add_argument("--config", type=Path, default=Path("policy_configs/tiny.json"), help="the preset train.py ran")
     parser.add_argument("--run-dir", type=Path, default=None, help="train.py's --output-dir (default: outputs/<preset name>)")
     parser.add_argument("--episodes", type=int, default=None, help="episodes per QUARD task (default: the preset's eval episodes)")

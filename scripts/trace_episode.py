@@ -12,17 +12,17 @@ processor, the checkpoint's own pre/post-processors). Use it to see why an evalu
 
 from __future__ import annotations
 
-import argparse
 import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from lerobot_mobilevla.cli import docstring_parser
+
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="\n".join(__doc__.splitlines()[2:]))
+    p = docstring_parser(__doc__)
     p.add_argument("--policy-path", type=Path, required=True, help="a mobilevla_r1 pretrained_model directory")
     p.add_argument("--task", default="go_to", help="a QUARD task, or 'vln'")
     p.add_argument("--seeds", default="10000", help="comma-separated episode seeds (eval.py uses 10000..)")

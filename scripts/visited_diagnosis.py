@@ -21,7 +21,6 @@ after each) whose target is out of view, i.e. how rare such states are in the da
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 from collections import defaultdict
@@ -30,6 +29,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.rewards import velocity_cosine
 
 
@@ -151,8 +151,7 @@ def stated_markdown(table: dict[str, dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="\n".join(__doc__.splitlines()[2:]))
+    parser = docstring_parser(__doc__)
     parser.add_argument("--policy-path", required=True, type=Path, help="a mobilevla_r1 pretrained_model directory")
     parser.add_argument("--rounds", type=int, default=6, help="rounds of the policy's own episodes")
     parser.add_argument("--episodes-per-round", type=int, default=6, help="episodes run side by side in a round")

@@ -15,13 +15,14 @@ in the output records which source each episode range came from.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
+
+from lerobot_mobilevla.cli import docstring_parser
 
 MERGE_META = "meta/mobilevla_merge.json"
 
@@ -86,9 +87,7 @@ def merge(roots: list[Path], out_root: Path, repo_id: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    summary, _, details = __doc__.partition("\n\n")
-    parser = argparse.ArgumentParser(description=summary, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog=details)
+    parser = docstring_parser(__doc__)
     parser.add_argument("--root", type=Path, action="append", required=True,
                         help="a source dataset's folder; give it once per dataset, in the order wanted")
     parser.add_argument("--out-root", type=Path, required=True, help="the merged dataset's folder (new or empty)")

@@ -16,7 +16,6 @@ fps 10.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.cot import verify_completion
 from lerobot_mobilevla.data.video import ONE_FILE_PER_EPISODE_MB
 
@@ -196,7 +196,7 @@ def generate(
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = docstring_parser(__doc__)
     parser.add_argument("--task", default="all", help=f"all, or a comma list of {', '.join(ALL_TASKS)}")
     parser.add_argument("--episodes", type=int, default=2, help="episodes per task")
     parser.add_argument("--root", type=Path, required=True)

@@ -19,13 +19,14 @@ Design:
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import random
 from collections.abc import Iterator
 from pathlib import Path
 
 from transformers import PreTrainedTokenizerFast
+
+from lerobot_mobilevla.cli import docstring_parser
 
 from ..cot import DEFAULT_ACTIONS, build_user_prompt, format_completion
 
@@ -135,7 +136,14 @@ def training_corpus(n_samples: int = 6000, seed: int = 0) -> list[str]:
 
 def train_tiny_tokenizer(vocab_size: int = TINY_VOCAB_SIZE, n_samples: int = 6000, seed: int = 0) -> PreTrainedTokenizerFast:
     """Train the byte-level BPE on `training_corpus(...)` and wrap it as a `PreTrainedTokenizerFast`."""
-    from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers, trainers
+    from tokenizers import (
+        AddedToken,
+        Tokenizer,
+        decoders,
+        models,
+        pre_tokenizers,
+        trainers,
+    )
 
     tok = Tokenizer(models.BPE(unk_token=UNK))
     tok.pre_tokenizer = pre_tokenizers.Sequence(
@@ -179,7 +187,7 @@ def load_tiny_tokenizer(path: str | Path = TINY_TOKENIZER_DIR) -> PreTrainedToke
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = docstring_parser(__doc__)
     parser.add_argument("--out", type=Path, default=TINY_TOKENIZER_DIR, help="output directory")
     parser.add_argument("--vocab-size", type=int, default=TINY_VOCAB_SIZE)
     parser.add_argument("--samples", type=int, default=6000, help="instructions in the training corpus")

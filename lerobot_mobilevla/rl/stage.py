@@ -51,7 +51,6 @@ continues after its last step.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
@@ -61,6 +60,8 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from lerobot_mobilevla.cli import docstring_parser
 
 from .grpo import GRPOConfig, config_to_dict
 
@@ -207,7 +208,13 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
               repo_id: str | None = None) -> dict[str, Any]:
     """Train, save and summarise one GRPO stage. -> the summary dict (also `grpo_summary.json`)."""
     from .grpo import FramePromptSource, InterleavedSource, train_grpo
-    from .policy_bridge import bound_rewards, frames_to_prompt_batch, load_checkpoint, load_for_grpo, save_checkpoint
+    from .policy_bridge import (
+        bound_rewards,
+        frames_to_prompt_batch,
+        load_checkpoint,
+        load_for_grpo,
+        save_checkpoint,
+    )
 
     start = time.perf_counter()
     out = Path(output_dir)
@@ -295,8 +302,7 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="\n".join(__doc__.splitlines()[2:]))
+    parser = docstring_parser(__doc__)
     parser.add_argument("--policy-path", required=True, help="the SFT checkpoint (a pretrained_model directory)")
     parser.add_argument("--dataset-root", default=None, help="the LeRobotDataset root (offline mode)")
     parser.add_argument("--repo-id", default=None, help="its repo id (offline mode)")

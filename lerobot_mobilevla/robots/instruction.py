@@ -7,8 +7,7 @@ Same `--task` / `--seed` as `--robot.task` / `--robot.seed` of `--robot.type=mob
 
 from __future__ import annotations
 
-import argparse
-
+from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.envs.gym_env import make_episode
 
 from .configs import SIM_TASKS, check_sim_task
@@ -21,7 +20,7 @@ def scene_instruction(task: str, seed: int) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = docstring_parser(__doc__)
     parser.add_argument("--task", default="go_to", choices=SIM_TASKS)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
