@@ -4,7 +4,7 @@ episodes never go.
 
     python -m lerobot_mobilevla.rl.visited_dataset --policy-path checkpoints/tiny_scenes_stop_sft \\
         --root outputs/dagger/data --repo-id local/dagger_sim --episodes 20 --task all --seed 50000 \\
-        [--temperature 0.7] [--slots 12] [--hold-steps 5] [--max-decisions N] [--push-to-hub]
+        [--temperature 0.7] [--slots 12] [--hold-steps 5] [--max-decisions N] [--end-at-expert-stop] [--push-to-hub]
 
 The policy drives (`--slots` episodes side by side, one batched decision for all of them, held
 `--hold-steps` control steps, decoded as its config says or sampled at `--temperature`); the scripted
@@ -23,27 +23,33 @@ within one step) is counted but not written: LeRobot's statistics need two frame
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
 from tqdm import tqdm
+
+from lerobot_mobilevla.cli import docstring_parser
 
 JOBS_FILE = "meta/mobilevla_visited_jobs.json"  # how many (task, seed) jobs this dataset has run, written or not
 MIN_EPISODE_FRAMES = 2  # LeRobot's per-episode statistics need this many frames
 
 
 def policy_episodes(policy: Any, preprocessor: Any, envs: list, seeds: list[int], hold_steps: int,
-                    decoding: dict | None = None, max_decisions: int | None = None) -> list[list]:
+                    decoding: dict | None = None, max_decisions: int | None = None,
+                    end_at_expert_stop: bool = False, decide: Callable[[list[int], list[dict]], np.ndarray] | None = None,
+                    ) -> list[list]:
     """Run one episode per env (`envs[j]` reset with `seeds[j]`) with the policy deciding for all the running
     ones at once, the expert labelling every control step, until the episode ends (a stop, the env's time
-    limit) or after `max_decisions` decisions -> per env its `StepRecord`s (observation the policy read, the
-    expert's label as `action`, the expert's facts, the step's outcome)."""
+    limit), after `max_decisions` decisions, or, with `end_at_expert_stop`, at the first step the expert
+    labels `stop` (that frame the episode's last, as the expert's own episodes end) -> per env its
+    `StepRecord`s (observation the policy read, the expert's label as `action`, the expert's facts, the
+    step's outcome). `decide(running, observations)` -> (len(running), 4) commands for the running envs'
+    indices and observations; by default the policy's batched decision (`visited.policy_decisions`)."""
     from lerobot_mobilevla.envs.expert import ScriptedExpert
     from lerobot_mobilevla.envs.rollout import StepRecord
 
@@ -51,18 +57,22 @@ def policy_episodes(policy: Any, preprocessor: Any, envs: list, seeds: list[int]
     from .visited import expert_label, policy_decisions
 
     cfg = policy.config
+    stop_id = cfg.actions.index("stop")
     observations = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
     experts = [ScriptedExpert(env.episode, env.world) for env in envs]
     frames = [EpisodeFrames(cfg) for _ in envs]
     for j, obs in enumerate(observations):
         frames[j].seen(obs)
     records: list[list] = [[] for _ in envs]
+    if decide is None:
+        def decide(running: list[int], seen: list[dict]) -> np.ndarray:
+            return policy_decisions(policy, preprocessor, seen, [envs[j].episode.instruction for j in running],
+                                    [frames[j].past() for j in running], decoding)
     running = list(range(len(envs)))
     decisions = 0
     while running and (max_decisions is None or decisions < max_decisions):
         decisions += 1
-        commands = policy_decisions(policy, preprocessor, [observations[j] for j in running],
-                                    [envs[j].episode.instruction for j in running], [frames[j].past() for j in running], decoding)
+        commands = decide(running, [observations[j] for j in running])
         still = []
         for j, command in zip(running, commands):
             for _ in range(hold_steps):
@@ -72,7 +82,7 @@ def policy_episodes(policy: Any, preprocessor: Any, envs: list, seeds: list[int]
                 records[j].append(StepRecord(observations[j], label, facts, terminated, truncated, info))
                 observations[j] = obs
                 frames[j].seen(obs)
-                if terminated or truncated:
+                if terminated or truncated or (end_at_expert_stop and int(label[3]) == stop_id):
                     break
             else:
                 still.append(j)
@@ -82,7 +92,7 @@ def policy_episodes(policy: Any, preprocessor: Any, envs: list, seeds: list[int]
 
 def generate(policy_path: Path, root: Path, repo_id: str, tasks: list[str], episodes: int, seed: int, slots: int = 12,
              hold_steps: int = 5, temperature: float | None = None, push_to_hub: bool = False, progress: bool = True,
-             max_decisions: int | None = None) -> dict:
+             max_decisions: int | None = None, end_at_expert_stop: bool = False) -> dict:
     """Write (or resume) the dataset -> {"episodes": total written, "frames": added, "success": [(task, policy
     success)] of the jobs this run ran, "skipped": its one-frame episodes}."""
     from lerobot_mobilevla.envs.cot_text import CoTRecorder
@@ -99,6 +109,8 @@ def generate(policy_path: Path, root: Path, repo_id: str, tasks: list[str], epis
                 "temperature": temperature, "episodes": episodes}
     if max_decisions is not None:  # keeps the identity of the datasets made before the option existed
         settings["max_decisions"] = max_decisions
+    if end_at_expert_stop:
+        settings["end_at_expert_stop"] = True
     writer = EpisodeWriter(root, repo_id, settings, pool.take([tasks[0]])[0], use_depth=cfg.resolved_depth_key is not None,
                            use_points=cfg.has_points_input)
     jobs_path = Path(root) / JOBS_FILE
@@ -112,7 +124,8 @@ def generate(policy_path: Path, root: Path, repo_id: str, tasks: list[str], epis
         for start in range(0, len(todo), slots):
             chunk = todo[start:start + slots]
             envs = pool.take([task for task, _ in chunk])
-            runs = policy_episodes(policy, preprocessor, envs, [s for _, s in chunk], hold_steps, decoding, max_decisions)
+            runs = policy_episodes(policy, preprocessor, envs, [s for _, s in chunk], hold_steps, decoding, max_decisions,
+                                   end_at_expert_stop)
             for (task, ep_seed), env, records in zip(chunk, envs, runs):  # in job order
                 success = bool(records[-1].info.get("is_success", False))
                 if len(records) < MIN_EPISODE_FRAMES:
@@ -138,8 +151,7 @@ def generate(policy_path: Path, root: Path, repo_id: str, tasks: list[str], epis
 def main(argv: list[str] | None = None) -> None:
     from lerobot_mobilevla.envs.generate_dataset import parse_tasks
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="\n".join(__doc__.splitlines()[2:]))
+    parser = docstring_parser(__doc__)
     parser.add_argument("--policy-path", type=Path, required=True, help="a mobilevla_r1 pretrained_model directory (drives)")
     parser.add_argument("--root", type=Path, required=True, help="the dataset's folder (resumed when it holds one)")
     parser.add_argument("--repo-id", required=True, help="its repo id (local/<name> to keep it local)")
@@ -152,6 +164,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="end an episode after this many decisions (default: at the policy's stop or the env's time limit)")
     parser.add_argument("--temperature", type=float, default=None,
                         help="sample the policy's decisions at this temperature (default: as its config says)")
+    parser.add_argument("--end-at-expert-stop", action="store_true",
+                        help="end an episode at the first frame the expert labels stop, as the expert's own episodes "
+                             "end (one stop label an episode at most; default: run on while the policy does)")
     parser.add_argument("--push-to-hub", action="store_true")
     args = parser.parse_args(argv)
     for name in ("episodes", "slots", "hold_steps"):
@@ -168,7 +183,8 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.WARNING)
     try:
         out = generate(args.policy_path, args.root, args.repo_id, tasks, args.episodes, args.seed, args.slots,
-                       args.hold_steps, args.temperature, args.push_to_hub, max_decisions=args.max_decisions)
+                       args.hold_steps, args.temperature, args.push_to_hub, max_decisions=args.max_decisions,
+                       end_at_expert_stop=args.end_at_expert_stop)
     except FileNotFoundError as exc:
         raise SystemExit(f"--policy-path: {exc}") from exc
     ok = sum(s for _, s in out["success"])

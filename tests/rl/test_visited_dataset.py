@@ -89,3 +89,44 @@ def test_one_frame_episodes_are_counted_not_written_and_a_rerun_skips_every_job_
     assert json.loads((root / "meta" / "mobilevla_visited_jobs.json").read_text()) == {"jobs_done": 4}
     again = run_generator(args, tmp_path)
     assert again.returncode == 0 and "this run ran 0 policy episodes" in again.stdout
+
+
+def test_end_at_expert_stop_ends_the_episode_at_its_first_stop_label(sft_checkpoint):
+    """Driven by a scripted expert that hovers where it would stop, the expert's label is `stop` step after
+    step; `end_at_expert_stop` keeps the same frames up to the first of them and ends the episode there."""
+    from lerobot_mobilevla.envs.expert import ScriptedExpert
+    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint
+    from lerobot_mobilevla.rl.rollouts import EnvPool
+    from lerobot_mobilevla.rl.visited_dataset import policy_episodes
+
+    policy, preprocessor, _ = load_checkpoint(sft_checkpoint)
+    actions = policy.config.actions
+    stop_id, move_id = actions.index("stop"), actions.index("move")
+    pool = EnvPool(policy.config, "quard")
+
+    def run(end_at_expert_stop: bool) -> list:
+        (env,) = pool.take(["go_to"])
+        drivers: dict[int, ScriptedExpert] = {}
+
+        def hover_where_the_expert_stops(running: list[int], seen: list[dict]) -> np.ndarray:
+            out = []
+            for j in running:
+                driver = drivers.setdefault(j, ScriptedExpert(env.episode, env.world))
+                command = driver.act()
+                out.append(np.array([0, 0, 0, move_id], dtype=np.float32) if int(command[3]) == stop_id else command)
+            return np.stack(out)
+
+        (records,) = policy_episodes(policy, preprocessor, [env], [7], hold_steps=1, max_decisions=400,
+                                     end_at_expert_stop=end_at_expert_stop, decide=hover_where_the_expert_stops)
+        return records
+
+    try:
+        full, ended = run(False), run(True)
+    finally:
+        pool.close()
+    full_stops = [n for n, rec in enumerate(full) if int(rec.action[3]) == stop_id]
+    assert len(full_stops) > 5, f"the hovering body should be labelled stop again and again, got {full_stops}"
+    assert len(ended) == full_stops[0] + 1 and int(ended[-1].action[3]) == stop_id
+    assert [int(rec.action[3]) for rec in ended[:-1]].count(stop_id) == 0
+    for a, b in zip(ended, full):
+        np.testing.assert_array_equal(a.action, b.action)
