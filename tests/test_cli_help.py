@@ -14,9 +14,9 @@ import pytest
 from lerobot_mobilevla.cli import docstring_parser
 
 ROOT = Path(__file__).resolve().parents[1]
-MODULES = ["lerobot_mobilevla.rl.visited_dataset", "lerobot_mobilevla.rl.stage", "lerobot_mobilevla.envs.generate_dataset",
-           "lerobot_mobilevla.model.tokenizer", "lerobot_mobilevla.data.merge", "lerobot_mobilevla.robots.instruction",
-           "dataset_converters"]
+MODULES = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__main__")
+                 for package in ("lerobot_mobilevla", "dataset_converters") for p in (ROOT / package).rglob("*.py")
+                 if "docstring_parser(__doc__" in p.read_text())  # every module CLI, found as the scripts are
 SCRIPTS = ["train.py", "eval.py", *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "scripts").glob("*.py")
                                           if "docstring_parser" in p.read_text()),
            *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "benchmarks").glob("bench_*.py"))]
