@@ -23,6 +23,15 @@ def pytest_configure(config):
     torch.set_num_threads(worker_threads())
 
 
+def pytest_collection_modifyitems(config, items):
+    """Files holding an `e2e` test (minutes of CLI runs) first, the rest after, each group in collection order.
+    `make test` hands whole files to the two workers in this order (`--dist loadfile --no-loadscope-reorder`): with
+    the longest files started first the short ones fill in at the end, where xdist's default order (files with
+    the most tests first) left the one-test, three-minute `test_train_pipeline.py` for last, one worker idle."""
+    slow_files = {item.path for item in items if item.get_closest_marker("e2e")}
+    items.sort(key=lambda item: item.path not in slow_files)
+
+
 @pytest.fixture
 def local_hub():
     """A minimal Hugging Face Hub on 127.0.0.1 (`hub_server.LocalHub`) for the push and pull tests."""

@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 
+import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -26,6 +27,7 @@ print(json.dumps({"root": str(ds.root), "episodes": ds.num_episodes, "frames": d
 """
 
 
+@pytest.mark.e2e
 def test_converted_dataset_pushes_and_loads_back_by_repo_id(tmp_path, local_hub):
     src = make_quard_tree(tmp_path / "src", [("go_avoid_green_cube", "go to the green cube and avoid the obstacle", 6),
                                              ("crawl_bar", "crawl under the bar slowly", 6)])

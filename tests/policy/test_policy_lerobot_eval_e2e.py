@@ -7,9 +7,11 @@ import json
 import subprocess
 import sys
 
+import pytest
 from policy_cli_helpers import BIN, run_cli
 
 
+@pytest.mark.e2e
 def test_lerobot_eval_runs_a_trained_mobilevla_checkpoint(tmp_path):
     data = tmp_path / "sim"
     gen = subprocess.run(

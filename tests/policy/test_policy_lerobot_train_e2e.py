@@ -8,6 +8,7 @@ import re
 import subprocess
 from pathlib import Path
 
+import pytest
 import torch
 from policy_cli_helpers import BIN, run_cli
 
@@ -52,6 +53,7 @@ def _reload_and_act(checkpoint: Path, dataset: Path) -> tuple[torch.Tensor, list
     return action, policy.last_reasoning
 
 
+@pytest.mark.e2e
 def test_train_with_cot_rows_loss_falls_checkpoint_reloads(cot_dataset, tmp_path, monkeypatch):
     out = tmp_path / "run"
     done = train(cot_dataset, out, tmp_path, steps=30)
@@ -99,6 +101,7 @@ def test_train_with_past_frames_and_act_on_an_episode_in_closed_loop(cot_dataset
     assert len(policy._history.frames) == 3  # (2 - 1) * 2 + 1 frames kept
 
 
+@pytest.mark.e2e
 def test_train_without_cot_rows_uses_canonical_answers(plain_dataset, tmp_path):
     """Also with the stop window on: it needs the episode ends and each frame's index, which lerobot-train
     must hand the policy (the forward raises without them)."""

@@ -227,6 +227,7 @@ def test_settings_are_checked():
         EpisodeSettings(near_stop_scale_m=0)
 
 
+@pytest.mark.e2e
 def test_stage_cli_episodes_mode_with_past_frames_runs_and_saves(expert_dataset, tmp_path):
     checkpoint = train_sft(expert_dataset, tmp_path / "sft", steps=2, num_frames=2, frame_stride=3)
     config = {**WORLD_SMALL, "samples_per_step": 1, "online": {"task": "go_to", "hold_steps": 3, "max_decisions": 3, "decisions_per_episode": 2}}

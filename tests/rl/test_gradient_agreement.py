@@ -102,6 +102,7 @@ def test_the_per_start_gradients_add_up_to_the_steps_grpo_loss_gradient(sft_chec
     np.testing.assert_allclose(sum(per_start) / tokens, whole, rtol=1e-3, atol=1e-6 * np.abs(whole).max())
 
 
+@pytest.mark.e2e
 def test_cli_writes_the_figures_and_the_gram_matrices(sft_checkpoint, tmp_path):
     config = {"seed": 5, "num_generations": 3, "samples_per_step": 2, "max_completion_length": 40,
               "rewards": ["success", "progress"], "online": {"task": "go_to", "hold_steps": 3, "max_decisions": 3,

@@ -179,6 +179,7 @@ def test_an_sft_adapter_is_merged_and_the_new_adapter_starts_as_the_sft_model(ex
             torch.testing.assert_close(policy.model(**batch.model_inputs).logits, expected, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.e2e
 def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is_not_rerun_but_extends(sft_checkpoint, expert_dataset, tmp_path):
     out = tmp_path / "grpo"
     config = {**GRPO_SMALL, "max_steps": 2, "save_steps": 1}
@@ -229,6 +230,7 @@ def test_ablation_switches_follow_the_reward_names():
     assert online.reward_names == ("success", "progress", "format") and all(online.grpo.reward_switches)
 
 
+@pytest.mark.e2e
 def test_format_reward_rises_on_a_little_sft_trained_checkpoint(sft_checkpoint, expert_dataset, tmp_path):
     out = tmp_path / "grpo"
     config = {"num_generations": 8, "samples_per_step": 4, "max_completion_length": 40, "learning_rate": 2e-3,

@@ -21,6 +21,7 @@ def run_generator(args: list[str], tmp_path: Path) -> subprocess.CompletedProces
                           text=True, env=cli_env(tmp_path), timeout=400)
 
 
+@pytest.mark.e2e
 def test_policy_episodes_are_written_with_the_experts_labels_and_true_geometry(sft_checkpoint, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
