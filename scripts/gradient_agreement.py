@@ -224,7 +224,7 @@ def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot_mobilevla.rl.episodes import EpisodeSettings, EpisodeWorld
     from lerobot_mobilevla.rl.policy_bridge import bound_rewards, load_for_grpo
-    from lerobot_mobilevla.rl.stage import parse_stage_config, reward_functions_for
+    from lerobot_mobilevla.rl.stage import adapter_settings, parse_stage_config, reward_functions_for
 
     try:
         settings = parse_stage_config(json.loads(args.config_json), "episodes")
@@ -237,7 +237,7 @@ def main(argv: list[str] | None = None) -> None:
     (out / "episodes.jsonl").unlink(missing_ok=True)
     t0 = time.perf_counter()
     torch.manual_seed(settings.grpo.seed)
-    policy, pre, _ = load_for_grpo(args.policy_path, settings.lora, settings.device, trainable=settings.trainable)
+    policy, pre, _ = load_for_grpo(args.policy_path, adapter_settings(settings), settings.device, trainable=settings.trainable)
     world = EpisodeWorld(policy, pre, EpisodeSettings(**{"seed": settings.grpo.seed, **settings.online}),
                          log_path=out / "episodes.jsonl")
     rewards = bound_rewards(reward_functions_for("episodes"), settings.reward_names, policy)

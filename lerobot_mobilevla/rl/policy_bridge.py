@@ -35,7 +35,7 @@ from .grpo import PromptBatch, RewardFunc, freeze_all_but_adapters
 
 DEFAULT_LORA = {"r": 16, "alpha": 32, "dropout": 0.05}  # the paper's LoRA (section 4.1)
 TRAINABLE = ("adapter", "all")  # what GRPO updates: a new LoRA adapter on the LLM (the paper's), or every weight
-LORA_KEYS = ("r", "alpha", "dropout", "target_modules")
+LORA_KEYS = ("r", "alpha", "dropout", "target_modules", "init_seed")
 
 
 def load_checkpoint(policy_path: str | Path, device: str | None = None) -> tuple[Any, Any, Any]:
@@ -65,8 +65,9 @@ def load_for_grpo(
 ) -> tuple[Any, Any, Any]:
     """-> `(policy, preprocessor, postprocessor)` of the checkpoint at `policy_path`, ready for `train_grpo`.
 
-    lora: `{"r", "alpha", "dropout", "target_modules"}` overrides of the paper's r=16, alpha=32, dropout 0.05
-    (target modules: the policy config's). fresh_adapter=False keeps the checkpoint's adapter as it is (to
+    lora: `{"r", "alpha", "dropout", "target_modules", "init_seed"}` overrides of the paper's r=16, alpha=32,
+    dropout 0.05 (target modules: the policy config's); `init_seed` seeds the new adapter's random init (its
+    `lora_A`; `lora_B` starts at zero) without touching the global torch stream (default: unseeded, as torch). fresh_adapter=False keeps the checkpoint's adapter as it is (to
     resume a GRPO run from its own checkpoint). The policy is in train mode with only the adapter trainable.
     trainable="all": no new adapter (one the checkpoint had is merged), every weight trainable; `lora` unused.
     """
@@ -78,6 +79,9 @@ def load_for_grpo(
     unknown = sorted(set(settings) - set(LORA_KEYS))
     if unknown:
         raise ValueError(f"grpo 'lora' settings: unknown keys {unknown}; expected some of {list(LORA_KEYS)}")
+    init_seed = settings.get("init_seed")
+    if init_seed is not None and (not isinstance(init_seed, int) or isinstance(init_seed, bool)):
+        raise ValueError(f"grpo 'lora' init_seed={init_seed!r}: expected an integer (the new adapter's init seed)")
     policy, preprocessor, postprocessor = load_checkpoint(policy_path, device)
     if trainable == "all":
         if isinstance(policy.model.llm, PeftModel):
@@ -100,8 +104,11 @@ def load_for_grpo(
     cfg.lora_r, cfg.lora_alpha, cfg.lora_dropout = int(settings["r"]), int(settings["alpha"]), float(settings["dropout"])
     if "target_modules" in settings:
         cfg.lora_target_modules = list(settings["target_modules"])
-    apply_lora(policy.model, {"enabled": True, "r": cfg.lora_r, "alpha": cfg.lora_alpha, "dropout": cfg.lora_dropout,
-                              "target_modules": tuple(cfg.lora_target_modules)})
+    with torch.random.fork_rng(enabled=init_seed is not None):
+        if init_seed is not None:
+            torch.manual_seed(init_seed)
+        apply_lora(policy.model, {"enabled": True, "r": cfg.lora_r, "alpha": cfg.lora_alpha, "dropout": cfg.lora_dropout,
+                                  "target_modules": tuple(cfg.lora_target_modules)})
     policy.model.to(policy.config.device)
     freeze_all_but_adapters(policy.model)
     policy.train()

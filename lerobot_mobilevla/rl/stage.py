@@ -26,7 +26,9 @@
   "stated_distance" (exp(-|error| / 1 m) of the goal distance the reasoning states against the true one) and
   "stated_bearing" (exp(-|error| / 30 degrees) of its stated bearing), see `visited`.
 - `reward_weights`: `{name: weight}` (default 1 each).
-- `lora`: `{"r", "alpha", "dropout", "target_modules"}` of the NEW adapter (default r=16, alpha=32, 0.05).
+- `lora`: `{"r", "alpha", "dropout", "target_modules", "init_seed"}` of the NEW adapter (default r=16, alpha=32,
+  0.05; `init_seed`, the seed of its random init, default the run's `seed`: give runs of other seeds one
+  `init_seed` to start them from one adapter, as averaging their weights wants, `weight_average`).
 - `trainable`: "adapter" (default, the paper's: only a new LoRA adapter on the LLM; the reference is the model
   with it disabled) or "all" (every weight, the RGB / depth / point towers and the projector too; the
   reference is a frozen copy of the SFT model, also on resume).
@@ -155,6 +157,12 @@ def parse_stage_config(raw: dict[str, Any], mode: str | None = None) -> StageSet
     return StageSettings(mode, grpo, names, dict(raw.get("lora", {})), dict(raw.get("online", {})), raw.get("device"), trainable)
 
 
+def adapter_settings(settings: StageSettings) -> dict:
+    """The new adapter's `load_for_grpo` settings: the `lora` section, its init seeded by the run's seed unless
+    `lora.init_seed` says otherwise (before, the init drew from torch's unseeded stream: no run repeated)."""
+    return {"init_seed": settings.grpo.seed, **settings.lora}
+
+
 def fingerprint(settings: StageSettings, policy_path: str, dataset_root: str | None) -> str:
     """Identity of a run (config + inputs) so that a resume never mixes two different runs. `max_steps` is not part
     of it: a finished run given more steps continues."""
@@ -244,7 +252,7 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
         if settings.trainable == "all":  # pi_ref stays the SFT model, not the checkpoint resumed from
             reference_model = load_checkpoint(policy_path, settings.device)[0].model
     else:
-        policy, pre, post = load_for_grpo(policy_path, settings.lora, settings.device, trainable=settings.trainable)
+        policy, pre, post = load_for_grpo(policy_path, adapter_settings(settings), settings.device, trainable=settings.trainable)
     # the world keeps the run's seed (start i is episode seed + i, and a resumed run's sources begin at start
     # last_step * samples_per_step: the starts an uninterrupted run would draw); sampling gets a fresh stream
     world_fields = {"seed": cfg.seed, **settings.online}  # the MuJoCo world's settings (online, visited, episodes)

@@ -154,6 +154,30 @@ def test_saved_checkpoint_reloads_with_the_same_logits(sft_checkpoint, expert_da
             assert not torch.allclose(policy.model(**batch.model_inputs).logits, expected)
 
 
+def test_the_new_adapters_init_follows_its_init_seed_and_leaves_the_global_stream_alone(sft_checkpoint):
+    from lerobot_mobilevla.rl.policy_bridge import load_for_grpo
+    from lerobot_mobilevla.rl.stage import adapter_settings, parse_stage_config
+
+    def lora_a(lora: dict) -> dict[str, torch.Tensor]:
+        policy, _, _ = load_for_grpo(sft_checkpoint, lora)
+        return {n: p.detach().clone() for n, p in policy.named_parameters() if "lora_A" in n}
+
+    torch.manual_seed(123)
+    first = lora_a({"init_seed": 7})
+    after_first = torch.rand(3)
+    torch.manual_seed(123)
+    second = lora_a({"init_seed": 7})
+    torch.testing.assert_close(torch.rand(3), after_first)  # the caller's stream goes on as without the init
+    assert first and first.keys() == second.keys() and all(torch.equal(first[n], second[n]) for n in first)
+    other = lora_a({"init_seed": 8})
+    assert all(not torch.equal(first[n], other[n]) for n in first)
+    # the stage seeds the adapter with the run's seed unless the lora section names one
+    assert adapter_settings(parse_stage_config({"seed": 5}))["init_seed"] == 5
+    assert adapter_settings(parse_stage_config({"seed": 5, "lora": {"init_seed": 7}}))["init_seed"] == 7
+    with pytest.raises(ValueError, match="init_seed='7': expected an integer"):
+        load_for_grpo(sft_checkpoint, {"init_seed": "7"})
+
+
 def test_an_sft_adapter_is_merged_and_the_new_adapter_starts_as_the_sft_model(expert_dataset, tmp_path):
     from grpo_stage_helpers import train_sft
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
