@@ -67,8 +67,8 @@ def load_for_grpo(
 
     lora: `{"r", "alpha", "dropout", "target_modules", "init_seed"}` overrides of the paper's r=16, alpha=32,
     dropout 0.05 (target modules: the policy config's); `init_seed` seeds the new adapter's random init (its
-    `lora_A`; `lora_B` starts at zero) without touching the global torch stream (default: unseeded, as torch). fresh_adapter=False keeps the checkpoint's adapter as it is (to
-    resume a GRPO run from its own checkpoint). The policy is in train mode with only the adapter trainable.
+    `lora_A`; `lora_B` starts at zero) without touching the global torch stream (default: unseeded, as torch).
+    fresh_adapter=False keeps the checkpoint's adapter as it is (to resume a GRPO run from its own checkpoint). The policy is in train mode with only the adapter trainable.
     trainable="all": no new adapter (one the checkpoint had is merged), every weight trainable; `lora` unused.
     """
     from peft import PeftModel
