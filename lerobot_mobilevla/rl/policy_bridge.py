@@ -2,6 +2,7 @@
 
 - `load_checkpoint(path, device)`: a `pretrained_model` directory -> (policy, preprocessor, postprocessor),
   offline (also what the scripts and train.py use to look at a checkpoint).
+- `merge_adapter(policy)`: a LoRA adapter on the policy's LLM folded into its base weights (`use_lora` off).
 - `load_for_grpo(path, lora)`: the SFT checkpoint with a NEW LoRA adapter on its LLM (an adapter it already
   had is merged into the base weights first), only the adapter trainable, so that "adapter disabled" is
   exactly the SFT model (the GRPO reference, no second copy). The policy config records `use_lora` and the
@@ -59,6 +60,16 @@ def load_checkpoint(policy_path: str | Path, device: str | None = None) -> tuple
     return policy, preprocessor, postprocessor
 
 
+def merge_adapter(policy: Any) -> None:
+    """Fold a LoRA adapter on `policy.model.llm` into its base weights (peft's `merge_and_unload`), in place;
+    the config then says `use_lora=False`. A policy without an adapter is left as it is."""
+    from peft import PeftModel
+
+    if isinstance(policy.model.llm, PeftModel):
+        policy.model.llm = policy.model.llm.merge_and_unload()
+        policy.config.use_lora = False
+
+
 def load_for_grpo(
     policy_path: str | Path, lora: dict | None = None, device: str | None = None, fresh_adapter: bool = True,
     trainable: str = "adapter",
@@ -68,7 +79,8 @@ def load_for_grpo(
     lora: `{"r", "alpha", "dropout", "target_modules", "init_seed"}` overrides of the paper's r=16, alpha=32,
     dropout 0.05 (target modules: the policy config's); `init_seed` seeds the new adapter's random init (its
     `lora_A`; `lora_B` starts at zero) without touching the global torch stream (default: unseeded, as torch).
-    fresh_adapter=False keeps the checkpoint's adapter as it is (to resume a GRPO run from its own checkpoint). The policy is in train mode with only the adapter trainable.
+    fresh_adapter=False keeps the checkpoint's adapter as it is (to resume a GRPO run from its own checkpoint).
+    The policy is in train mode with only the adapter trainable.
     trainable="all": no new adapter (one the checkpoint had is merged), every weight trainable; `lora` unused.
     """
     from peft import PeftModel
@@ -84,9 +96,7 @@ def load_for_grpo(
         raise ValueError(f"grpo 'lora' init_seed={init_seed!r}: expected an integer (the new adapter's init seed)")
     policy, preprocessor, postprocessor = load_checkpoint(policy_path, device)
     if trainable == "all":
-        if isinstance(policy.model.llm, PeftModel):
-            policy.model.llm = policy.model.llm.merge_and_unload()
-            policy.config.use_lora = False
+        merge_adapter(policy)
         policy.model.unfreeze()
         policy.config.freeze_vision_tower = policy.config.freeze_depth_tower = False  # what the checkpoint records
         policy.train()
@@ -97,8 +107,7 @@ def load_for_grpo(
         freeze_all_but_adapters(policy.model)
         policy.train()
         return policy, preprocessor, postprocessor
-    if isinstance(policy.model.llm, PeftModel):  # an SFT adapter becomes part of the frozen base
-        policy.model.llm = policy.model.llm.merge_and_unload()
+    merge_adapter(policy)  # an SFT adapter becomes part of the frozen base
     cfg = policy.config
     cfg.use_lora = True
     cfg.lora_r, cfg.lora_alpha, cfg.lora_dropout = int(settings["r"]), int(settings["alpha"]), float(settings["dropout"])

@@ -31,7 +31,7 @@ from safetensors.torch import load_file
 
 from lerobot_mobilevla.cli import docstring_parser
 
-from .policy_bridge import load_checkpoint, save_checkpoint
+from .policy_bridge import load_checkpoint, merge_adapter, save_checkpoint
 
 #: config fields that may differ between the averaged checkpoints: the adapter's own (merged away) and where
 #: the tokenizer was first read from.
@@ -41,11 +41,7 @@ RECORD = "weight_average.json"
 
 def merged_state_dict(policy: Any) -> dict[str, torch.Tensor]:
     """The policy's weights with any LoRA adapter merged into its base layers (names as in an SFT checkpoint)."""
-    from peft import PeftModel
-
-    if isinstance(policy.model.llm, PeftModel):
-        policy.model.llm = policy.model.llm.merge_and_unload()
-        policy.config.use_lora = False
+    merge_adapter(policy)
     return {name: tensor.detach().clone() for name, tensor in policy.state_dict().items()}
 
 
