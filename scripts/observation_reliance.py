@@ -39,7 +39,7 @@ def command_errors(commands: np.ndarray, truth: np.ndarray) -> dict[str, float]:
             "action_acc": float((np.round(commands[:, 3]) == truth[:, 3]).mean()), "wz_sign_agreement": sign}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     p = docstring_parser(__doc__)
     p.add_argument("--policy-path", type=Path, required=True, help="a mobilevla_r1 pretrained_model directory")
     p.add_argument("--dataset-root", type=Path, required=True, help="a LeRobotDataset root with RGB (and depth / points)")
@@ -48,7 +48,7 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=32, help="frames per generation batch")
     p.add_argument("--seed", type=int, default=0, help="picks the frames and the permutation")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata

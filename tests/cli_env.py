@@ -1,12 +1,16 @@
 """The environment every test gives the real CLIs it runs in a subprocess: offline Hub, a private LeRobot
-home under the test's tmp dir, EGL rendering, no W&B, and a thread count (2 cores are shared); and
-`load_script`, which imports one of the repo's scripts (eval.py, train.py, scripts/*.py) as a module."""
+home under the test's tmp dir, EGL rendering, no W&B, and a thread count (2 cores are shared);
+`load_script`, which imports one of the repo's scripts (eval.py, train.py, scripts/*.py) as a module; and
+`refusal`, a CLI's refusal checked in this process (a subprocess pays about 7 s of imports to print one line)."""
 
 import importlib.util
 import os
 import sys
 from pathlib import Path
 from types import ModuleType
+from typing import Callable
+
+import pytest
 
 
 def cli_env(tmp_path: Path, threads: int = 1) -> dict[str, str]:
@@ -21,3 +25,15 @@ def load_script(path: Path, name: str) -> ModuleType:
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def refusal(main: Callable[[list[str]], object], args: list[str], capsys: pytest.CaptureFixture) -> str:
+    """What the CLI entry point `main(argv)` refuses `args` with, run in this process: its SystemExit message
+    (what `python -m ...` would print to stderr before exiting 1) plus anything it wrote to stderr (argparse's
+    `error`, exit 2). Fails the test when `main` returns or exits 0."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stopped:
+        main(args)
+    code = stopped.value.code
+    assert code not in (0, None), f"{args}: expected a refusal, got exit {code!r}"
+    return (code if isinstance(code, str) else "") + capsys.readouterr().err

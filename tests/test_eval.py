@@ -16,9 +16,10 @@ import pytest
 
 from lerobot_mobilevla import evaluation, metrics
 from lerobot_mobilevla.envs import MobileVLAEnv
-from cli_env import cli_env, load_script
+from cli_env import cli_env, load_script, refusal
 
 ROOT = Path(__file__).resolve().parents[1]
+POOL_EVAL = ROOT / "scripts" / "pool_eval.py"
 BIN = Path(sys.executable).parent
 
 
@@ -268,14 +269,14 @@ def test_eval_py_end_to_end_on_a_tiny_checkpoint(tmp_path):
     assert (runs / "sft" / "go_to" / "eval_info.json").stat().st_mtime_ns == stamp
 
 
-def test_pool_eval_pools_seed_sets_weighted_by_episodes(tmp_path):
+def test_pool_eval_pools_seed_sets_weighted_by_episodes(tmp_path, capsys):
     header = "policy,table,metric,value,episodes\n"
     first = tmp_path / "s10000.csv"
     first.write_text(header + "sft,quard,Go to,0.25,8\nsft,quard,Crawl,0.50,8\nsft,quard,Average,0.375,8\n"
                      "grpo,quard,Go to,1.0,8\ngrpo,quard,Crawl,0.0,8\nsft,vln,NE,7.0,4\n")
     second = tmp_path / "s20000.csv"
     second.write_text(header + "sft,quard,Go to,0.75,24\nsft,quard,Crawl,0.0,24\n")
-    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "pool_eval.py"), str(first), str(second)],
+    done = subprocess.run([sys.executable, str(POOL_EVAL), str(first), str(second)],  # the script as a user runs it
                           capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
     assert done.returncode == 0, done.stderr
     assert "| policy | Go to | Crawl | **Average** | ± 95% | episodes | seed sets |" in done.stdout
@@ -286,31 +287,33 @@ def test_pool_eval_pools_seed_sets_weighted_by_episodes(tmp_path):
     assert "- grpo - sft: +12.5 points (95% interval -12.9 to +37.9; episodes taken as independent)" in done.stdout
     bad = tmp_path / "bad.csv"
     bad.write_text("policy,table,metric\nsft,quard,Go to\n")
-    refused = subprocess.run([sys.executable, str(ROOT / "scripts" / "pool_eval.py"), str(bad)],
-                             capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
-    assert refused.returncode != 0 and f"{bad}: no 'value' column" in refused.stderr
+    assert f"{bad}: no 'value' column" in refusal(pool_eval_main(), [str(bad)], capsys)  # the rest in this process
 
 
-def test_pool_eval_along_gives_each_change_its_cosine_and_projection_on_a_reference_change(tmp_path):
+def pool_eval_main():
+    return load_script(POOL_EVAL, "pool_eval").main
+
+
+def test_pool_eval_along_gives_each_change_its_cosine_and_projection_on_a_reference_change(tmp_path, capsys):
     header = "policy,table,metric,value,episodes\n"
     results = tmp_path / "results.csv"
     rows = {"sft": (0.5, 0.5), "greedy": (0.7, 0.3), "grpo": (0.6, 0.5), "flat": (0.5, 0.5)}
     results.write_text(header + "".join(f"{p},quard,Go to,{a},8\n{p},quard,Crawl,{c},8\n" for p, (a, c) in rows.items()))
-    script = [sys.executable, str(ROOT / "scripts" / "pool_eval.py"), str(results), "--along"]
-    done = subprocess.run([*script, "greedy"], capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert "| policy (change from sft, points) | Go to | Crawl | cosine with greedy's | along greedy's |" in done.stdout
-    assert "| greedy | +20.0 | -20.0 | +1.00 | +1.00 |" in done.stdout
+    main, args = pool_eval_main(), [str(results), "--along"]
+    capsys.readouterr()
+    main([*args, "greedy"])
+    out = capsys.readouterr().out
+    assert "| policy (change from sft, points) | Go to | Crawl | cosine with greedy's | along greedy's |" in out
+    assert "| greedy | +20.0 | -20.0 | +1.00 | +1.00 |" in out
     # grpo (+10, 0) against greedy (+20, -20): cosine 200 / (10 * 28.28) = 0.71, projection 200 / 800 = 0.25
-    assert "| grpo | +10.0 | +0.0 | +0.71 | +0.25 |" in done.stdout
-    assert "| flat | +0.0 | +0.0 | - | +0.00 |" in done.stdout
+    assert "| grpo | +10.0 | +0.0 | +0.71 | +0.25 |" in out
+    assert "| flat | +0.0 | +0.0 | - | +0.00 |" in out
     for bad, message in (("nobody", "--along nobody: expected one of the pooled policies after the first"),
                          ("flat", "--along flat: its per-task successes equal sft's, so there is no direction")):
-        refused = subprocess.run([*script, bad], capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
-        assert refused.returncode != 0 and message in refused.stderr
+        assert message in refusal(main, [*args, bad], capsys)
 
 
-def test_pool_eval_endings_count_successes_failed_stops_and_time_outs_from_the_run_folders(tmp_path):
+def test_pool_eval_endings_count_successes_failed_stops_and_time_outs_from_the_run_folders(tmp_path, capsys):
     def run_folder(out, policy, task, seeds, records):
         run = out / "runs" / policy / task
         run.mkdir(parents=True)
@@ -332,15 +335,15 @@ def test_pool_eval_endings_count_successes_failed_stops_and_time_outs_from_the_r
     # a rerun's appended record for seed 10000 does not replace the first
     with (tmp_path / "s10000" / "runs" / "sft" / "go_to" / "episodes.jsonl").open("a") as f:
         f.write(json.dumps({"seed": 10000, "called_stop": False, "is_success": False}) + "\n")
-    script = [sys.executable, str(ROOT / "scripts" / "pool_eval.py"), "--endings"]
-    done = subprocess.run([*script, *map(str, sets)], capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert "| policy (success / failed stop / time-out) | go_to | all tasks |" in done.stdout
-    assert "| sft | 2 / 2 / 2 | 2 / 2 / 2 |" in done.stdout
-    assert "| policy (failed stops: median goal distance m (n)) | go_to | all tasks |" in done.stdout
-    assert "| sft | 1.00 (2) | 1.00 (2) |" in done.stdout  # the median of 1.5 m and 0.5 m
+    main, args = pool_eval_main(), ["--endings", *map(str, sets)]
+    capsys.readouterr()
+    main(args)
+    out = capsys.readouterr().out
+    assert "| policy (success / failed stop / time-out) | go_to | all tasks |" in out
+    assert "| sft | 2 / 2 / 2 | 2 / 2 / 2 |" in out
+    assert "| policy (failed stops: median goal distance m (n)) | go_to | all tasks |" in out
+    assert "| sft | 1.00 (2) | 1.00 (2) |" in out  # the median of 1.5 m and 0.5 m
     # a seed the log lacks is named with its file
     log = tmp_path / "s20000" / "runs" / "sft" / "go_to" / "episodes.jsonl"
     log.write_text(log.read_text().splitlines()[0] + "\n")
-    refused = subprocess.run([*script, *map(str, sets)], capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
-    assert refused.returncode != 0 and f"{log}: no record with a boolean 'called_stop' for seeds [20001, 20002]" in refused.stderr
+    assert f"{log}: no record with a boolean 'called_stop' for seeds [20001, 20002]" in refusal(main, args, capsys)

@@ -8,9 +8,11 @@ import sys
 
 import pytest
 import torch
+from cli_env import refusal
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_mobilevla.data.cot_targets import CoTTargets
+from lerobot_mobilevla.data.merge import main as merge_main
 from lerobot_mobilevla.envs.generate_dataset import generate
 
 
@@ -62,22 +64,22 @@ def video_digests(root) -> list[str]:
     return sorted(hashlib.sha256(path.read_bytes()).hexdigest() for path in (root / "videos").rglob("*.mp4"))
 
 
-def test_bad_sources_are_refused_and_nothing_is_overwritten(sources, tmp_path):
+def test_bad_sources_are_refused_and_nothing_is_overwritten(sources, tmp_path, capsys):
     a_root, b_root = sources
     taken = tmp_path / "taken"
     taken.mkdir()
     (taken / "keep.txt").write_text("mine")
-    cmd = [sys.executable, "-m", "lerobot_mobilevla.data.merge", "--repo-id", "local/m"]
-    run = subprocess.run(cmd + ["--root", str(a_root), "--root", str(b_root), "--out-root", str(taken)], capture_output=True, text=True)
-    assert run.returncode != 0 and "exists and is not empty" in run.stderr
+    args = ["--repo-id", "local/m", "--root", str(a_root)]
+    assert "exists and is not empty" in refusal(merge_main, [*args, "--root", str(b_root), "--out-root", str(taken)], capsys)
     assert (taken / "keep.txt").read_text() == "mine"
-    run = subprocess.run(cmd + ["--root", str(a_root), "--root", str(tmp_path / "nowhere"), "--out-root", str(tmp_path / "m")],
-                         capture_output=True, text=True)
-    assert run.returncode != 0 and "nowhere: no meta/info.json there" in run.stderr
+    error = refusal(merge_main, [*args, "--root", str(tmp_path / "nowhere"), "--out-root", str(tmp_path / "m")], capsys)
+    assert "nowhere: no meta/info.json there" in error
 
 
-def test_help_explains_the_merge():
-    run = subprocess.run([sys.executable, "-m", "lerobot_mobilevla.data.merge", "--help"], capture_output=True, text=True)
-    assert run.returncode == 0, run.stderr
-    assert "policy-visited ones in one training set" in run.stdout  # the whole summary, not its first line
-    assert "--out-root" in run.stdout and "huggingface/lerobot#2445" in run.stdout
+def test_help_explains_the_merge(capsys):
+    with pytest.raises(SystemExit) as stopped:
+        merge_main(["--help"])
+    assert stopped.value.code == 0
+    out = capsys.readouterr().out
+    assert "policy-visited ones in one training set" in out  # the whole summary, not its first line
+    assert "--out-root" in out and "huggingface/lerobot#2445" in out

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from cli_env import cli_env, load_script
+from cli_env import cli_env, load_script, refusal
 from grpo_stage_helpers import expert_dataset, sft_checkpoint  # noqa: F401
 
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "gradient_agreement.py"
@@ -103,7 +103,7 @@ def test_the_per_start_gradients_add_up_to_the_steps_grpo_loss_gradient(sft_chec
 
 
 @pytest.mark.e2e
-def test_cli_writes_the_figures_and_the_gram_matrices(sft_checkpoint, tmp_path):
+def test_cli_writes_the_figures_and_the_gram_matrices(sft_checkpoint, tmp_path, capsys):
     config = {"seed": 5, "num_generations": 3, "samples_per_step": 2, "max_completion_length": 40,
               "rewards": ["success", "progress"], "online": {"task": "go_to", "hold_steps": 3, "max_decisions": 3,
                                                             "decisions_per_episode": 2}}
@@ -129,16 +129,11 @@ def test_cli_writes_the_figures_and_the_gram_matrices(sft_checkpoint, tmp_path):
 
     # the figures again from the saved Gram matrices alone, no policy
     (out / "gradient_agreement.json").write_text(json.dumps({k: v for k, v in report.items() if k != "signals"}))
-    again = subprocess.run([sys.executable, str(SCRIPT), "--reanalyse", "--out", str(out)],
-                           capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
-    assert again.returncode == 0, again.stderr[-3000:]
+    agreement_script.main(["--reanalyse", "--out", str(out)])  # in this process, as the refusals below
     recomputed = json.loads((out / "gradient_agreement.json").read_text())["signals"]
     assert json.dumps(recomputed, sort_keys=True) == json.dumps(report["signals"], sort_keys=True)  # NaN-safe
-    missing = subprocess.run([sys.executable, str(SCRIPT), "--reanalyse", "--out", str(tmp_path / "nothing")],
-                             capture_output=True, text=True, env=cli_env(tmp_path), timeout=120)
-    assert missing.returncode != 0 and "nothing/gradient_agreement.json not found" in missing.stderr
-
-    refused = subprocess.run([sys.executable, str(SCRIPT), "--policy-path", str(sft_checkpoint), "--starts", "3",
-                              "--out", str(out), "--config-json", json.dumps(config)],
-                             capture_output=True, text=True, env=cli_env(tmp_path), timeout=300)
-    assert refused.returncode != 0 and "--starts=3: expected at least two steps' worth" in refused.stderr
+    missing = refusal(agreement_script.main, ["--reanalyse", "--out", str(tmp_path / "nothing")], capsys)
+    assert "nothing/gradient_agreement.json not found" in missing
+    refused = refusal(agreement_script.main, ["--policy-path", str(sft_checkpoint), "--starts", "3", "--out", str(out),
+                                              "--config-json", json.dumps(config)], capsys)
+    assert "--starts=3: expected at least two steps' worth" in refused

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_env import cli_env
+from cli_env import cli_env, load_script, refusal
 from grpo_stage_helpers import REPO_ID, expert_dataset, sft_checkpoint  # noqa: F401
 
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "observation_reliance.py"
@@ -38,7 +38,7 @@ def test_observation_reliance_compares_real_shuffled_and_constant(sft_checkpoint
     assert [constant["vx_err"], constant["vy_err"], constant["wz_err"]] == pytest.approx(expected.tolist(), abs=1e-5)
 
 
-def test_observation_reliance_refuses_a_directory_that_is_no_checkpoint(expert_dataset, tmp_path):
-    done = subprocess.run([sys.executable, str(SCRIPT), f"--policy-path={tmp_path}", f"--dataset-root={expert_dataset}",
-                           f"--repo-id={REPO_ID}"], capture_output=True, text=True, timeout=120, env=cli_env(tmp_path))
-    assert done.returncode != 0 and "not a pretrained_model directory (no config.json)" in done.stderr
+def test_observation_reliance_refuses_a_directory_that_is_no_checkpoint(expert_dataset, tmp_path, capsys):
+    main = load_script(SCRIPT, "observation_reliance").main
+    error = refusal(main, [f"--policy-path={tmp_path}", f"--dataset-root={expert_dataset}", f"--repo-id={REPO_ID}"], capsys)
+    assert "not a pretrained_model directory (no config.json)" in error

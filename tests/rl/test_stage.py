@@ -21,8 +21,9 @@ from grpo_stage_helpers import (  # noqa: F401 (fixtures)
 )
 from safetensors.torch import load_file
 
+from lerobot_mobilevla.rl.stage import main as stage_main
 from lerobot_mobilevla.rl.stage import parse_stage_config
-from cli_env import cli_env
+from cli_env import cli_env, refusal
 
 GRPO_SMALL = {"num_generations": 4, "samples_per_step": 2, "max_completion_length": 40, "learning_rate": 1e-2,
               "log_every": 0, "progress": False}
@@ -204,7 +205,8 @@ def test_an_sft_adapter_is_merged_and_the_new_adapter_starts_as_the_sft_model(ex
 
 
 @pytest.mark.e2e
-def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is_not_rerun_but_extends(sft_checkpoint, expert_dataset, tmp_path):
+def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is_not_rerun_but_extends(sft_checkpoint, expert_dataset, tmp_path,
+                                                                                                   capsys, monkeypatch):
     out = tmp_path / "grpo"
     config = {**GRPO_SMALL, "max_steps": 2, "save_steps": 1}
     assert run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path).returncode == 0
@@ -216,15 +218,17 @@ def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is
     assert "resuming GRPO after step 1" in done.stdout
     assert [r["step"] for r in log_records(out)] == [1, 2, 2]
     assert json.loads((out / "grpo_summary.json").read_text())["steps"] == 2
-    again = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path)
-    assert again.returncode == 0 and "already finished" in again.stdout
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")  # what main sets; the next calls run in this process
+    capsys.readouterr()
+    stage_main(stage_args(sft_checkpoint, expert_dataset, out, config))  # returns before loading the policy
+    assert "already finished" in capsys.readouterr().out
     # a finished run given more steps continues after its last one
     longer = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, {**config, "max_steps": 3}), tmp_path)
     assert longer.returncode == 0 and "resuming GRPO after step 2" in longer.stdout, longer.stderr[-3000:]
     assert [r["step"] for r in log_records(out)] == [1, 2, 2, 3]
     # another config in the same directory is refused, naming the file
-    other = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, {**config, "beta": 0.1}), tmp_path)
-    assert other.returncode != 0 and "grpo_progress.json" in other.stderr and "another run" in other.stderr
+    other = refusal(stage_main, stage_args(sft_checkpoint, expert_dataset, out, {**config, "beta": 0.1}), capsys)
+    assert "grpo_progress.json" in other and "another run" in other
 
 
 @pytest.mark.parametrize(
@@ -294,7 +298,8 @@ def test_trainable_all_updates_the_towers_too_and_resumes_against_the_sft_refere
     assert log_records(out)[-1]["step"] == 2 and log_records(out)[-1]["kl"] > 1e-6
 
 
-def test_a_policy_with_past_frames_gets_the_datasets_history_offline_and_is_refused_online(expert_dataset, tmp_path):
+def test_a_policy_with_past_frames_gets_the_datasets_history_offline_and_is_refused_online(expert_dataset, tmp_path, capsys,
+                                                                                           monkeypatch):
     from grpo_stage_helpers import train_sft
 
     from lerobot_mobilevla.rl.policy_bridge import frames_to_prompt_batch, load_for_grpo
@@ -314,6 +319,6 @@ def test_a_policy_with_past_frames_gets_the_datasets_history_offline_and_is_refu
     assert done.returncode == 0, done.stderr[-3000:]
     saved = json.loads((out / "pretrained_model" / "config.json").read_text())
     assert (saved["num_frames"], saved["frame_stride"]) == (2, 3)
-    refused = run_stage_cli([*stage_args(checkpoint, expert_dataset, tmp_path / "online", GRPO_SMALL), "--mode=online"], tmp_path)
-    assert refused.returncode != 0
-    assert "--mode online" in refused.stderr and "reads 2 past frames" in refused.stderr and "use --mode offline, visited, mixed or episodes" in refused.stderr
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    refused = refusal(stage_main, [*stage_args(checkpoint, expert_dataset, tmp_path / "online", GRPO_SMALL), "--mode=online"], capsys)
+    assert "--mode online" in refused and "reads 2 past frames" in refused and "use --mode offline, visited, mixed or episodes" in refused

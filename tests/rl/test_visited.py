@@ -9,8 +9,10 @@ import json
 import numpy as np
 import pytest
 import torch
+from cli_env import refusal
 from grpo_stage_helpers import WORLD_SMALL, REPO_ID, expert_dataset, run_stage_cli, reward_parts, run_world_mode, sft_checkpoint  # noqa: F401
 
+from lerobot_mobilevla.rl.stage import main as stage_main
 from lerobot_mobilevla.rl.visited import VisitedSettings, VisitedState, VisitedStateSource, draw_states
 
 
@@ -188,14 +190,13 @@ def test_interleaved_source_takes_the_sources_in_turn():
         InterleavedSource(counting("offline"))
 
 
-def test_stage_cli_mixed_mode_takes_offline_and_visited_steps_in_turn(sft_checkpoint, expert_dataset, tmp_path):
+def test_stage_cli_mixed_mode_takes_offline_and_visited_steps_in_turn(sft_checkpoint, expert_dataset, tmp_path, capsys):
     out = tmp_path / "mixed"
     config = {"num_generations": 3, "samples_per_step": 2, "max_steps": 3, "max_completion_length": 40,
               "learning_rate": 1e-3, "log_every": 0, "progress": False,
               "online": {"task": "go_to", "hold_steps": 3, "max_decisions": 3, "starts_per_episode": 1}}
     args = [f"--policy-path={sft_checkpoint}", f"--output-dir={out}", "--mode=mixed", f"--config-json={json.dumps(config)}"]
-    refused = run_stage_cli(args, tmp_path)
-    assert refused.returncode != 0 and "--mode mixed needs --dataset-root and --repo-id" in refused.stderr
+    assert "--mode mixed needs --dataset-root and --repo-id" in refusal(stage_main, args, capsys)
     done = run_stage_cli([*args, f"--dataset-root={expert_dataset}", f"--repo-id={REPO_ID}"], tmp_path)
     assert done.returncode == 0, done.stderr[-4000:]
     assert [json.loads(line)["step"] for line in (out / "grpo_log.jsonl").read_text().splitlines()] == [1, 2, 3]
@@ -260,12 +261,12 @@ def test_visited_diagnosis_reads_the_stated_goal_against_the_true_one_at_stops()
         {"go_to": table, "all": table})
 
 
-def test_visited_diagnosis_cli_on_a_checkpoint(sft_checkpoint, tmp_path):
+def test_visited_diagnosis_cli_on_a_checkpoint(sft_checkpoint, tmp_path, capsys):
     import subprocess
     import sys
     from pathlib import Path
 
-    from cli_env import cli_env
+    from cli_env import cli_env, load_script
 
     out = tmp_path / "diagnosis.json"
     script = Path(__file__).resolve().parents[2] / "scripts" / "visited_diagnosis.py"
@@ -281,9 +282,8 @@ def test_visited_diagnosis_cli_on_a_checkpoint(sft_checkpoint, tmp_path):
     assert "| all |" in done.stdout and 0.0 <= result["expert_out_of_view"] <= 1.0
     stated = result["stated_geometry"]["all"]
     assert stated["decisions"] == table["all"]["decisions"] and 0.0 <= stated["stated_share"] <= 1.0
-    bad = subprocess.run([sys.executable, str(script), f"--policy-path={tmp_path}"], capture_output=True, text=True,
-                         env=cli_env(tmp_path), timeout=300)
-    assert bad.returncode != 0 and "not a pretrained_model directory" in bad.stderr
+    diagnosis_main = load_script(script, "visited_diagnosis").main
+    assert "not a pretrained_model directory" in refusal(diagnosis_main, [f"--policy-path={tmp_path}"], capsys)
 
 
 def test_only_target_in_view_draws_prompts_where_the_frame_shows_the_target(sft_checkpoint):

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_env import cli_env
+from cli_env import cli_env, refusal
 from grpo_stage_helpers import expert_dataset, sft_checkpoint  # noqa: F401
 
 REPO = "local/visited_dataset_test"
@@ -22,7 +22,7 @@ def run_generator(args: list[str], tmp_path: Path) -> subprocess.CompletedProces
 
 
 @pytest.mark.e2e
-def test_policy_episodes_are_written_with_the_experts_labels_and_true_geometry(sft_checkpoint, tmp_path):
+def test_policy_episodes_are_written_with_the_experts_labels_and_true_geometry(sft_checkpoint, tmp_path, capsys):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_mobilevla.cot import verify_completion
@@ -55,12 +55,14 @@ def test_policy_episodes_are_written_with_the_experts_labels_and_true_geometry(s
     # the policy drove, 8 decisions of 3 steps at most (the expert's own episode of this seed is far longer)
     assert 8 < len(first) <= 24
 
-    again = run_generator(args, tmp_path)
-    assert again.returncode == 0 and "this run ran 0 policy episodes" in again.stdout
-    other = run_generator([*args, "--temperature=0.5"], tmp_path)
-    assert other.returncode != 0 and "use another --root" in other.stderr
-    bad = run_generator([f"--policy-path={tmp_path}", f"--root={tmp_path / 'x'}", f"--repo-id={REPO}"], tmp_path)
-    assert bad.returncode != 0 and "not a pretrained_model directory" in bad.stderr
+    from lerobot_mobilevla.rl.visited_dataset import main as generator_main  # the rerun and refusals in this process
+
+    capsys.readouterr()
+    generator_main(args)
+    assert "this run ran 0 policy episodes" in capsys.readouterr().out
+    assert "use another --root" in refusal(generator_main, [*args, "--temperature=0.5"], capsys)
+    bad = [f"--policy-path={tmp_path}", f"--root={tmp_path / 'x'}", f"--repo-id={REPO}"]
+    assert "not a pretrained_model directory" in refusal(generator_main, bad, capsys)
 
     # lerobot-train continues the checkpoint on it (DAgger's supervised step)
     out = tmp_path / "train"

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from cli_env import cli_env
+from cli_env import cli_env, refusal
 from grpo_stage_helpers import REPO_ID, train_sft, write_expert_dataset
 from safetensors.torch import load_file
 
@@ -101,13 +101,10 @@ def test_cli_soup_of_a_checkpoint_with_itself_keeps_its_loss_and_reloads(checkpo
 
 
 def refused(args: list[str], capsys) -> str:
-    """The CLI's `main` (argparse as the command runs it) on a bad call -> its error text; exit status 2."""
+    """The CLI's `main` (argparse as the command runs it) on a bad call -> its error text."""
     from lerobot_mobilevla.rl.weight_average import main
 
-    with pytest.raises(SystemExit) as exited:
-        main(args)
-    assert exited.value.code == 2
-    return capsys.readouterr().err
+    return refusal(main, args, capsys)
 
 
 def test_cli_refuses_other_models_and_a_used_output_directory_naming_them(checkpoints, tmp_path, capsys):
