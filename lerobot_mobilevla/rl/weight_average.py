@@ -27,6 +27,7 @@ normalisation statistics differ, and an output directory that already holds file
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Sequence
@@ -52,8 +53,23 @@ def merged_state_dict(policy: Any) -> dict[str, torch.Tensor]:
     return {name: tensor.detach().clone() for name, tensor in policy.state_dict().items()}
 
 
+def _config_defaults() -> dict[str, Any]:
+    """The policy config's plain field defaults, as JSON would hold them (a checkpoint saved before a field was
+    added lacks it; loading gives it its default)."""
+    from lerobot_mobilevla.policy.configuration_mobilevla_r1 import MobileVLAR1Config
+
+    defaults = {}
+    for field in dataclasses.fields(MobileVLAR1Config):
+        if field.default is not dataclasses.MISSING:
+            try:
+                defaults[field.name] = json.loads(json.dumps(field.default))
+            except TypeError:  # not a JSON value: left out, so a missing field of this kind still differs
+                pass
+    return defaults
+
+
 def _comparable_config(path: Path) -> dict:
-    config = json.loads((path / "config.json").read_text())
+    config = _config_defaults() | json.loads((path / "config.json").read_text())
     return {key: value for key, value in config.items() if key not in IGNORED_CONFIG_FIELDS}
 
 

@@ -109,7 +109,12 @@ def test_a_scaled_soup_is_the_base_plus_scale_times_the_soups_change(checkpoints
     record = json.loads((scaled_dir / RECORD).read_text())
     assert record["checkpoints"] == [str(first), str(second)] and record["weights"] == [0.5, 0.5]
     assert record["base"] == str(sft) and record["scale"] == 2.5
-    unscaled = load_file(average_checkpoints([first, second], tmp_path / "unscaled", base=sft) / "model.safetensors")
+    older_sft = tmp_path / "older_sft"  # saved before a config field was added: it takes the field's default
+    shutil.copytree(sft, older_sft)
+    config = json.loads((older_sft / "config.json").read_text())
+    del config["answer_retries"]
+    (older_sft / "config.json").write_text(json.dumps(config))
+    unscaled = load_file(average_checkpoints([first, second], tmp_path / "unscaled", base=older_sft) / "model.safetensors")
     torch.testing.assert_close(unscaled[Q_PROJ], soup[Q_PROJ], rtol=1e-5, atol=1e-6)
 
 
