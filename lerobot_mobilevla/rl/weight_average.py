@@ -53,23 +53,12 @@ def merged_state_dict(policy: Any) -> dict[str, torch.Tensor]:
     return {name: tensor.detach().clone() for name, tensor in policy.state_dict().items()}
 
 
-def _config_defaults() -> dict[str, Any]:
-    """The policy config's plain field defaults, as JSON would hold them (a checkpoint saved before a field was
-    added lacks it; loading gives it its default)."""
+def _comparable_config(path: Path) -> dict:
+    """The checkpoint's policy config as loading reads it (a field an older checkpoint lacks takes its default),
+    less the fields averaging may ignore."""
     from lerobot_mobilevla.policy.configuration_mobilevla_r1 import MobileVLAR1Config
 
-    defaults = {}
-    for field in dataclasses.fields(MobileVLAR1Config):
-        if field.default is not dataclasses.MISSING:
-            try:
-                defaults[field.name] = json.loads(json.dumps(field.default))
-            except TypeError:  # not a JSON value: left out, so a missing field of this kind still differs
-                pass
-    return defaults
-
-
-def _comparable_config(path: Path) -> dict:
-    config = _config_defaults() | json.loads((path / "config.json").read_text())
+    config = dataclasses.asdict(MobileVLAR1Config.from_pretrained(path))
     return {key: value for key, value in config.items() if key not in IGNORED_CONFIG_FIELDS}
 
 
