@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from .config import MobileVLAModelConfig
-from .encoders import DepthTower, PointTransformerEncoder, RGBTower
+from .encoders import DepthTower, PointTransformerEncoder, build_rgb_tower
 from .projector import build_projector
 
 MODALITIES = ("image", "depth", "points")
@@ -65,8 +65,7 @@ class MobileVLAModel(nn.Module):
 
         self.config = config
         self.llm = llm if llm is not None else LlamaForCausalLM(LlamaConfig.from_dict(config.llm))
-        self.vision_tower = RGBTower(config.vision, config.tokens_per_image, config.image_size, model=vision_model,
-                                     select_layer=config.vision_select_layer)
+        self.vision_tower = build_rgb_tower(config, vision_model)
         self.depth_tower = DepthTower(
             config.depth, config.tokens_per_depth, config.depth_size, config.max_depth_m, backbone=depth_backbone
         )
