@@ -1,0 +1,244 @@
+"""Can an RGB tower see what the task needs? Linear and small-MLP probes on its frozen features of expert frames.
+
+    python scripts/perception_probe.py [--tasks all] [--episodes 12] [--frame-stride 2] [--sizes 64 96 128] \\
+        [--towers siglip-random effnet-random effnet-imagenet] [--tokens-per-image 4] [--json out.json]
+
+Renders the scripted expert's episodes of our MuJoCo world (QUARD tasks, `--render-size` pixels; episode
+seeds 0 .. episodes-1 per task, every `--frame-stride`-th frame) and labels each frame with the goal's
+distance (m) and bearing (rad, left +) from the body and whether the instructed object (its landmark, the
+goal point where it has none) lies in the camera's field of view (`MobileVLAEnv.target_in_view`). Each
+tower (`build_rgb_tower` of the tiny network with `vision_tower_type`, `image_size` and, for SigLIP, its
+`vision.image_size` set; random init seeded with `--seed`) encodes the frames resized to each `--sizes`
+side into the `tokens_per_image` tokens the LLM would see, flattened. Probes, fitted on the first half of
+each task's episodes, tuned on the next quarter, scored on the last quarter (held-out episodes):
+- ridge: closed-form ridge regression of [distance, sin bearing, cos bearing, in view (0/1)], its
+  penalty picked per target on the tuning episodes;
+- mlp: one hidden layer (ReLU), Adam, the same targets (the in-view one through a logistic loss), the
+  epoch with the best tuning loss kept.
+Printed (and written as JSON with `--json`): distance MAE (m), bearing MAE (deg, wrapped; over all test
+frames and over those with the target in view, the ones whose image can show it), in-view balanced
+accuracy, per tower / size / probe, beside the constant predictor (training mean / majority).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from lerobot_mobilevla.cli import docstring_parser
+
+TOWERS = ("siglip-random", "effnet-random", "effnet-imagenet")
+RIDGE_PENALTIES = (1e-1, 1.0, 10.0, 100.0, 1e3, 1e4, 1e5)  # times the number of training frames
+
+
+@dataclass
+class Frames:
+    """Expert frames: rgb (N, 3, S, S) uint8, distance (N,) m, bearing (N,) rad, in_view (N,) bool,
+    split (N,) 0 = fit, 1 = tune, 2 = test, task (N,) task index."""
+
+    rgb: np.ndarray
+    distance: np.ndarray
+    bearing: np.ndarray
+    in_view: np.ndarray
+    split: np.ndarray
+    task: np.ndarray
+
+
+def episode_split(k: int, episodes: int) -> int:
+    """Episode k of a task's `episodes` -> 0 (fit: the first half), 1 (tune: the next quarter), 2 (test: the rest)."""
+    return 0 if k < max(1, episodes // 2) else 1 if k < max(2, (3 * episodes) // 4) else 2
+
+
+def expert_frames(tasks: list[str], episodes: int, frame_stride: int, render_size: int) -> Frames:
+    """Every `frame_stride`-th frame the expert acts on, with its labels, for seeds 0 .. episodes-1 of each task."""
+    from lerobot_mobilevla.envs.expert import ScriptedExpert
+    from lerobot_mobilevla.envs.gym_env import MobileVLAEnv
+
+    if episodes < 3:
+        raise SystemExit(f"--episodes {episodes}: needs at least 3 per task (fit, tune and test episodes)")
+    rows: dict[str, list] = {name: [] for name in Frames.__dataclass_fields__}
+    for t, task in enumerate(tasks):
+        env = MobileVLAEnv(suite="vln" if task == "vln" else "quard", task=task, image_size=render_size)
+        for k in range(episodes):
+            obs, _ = env.reset(seed=k)
+            expert = ScriptedExpert(env.episode, env.world)
+            for step in range(10**6):
+                if step % frame_stride == 0:
+                    for name, value in (("rgb", obs["pixels"]["rgb"].transpose(2, 0, 1)), ("distance", env.goal_distance()),
+                                        ("bearing", math.radians(env.goal_bearing_deg())), ("in_view", env.target_in_view()),
+                                        ("split", episode_split(k, episodes)), ("task", t)):
+                        rows[name].append(value)
+                obs, _, terminated, truncated, _ = env.step(expert.act())
+                if terminated or truncated:
+                    break
+        env.close()
+    return Frames(**{name: np.asarray(values) for name, values in rows.items()})
+
+
+def build_tower(name: str, size: int, tokens_per_image: int, seed: int) -> nn.Module:
+    """The RGB tower `name` (TOWERS) of the tiny network at input side `size`, in eval mode."""
+    from lerobot_mobilevla.model.config import MobileVLAModelConfig, merge_network_overrides, tiny
+    from lerobot_mobilevla.model.encoders import build_rgb_tower
+
+    if name not in TOWERS:
+        raise SystemExit(f"--towers: unknown {name!r}; expected some of {', '.join(TOWERS)}")
+    overrides: dict = {"image_size": size, "tokens_per_image": tokens_per_image}
+    if name == "siglip-random":
+        overrides["vision"] = {"image_size": size}
+    else:
+        overrides |= {"vision_tower_type": "efficientnet_lite0", "efficientnet": {"weights": name.removeprefix("effnet-")}}
+    torch.manual_seed(seed)
+    return build_rgb_tower(MobileVLAModelConfig.from_dict(merge_network_overrides(tiny().to_dict(), overrides))).eval()
+
+
+@torch.no_grad()
+def tower_features(tower: nn.Module, rgb: np.ndarray, batch: int = 64) -> np.ndarray:
+    """(N, 3, S, S) uint8 -> (N, tokens_per_image * C) float32: one frame each, the tokens flattened."""
+    out = [tower(torch.from_numpy(rgb[i:i + batch]).float().div(255).unsqueeze(1)).flatten(1) for i in range(0, len(rgb), batch)]
+    return torch.cat(out).numpy()
+
+
+def targets(frames: Frames) -> np.ndarray:
+    """(N, 4): distance (m), sin and cos of the bearing, in view (0/1)."""
+    return np.stack([frames.distance, np.sin(frames.bearing), np.cos(frames.bearing), frames.in_view.astype(float)], 1)
+
+
+def scores(pred: np.ndarray, frames: Frames, mask: np.ndarray) -> dict[str, float]:
+    """Predictions (N, 4) as `targets` (the last column a score, in view when > 0.5) -> the errors on `mask`."""
+    bearing_err = np.abs(np.angle(np.exp(1j * (np.arctan2(pred[mask, 1], pred[mask, 2]) - frames.bearing[mask]))))
+    seen, truth = pred[mask, 3] > 0.5, frames.in_view[mask]
+    recalls = [float((seen[truth == c] == c).mean()) for c in (True, False) if (truth == c).any()]
+    return {"distance_mae_m": float(np.abs(pred[mask, 0] - frames.distance[mask]).mean()),
+            "bearing_mae_deg": float(np.degrees(bearing_err).mean()),
+            "bearing_in_view_mae_deg": float(np.degrees(bearing_err[truth]).mean()) if truth.any() else float("nan"),
+            "in_view_balanced_acc": float(np.mean(recalls))}
+
+
+def constant_prediction(frames: Frames) -> np.ndarray:
+    """The training frames' mean distance, mean bearing direction and majority in-view, for every frame."""
+    y = targets(frames)[frames.split == 0]
+    row = np.array([y[:, 0].mean(), y[:, 1].mean(), y[:, 2].mean(), float(y[:, 3].mean() > 0.5)])
+    return np.tile(row, (len(frames.distance), 1))
+
+
+def standardise(x: np.ndarray, fit: np.ndarray) -> np.ndarray:
+    """Features centred and scaled by the fitting frames' statistics; a feature (nearly) constant there is scaled
+    by a hundredth of the mean spread instead, and every value clipped to +-10 (ReLU6 channels dead on the
+    fitting frames but alive on others would otherwise blow up)."""
+    mean, std = x[fit].mean(0), x[fit].std(0)
+    return np.clip((x - mean) / np.maximum(std, 1e-2 * std.mean() + 1e-8), -10, 10)
+
+
+def ridge_prediction(x: np.ndarray, frames: Frames) -> np.ndarray:
+    """Closed-form ridge per target (float64), the penalty of each picked by its error on the tuning frames."""
+    fit, tune = frames.split == 0, frames.split == 1
+    y = targets(frames)
+    xs = torch.from_numpy(standardise(x, fit)).double()
+    xs = torch.cat([xs, torch.ones(len(xs), 1, dtype=torch.float64)], 1)
+    ys = torch.from_numpy(y).double()
+    gram, rhs = xs[fit].T @ xs[fit], xs[fit].T @ ys[fit]
+    best, best_err = None, np.full(y.shape[1], np.inf)
+    for penalty in RIDGE_PENALTIES:
+        weights = torch.linalg.solve(gram + penalty * int(fit.sum()) * torch.eye(len(gram), dtype=torch.float64), rhs)
+        pred = (xs @ weights).numpy()
+        err = np.abs(pred[tune] - y[tune]).mean(0)
+        better = err < best_err
+        best = pred if best is None else np.where(better[None], pred, best)
+        best_err = np.minimum(err, best_err)
+    return best
+
+
+def mlp_prediction(x: np.ndarray, frames: Frames, hidden: int, epochs: int, seed: int) -> np.ndarray:
+    """One-hidden-layer MLP on all four targets (distance standardised, in view through BCE), Adam, minibatches
+    of 128; the weights of the epoch with the lowest tuning loss are kept."""
+    fit, tune = frames.split == 0, frames.split == 1
+    y = targets(frames)
+    d_mean, d_std = y[fit, 0].mean(), y[fit, 0].std() + 1e-6
+    xs = torch.from_numpy(standardise(x, fit)).float()
+    ys = torch.from_numpy(np.column_stack([(y[:, 0] - d_mean) / d_std, y[:, 1:]])).float()
+    torch.manual_seed(seed)
+    net = nn.Sequential(nn.Dropout(0.2), nn.Linear(xs.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, 4))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-4)
+
+    def loss(out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return nn.functional.mse_loss(out[:, :3], target[:, :3]) + nn.functional.binary_cross_entropy_with_logits(out[:, 3], target[:, 3])
+
+    fit_idx = torch.from_numpy(np.flatnonzero(fit))
+    best_loss, best_state = math.inf, None
+    for _ in range(epochs):
+        net.train()
+        for chunk in fit_idx[torch.randperm(len(fit_idx))].split(128):
+            opt.zero_grad()
+            loss(net(xs[chunk]), ys[chunk]).backward()
+            opt.step()
+        net.eval()
+        with torch.no_grad():
+            tune_loss = float(loss(net(xs[tune]), ys[tune]))
+        if tune_loss < best_loss:
+            best_loss, best_state = tune_loss, {k: v.clone() for k, v in net.state_dict().items()}
+    net.load_state_dict(best_state)
+    with torch.no_grad():
+        out = net(xs).numpy()
+    return np.column_stack([out[:, 0] * d_std + d_mean, out[:, 1:3], 1 / (1 + np.exp(-out[:, 3]))])
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    from lerobot_mobilevla.envs.generate_dataset import parse_tasks
+    from lerobot_mobilevla.envs.quard import QUARD_TASKS
+
+    parser = docstring_parser(__doc__)
+    parser.add_argument("--tasks", default="all", help=f"all (the QUARD tasks: {', '.join(QUARD_TASKS)}), or a comma list (vln too)")
+    parser.add_argument("--episodes", type=int, default=12, help="episodes per task (half fit, a quarter tune, a quarter test)")
+    parser.add_argument("--frame-stride", type=int, default=2, help="keep every n-th expert frame")
+    parser.add_argument("--render-size", type=int, default=128, help="rendered frame side (px); each tower resizes it")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[64, 96, 128], help="tower input sides (px)")
+    parser.add_argument("--towers", nargs="+", default=list(TOWERS), help=f"some of {', '.join(TOWERS)}")
+    parser.add_argument("--tokens-per-image", type=int, default=4, help="tokens per frame the LLM would see (the tiny preset: 4)")
+    parser.add_argument("--mlp-hidden", type=int, default=128)
+    parser.add_argument("--mlp-epochs", type=int, default=60)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random-init towers and of the MLP")
+    parser.add_argument("--json", type=Path, default=None, help="write the rows here")
+    args = parser.parse_args(argv)
+    tasks = list(QUARD_TASKS) if args.tasks == "all" else parse_tasks(args.tasks)
+
+    start = time.perf_counter()
+    frames = expert_frames(tasks, args.episodes, args.frame_stride, args.render_size)
+    counts = [int((frames.split == s).sum()) for s in range(3)]
+    print(f"{len(frames.distance)} frames of {len(tasks)} tasks x {args.episodes} episodes (fit / tune / test frames {counts}), "
+          f"in view {frames.in_view.mean():.2f}, rendered in {time.perf_counter() - start:.0f} s; torch threads {torch.get_num_threads()}")
+    test = frames.split == 2
+    rows = [{"tower": "constant", "size": None, "probe": "-", "features": 0, **scores(constant_prediction(frames), frames, test)}]
+    for tower_name in args.towers:
+        for size in args.sizes:
+            tower = build_tower(tower_name, size, args.tokens_per_image, args.seed)
+            began = time.perf_counter()
+            x = tower_features(tower, frames.rgb)
+            ms = 1000 * (time.perf_counter() - began) / len(x)
+            for probe in ("ridge", "mlp"):
+                pred = ridge_prediction(x, frames) if probe == "ridge" else mlp_prediction(x, frames, args.mlp_hidden, args.mlp_epochs, args.seed)
+                rows.append({"tower": tower_name, "size": size, "probe": probe, "features": x.shape[1], "ms_per_frame": ms,
+                             **scores(pred, frames, test)})
+                print(json.dumps(rows[-1]), flush=True)
+    print("\n| tower | input px | probe | features | distance MAE (m) | bearing MAE (deg) | bearing MAE in view (deg) "
+          "| in-view balanced acc | tower ms/frame |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['tower']} | {r['size'] or '-'} | {r['probe']} | {r['features']} | {r['distance_mae_m']:.2f} | "
+              f"{r['bearing_mae_deg']:.1f} | {r['bearing_in_view_mae_deg']:.1f} | {r['in_view_balanced_acc']:.2f} | "
+              f"{r.get('ms_per_frame', 0):.1f} |")
+    if args.json:
+        meta = {"argv": vars(args) | {"json": str(args.json)}, "frames": counts, "cpu_count": os.cpu_count()}
+        args.json.write_text(json.dumps({"settings": meta, "rows": rows}, indent=2))
+    return rows
+
+
+if __name__ == "__main__":
+    main()

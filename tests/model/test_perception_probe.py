@@ -1,0 +1,55 @@
+"""scripts/perception_probe.py end to end on a tiny sample of real expert frames (MuJoCo), and its scoring."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cli_env import cli_env, load_script, refusal
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "perception_probe.py"
+
+
+@pytest.fixture(scope="module")
+def probe():
+    return load_script(SCRIPT, "perception_probe")
+
+
+def test_probe_runs_end_to_end_on_expert_frames(tmp_path):
+    out = tmp_path / "probe.json"
+    done = subprocess.run([sys.executable, str(SCRIPT), "--tasks=go_to", "--episodes=3", "--frame-stride=8",
+                           "--sizes", "64", "--towers", "siglip-random", "effnet-imagenet", "--mlp-epochs=2", f"--json={out}"],
+                          capture_output=True, text=True, timeout=300, env=cli_env(tmp_path))
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(out.read_text())
+    fit, tune, test = result["settings"]["frames"]
+    assert fit > tune > 0 and test > 0  # episode 0 fits, 1 tunes, 2 tests, for each task
+    rows = {(r["tower"], r["probe"]): r for r in result["rows"]}
+    assert set(rows) == {("constant", "-"), *((t, p) for t in ("siglip-random", "effnet-imagenet") for p in ("ridge", "mlp"))}
+    assert rows[("effnet-imagenet", "ridge")]["features"] == 4 * 1280 and rows[("siglip-random", "mlp")]["features"] == 4 * 64
+    for row in rows.values():
+        assert row["distance_mae_m"] >= 0 and 0 <= row["bearing_mae_deg"] <= 180 and 0 <= row["in_view_balanced_acc"] <= 1
+        assert f"| {row['tower']} | " in done.stdout and f"{row['bearing_mae_deg']:.1f}" in done.stdout
+
+
+def test_scores_wrap_the_bearing_and_balance_the_classes(probe):
+    bearing = np.array([math.pi - 0.01, 0.0, 0.5, -0.5])
+    frames = probe.Frames(rgb=np.zeros((4, 3, 8, 8), np.uint8), distance=np.array([1.0, 2.0, 3.0, 4.0]), bearing=bearing,
+                          in_view=np.array([True, True, True, False]), split=np.full(4, 2), task=np.zeros(4, int))
+    pred = probe.targets(frames)
+    pred[0, 1:3] = [math.sin(-math.pi + 0.01), math.cos(-math.pi + 0.01)]  # 2 cm of arc across the +-180 deg seam
+    pred[:, 3] = 1.0  # always "in view": right on the three seen frames, wrong on the one unseen
+    scores = probe.scores(pred, frames, np.ones(4, bool))
+    assert scores["distance_mae_m"] == pytest.approx(0.0, abs=1e-12)
+    assert scores["bearing_mae_deg"] == pytest.approx(math.degrees(0.02) / 4)
+    assert scores["bearing_in_view_mae_deg"] == pytest.approx(math.degrees(0.02) / 3)  # frame 3 is out of view
+    assert scores["in_view_balanced_acc"] == pytest.approx(0.5)
+
+
+def test_probe_refuses_too_few_episodes(probe, capsys):
+    assert "needs at least 3 per task" in refusal(probe.main, ["--tasks=go_to", "--episodes=2"], capsys)
