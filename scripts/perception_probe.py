@@ -11,8 +11,8 @@ tower (`build_rgb_tower` of the tiny network with `vision_tower_type`, `image_si
 `vision.image_size` set; random init seeded with `--seed`) encodes the frames resized to each `--sizes`
 side into the `tokens_per_image` tokens the LLM would see, flattened. Probes, fitted on the first half of
 each task's episodes, tuned on the next quarter, scored on the last quarter (held-out episodes):
-- ridge: closed-form ridge regression of [distance, sin bearing, cos bearing, in view (0/1)], its
-  penalty picked per target on the tuning episodes;
+- ridge: ridge regression of [distance, sin bearing, cos bearing, in view (0/1)] (solved in the dual),
+  its penalty picked per target on the tuning episodes;
 - mlp: one hidden layer (ReLU), Adam, the same targets (the in-view one through a logistic loss), the
   epoch with the best tuning loss kept.
 Printed (and written as JSON with `--json`): distance MAE (m), bearing MAE (deg, wrapped; over all test
@@ -138,17 +138,19 @@ def standardise(x: np.ndarray, fit: np.ndarray) -> np.ndarray:
 
 
 def ridge_prediction(x: np.ndarray, frames: Frames) -> np.ndarray:
-    """Closed-form ridge per target (float64), the penalty of each picked by its error on the tuning frames."""
+    """Ridge regression per target (float64, in the dual: an (n, n) solve for n fitting frames, whatever the
+    feature width; the intercept, the fitting frames' mean, unpenalised), the penalty of each target picked by
+    its error on the tuning frames."""
     fit, tune = frames.split == 0, frames.split == 1
     y = targets(frames)
+    mean, n = y[fit].mean(0), int(fit.sum())
     xs = torch.from_numpy(standardise(x, fit)).double()
-    xs = torch.cat([xs, torch.ones(len(xs), 1, dtype=torch.float64)], 1)
-    ys = torch.from_numpy(y).double()
-    gram, rhs = xs[fit].T @ xs[fit], xs[fit].T @ ys[fit]
+    kernel = xs @ xs[fit].T  # (N, n)
+    centred = torch.from_numpy(y[fit] - mean).double()
     best, best_err = None, np.full(y.shape[1], np.inf)
     for penalty in RIDGE_PENALTIES:
-        weights = torch.linalg.solve(gram + penalty * int(fit.sum()) * torch.eye(len(gram), dtype=torch.float64), rhs)
-        pred = (xs @ weights).numpy()
+        alpha = torch.linalg.solve(kernel[fit] + penalty * n * torch.eye(n, dtype=torch.float64), centred)
+        pred = (kernel @ alpha).numpy() + mean
         err = np.abs(pred[tune] - y[tune]).mean(0)
         better = err < best_err
         best = pred if best is None else np.where(better[None], pred, best)
