@@ -38,6 +38,16 @@ def _resize(images: torch.Tensor, size: int) -> torch.Tensor:
     return F.interpolate(images, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
 
 
+def signed_frames(pixel_values: torch.Tensor, size: int) -> torch.Tensor:
+    """RGB frames `(B, T, 3, H, W)` floats in [0, 1] -> `(B*T, 3, size, size)` float32 in [-1, 1] (resized);
+    a wrong shape or a non-finite value raises a ValueError saying what is expected."""
+    if pixel_values.ndim != 5 or pixel_values.shape[2] != 3:
+        raise ValueError(f"pixel_values must be (B, T, 3, H, W) floats in [0, 1], got shape {tuple(pixel_values.shape)}")
+    if not torch.isfinite(pixel_values).all():
+        raise ValueError("pixel_values contains NaN or inf; expected RGB floats in [0, 1]")
+    return (_resize(pixel_values.flatten(0, 1).float(), size) - 0.5) / 0.5
+
+
 class RGBTower(nn.Module):
     """SigLIP vision tower over T past frames.
 
@@ -67,13 +77,8 @@ class RGBTower(nn.Module):
         return self.vision_tower.config.hidden_size
 
     def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        if pixel_values.ndim != 5 or pixel_values.shape[2] != 3:
-            raise ValueError(f"pixel_values must be (B, T, 3, H, W) floats in [0, 1], got shape {tuple(pixel_values.shape)}")
-        if not torch.isfinite(pixel_values).all():
-            raise ValueError("pixel_values contains NaN or inf; expected RGB floats in [0, 1]")
         b, t = pixel_values.shape[:2]
-        frames = _resize(pixel_values.flatten(0, 1).float(), self.image_size)
-        frames = (frames - 0.5) / 0.5
+        frames = signed_frames(pixel_values, self.image_size)
         dtype = self.vision_tower.dtype
         if self.select_layer is None:
             hidden = self.vision_tower(pixel_values=frames.to(dtype)).last_hidden_state  # (B*T, n, C)
@@ -166,12 +171,8 @@ class EfficientNetLiteTower(nn.Module):
         return self
 
     def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        if pixel_values.ndim != 5 or pixel_values.shape[2] != 3:
-            raise ValueError(f"pixel_values must be (B, T, 3, H, W) floats in [0, 1], got shape {tuple(pixel_values.shape)}")
-        if not torch.isfinite(pixel_values).all():
-            raise ValueError("pixel_values contains NaN or inf; expected RGB floats in [0, 1]")
         b, t = pixel_values.shape[:2]
-        frames = (_resize(pixel_values.flatten(0, 1).float(), self.image_size) - 0.5) / 0.5
+        frames = signed_frames(pixel_values, self.image_size)
         grid = self.model.extract_features(frames.to(self.model._conv_stem.weight.dtype))  # (B*T, 1280, s, s)
         return pool_patch_tokens(grid.flatten(2).transpose(1, 2), self.tokens_per_image).reshape(b, t * self.tokens_per_image, -1)
 
