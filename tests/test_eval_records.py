@@ -73,7 +73,7 @@ def test_every_record_the_docs_name_is_in_an_archive():
     assert extracted and extracted <= set(records.names()), extracted - set(records.names())
     paths = re.findall(r"outputs/eval_records/([A-Za-z0-9_{},*.\-/]+)", text)
     assert paths
-    for path in (p for raw in paths for p in expand(raw.rstrip(".,"))):
+    for path in (p.rstrip("/") for raw in paths for p in expand(raw.rstrip(".,"))):
         pattern = re.compile(re.escape(path).replace(r"\*", "[^/]*") + "(/.*)?")
         assert any(pattern.fullmatch(m) for m in members | folders), f"outputs/eval_records/{path}: in no archive"
     pointers = re.findall(r"docs/eval_records/([^\s`)'\"]*)", text)  # the folder itself, an archive or its README
