@@ -17,7 +17,7 @@ prints them, so `scripts/pool_eval.py` pools them again on any checkout:
 `pack NAME FOLDER...` writes docs/eval_records/NAME.tar.gz from the folders given (each kept under its own
 name; regular files only) and refuses an archive that exists. It is deterministic: members sorted by path,
 mtime 0, owner root, mode 644, a gzip header without file name or time, so the same folders give the same
-bytes. A folder's `results.csv` / `results.md` and `runs/<policy>/<task>/{run.json,episodes.jsonl}` are what
+tar stream (and, with one zlib, the same bytes). A folder's `results.csv` / `results.md` and `runs/<policy>/<task>/{run.json,episodes.jsonl}` are what
 `pool_eval.py` reads; `*.mp4` files are left out.
 """
 

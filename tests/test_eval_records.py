@@ -1,7 +1,8 @@
-"""scripts/eval_records.py on the repository's real record archives: extract -> pack gives the committed bytes
-again (deterministic packing), extract of the re-packed archive gives the same files, `list` names the folders,
+"""scripts/eval_records.py on the repository's real record archives: extract -> pack gives the committed tar
+stream again (deterministic packing), extract of the re-packed archive gives the same files, `list` names the folders,
 the refusals name what is wrong, and every record path the docs' commands use is in an archive."""
 
+import gzip
 import itertools
 import re
 from pathlib import Path
@@ -30,7 +31,9 @@ def test_extract_then_pack_gives_the_committed_archive_and_its_files_back(tmp_pa
 
     packed = tmp_path / "records"
     records.main(["--records", str(packed), "pack", "eval_stop_sft", *folders])
-    assert (packed / "eval_stop_sft.tar.gz").read_bytes() == (records.RECORDS / "eval_stop_sft.tar.gz").read_bytes()
+    repacked, committed = ((d / "eval_stop_sft.tar.gz").read_bytes() for d in (packed, records.RECORDS))
+    assert gzip.decompress(repacked) == gzip.decompress(committed)  # the same tar stream (gzip's bytes follow zlib)
+    assert repacked[3:8] == b"\0\0\0\0\0"  # gzip header: no file name flag, mtime 0
     capsys.readouterr()
     records.main(["--records", str(packed), "list"])
     assert capsys.readouterr().out.strip() == "eval_stop_sft: " + " ".join(Path(f).name for f in folders)
