@@ -17,8 +17,8 @@ prints them, so `scripts/pool_eval.py` pools them again on any checkout:
 `pack NAME FOLDER...` writes docs/eval_records/NAME.tar.gz from the folders given (each kept under its own
 name; regular files only) and refuses an archive that exists. It is deterministic: members sorted by path,
 mtime 0, owner root, mode 644, a gzip header without file name or time, so the same folders give the same
-tar stream (and, with one zlib, the same bytes). A folder's `results.csv` / `results.md` and `runs/<policy>/<task>/{run.json,episodes.jsonl}` are what
-`pool_eval.py` reads; `*.mp4` files are left out.
+tar stream (and, with one zlib, the same bytes). A folder's `results.csv` / `results.md` and
+`runs/<policy>/<task>/{run.json,episodes.jsonl}` are what `pool_eval.py` reads; `*.mp4` files are left out.
 """
 
 from __future__ import annotations
@@ -54,7 +54,8 @@ def open_archive(name: str, records: Path = RECORDS) -> tarfile.TarFile:
     """The archive opened for reading; FileNotFoundError naming it and the names there are."""
     path = archive_path(name, records)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such record archive (have: {', '.join(names(records)) or 'none'})")
+        have = ", ".join(names(records)) or "none"
+        raise FileNotFoundError(f"{path}: no such record archive (have: {have})")
     return tarfile.open(path, mode="r:gz")
 
 
@@ -106,12 +107,12 @@ def pack(name: str, sources: list[Path], records: Path = RECORDS) -> Path:
 
 def extract(name: str, to: Path = DEFAULT_TO, records: Path = RECORDS) -> list[Path]:
     """Write the archive's folders under `to` (files already there are replaced); -> the folders.
-    Only regular files inside `to` are written (tarfile's `data` filter refuses the rest, naming the member)."""
+    Only regular files inside `to` are written (tarfile's `data` filter refuses anything else, naming it)."""
     to.mkdir(parents=True, exist_ok=True)
     with open_archive(name, records) as archive:
         for member in archive.getmembers():
             if not member.isfile():
-                raise ValueError(f"{archive_path(name, records)}: member {member.name!r} is not a regular file")
+                raise ValueError(f"{archive_path(name, records)}: member {member.name!r} is not a file")
         archive.extractall(to, filter="data")
     return [to / folder for folder in folders(name, records)]
 
@@ -127,7 +128,7 @@ def main(argv: list[str] | None = None) -> None:
     out.add_argument("--to", type=Path, default=DEFAULT_TO, help=f"where to write (default {DEFAULT_TO})")
     make = commands.add_parser("pack", help="write NAME.tar.gz from eval.py output folders")
     make.add_argument("name", help="the archive's name (without .tar.gz)")
-    make.add_argument("folders", nargs="+", type=Path, help="eval.py output folders, each kept under its name")
+    make.add_argument("folders", nargs="+", type=Path, help="eval.py output folders, kept by name")
     args = parser.parse_args(argv)
     try:
         if args.command == "list" and args.name:

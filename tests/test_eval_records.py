@@ -1,6 +1,6 @@
 """scripts/eval_records.py on the repository's real record archives: extract -> pack gives the committed tar
-stream again (deterministic packing), extract of the re-packed archive gives the same files, `list` names the folders,
-the refusals name what is wrong, and every record path the docs' commands use is in an archive."""
+stream again (deterministic packing), extract of the re-packed archive gives the same files, `list` names the
+folders, the refusals name what is wrong, and every record path the docs' commands use is in an archive."""
 
 import gzip
 import itertools
@@ -56,7 +56,8 @@ def test_refusals_name_the_archive_or_folder(tmp_path, capsys):
     assert records.members("eval_x", tmp_path / "records") == ["eval_x_s10000/results.csv"]  # no video
     assert "exists" in refusal(records.main, [*args, "pack", "eval_x", str(source)], capsys)
     assert "have: eval_x" in refusal(records.main, [*args, "extract", "eval_y"], capsys)
-    assert "expected an eval.py output folder" in refusal(records.main, [*args, "pack", "z", str(tmp_path / "no")], capsys)
+    missing = str(tmp_path / "no")
+    assert "expected an eval.py output folder" in refusal(records.main, [*args, "pack", "z", missing], capsys)
     assert "record name" in refusal(records.main, [*args, "pack", "../z", str(source)], capsys)
 
 
