@@ -6,8 +6,9 @@ are declared by their converter under their own names with :func:`vector_feature
 
 from __future__ import annotations
 
+from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES  # m/s, m/s, rad/s, index in the vocabulary
+
 ACTION_KEY = "action"
-ACTION_NAMES = ["x.vel", "y.vel", "theta.vel", "action_id"]  # m/s, m/s, rad/s, index in the vocabulary
 RGB_KEY = "observation.images.rgb"
 DEPTH_KEY = "observation.images.depth"
 STATE_KEY = "observation.state"
@@ -19,7 +20,7 @@ def vector_feature(names: list[str], dtype: str = "float32") -> dict:
 
 
 def action_feature() -> dict:
-    """``action`` = [vx (m/s), vy (m/s), wz (rad/s), action_id], float32 (4,)."""
+    """``action`` = [vx (m/s), vy (m/s), wz (rad/s), action id], float32 (4,), named ``ACTION_NAMES``."""
     return vector_feature(ACTION_NAMES)
 
 

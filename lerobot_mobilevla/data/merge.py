@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Iterator
 
 from lerobot_mobilevla.cli import docstring_parser
+from lerobot_mobilevla.data.migrate_action_names import is_legacy, legacy_message
 
 MERGE_META = "meta/mobilevla_merge.json"
 
@@ -61,6 +62,9 @@ def merge(roots: list[Path], out_root: Path, repo_id: str) -> dict:
     for root in roots:
         if not (Path(root) / "meta" / "info.json").is_file():
             raise SystemExit(f"--root {root}: no meta/info.json there; expected a LeRobotDataset root")
+    legacy = [root for root in roots if is_legacy(root)]
+    if legacy and len(legacy) < len(roots):  # old and new action names together: say how to migrate
+        raise SystemExit("; ".join(legacy_message(root) for root in legacy))
     from lerobot.datasets.dataset_tools import merge_datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

@@ -27,15 +27,14 @@ from tqdm import tqdm
 from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.cot import verify_completion
 from lerobot_mobilevla.data.video import ONE_FILE_PER_EPISODE_MB
+from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES
 
 from .cot_text import CoTRecorder
 from .gym_env import MobileVLAEnv
 from .quard import QUARD_TASKS
 from .rollout import StepRecord, expert_rollout
 from .world import STATE_NAMES
-
 ALL_TASKS = (*QUARD_TASKS, "vln")
-ACTION_NAMES = ["x.vel", "y.vel", "theta.vel", "action_id"]
 GOAL_KEY = "expert.goal"
 GOAL_NAMES = ["goal_distance_m", "goal_bearing_rad"]
 GENERATOR_META = "meta/mobilevla_generator.json"
@@ -65,7 +64,7 @@ def dataset_features(env: MobileVLAEnv, use_depth: bool = True, use_points: bool
         },
         "observation.points": {"dtype": "float32", "shape": (env.config.num_points, 3), "names": None},
         "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
-        "action": {"dtype": "float32", "shape": (4,), "names": ACTION_NAMES},
+        "action": {"dtype": "float32", "shape": (4,), "names": list(ACTION_NAMES)},
         GOAL_KEY: {"dtype": "float32", "shape": (len(GOAL_NAMES),), "names": GOAL_NAMES},
     }
     if not use_depth:

@@ -131,6 +131,10 @@ class MobileVLAR1Config(PreTrainedConfig):
     # stream, which `lerobot-eval --seed` seeds together with the envs). Another value re-draws the sampling on the
     # same episodes.
     sampling_seed: int | None = None
+    # JSONL file each decision's reasoning is appended to while deploying (episode, frame, text, command;
+    # policy/decision_log.py), e.g. <--dataset.root>/meta/mobilevla_reasoning.jsonl beside the episodes that
+    # lerobot-rollout --strategy.type=episodic records. None: the log line and rerun TextLog only.
+    reasoning_log: str | None = None
 
     # --- Fine-tuning (paper section 4.1: LoRA r=16, alpha=32 on attention and MLP projections) -------
     # None = the preset's choice: tiny trains its random LLM fully, paper uses LoRA.

@@ -29,6 +29,7 @@ from lerobot_mobilevla.model.lora import apply_lora
 from lerobot_mobilevla.model.vla import MobileVLAModel
 
 from .configuration_mobilevla_r1 import MobileVLAR1Config
+from .decision_log import DecisionLog
 from .frame_history import FrameHistory
 
 IGNORE_INDEX = -100
@@ -119,6 +120,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         self.last_decisions: list[cot.ParsedCommand] = []
         self.last_attempts: list[int] = []  # generations each of the last decisions took (1 + its answer retries)
         self._generator: torch.Generator | None = None  # the sampling_seed stream, made on first use
+        self.decision_log = DecisionLog(config.reasoning_log)  # each decision's reasoning, logged while deploying
         self.reset()
 
     # ------------------------------------------------------------------------------------ save / load
@@ -158,6 +160,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         self._held: Tensor | None = None
         self._remaining: Tensor | None = None
         self._history = FrameHistory(self.config.num_frames, self.config.frame_stride)
+        self.decision_log.reset()
 
     # ---------------------------------------------------------------------------------------- inputs
     def _tasks(self, batch: dict[str, Any], batch_size: int) -> list[str]:
@@ -174,7 +177,12 @@ class MobileVLAR1Policy(PreTrainedPolicy):
     def _visual(self, batch: dict[str, Any], key: str, channels: int, size: int, frames: int | None) -> Tensor:
         """(B, C, H, W) or (B, T, C, H, W) -> resized (B, T, C, size, size) (frames) or (B, C, size, size)."""
         if key not in batch:
-            raise KeyError(f"batch has no '{key}'; it has {sorted(k for k in batch if k.startswith('observation'))}")
+            raise KeyError(
+                f"the observation has no '{key}', a camera this checkpoint needs; it expects the input features "
+                f"{ {k: tuple(f.shape) for k, f in (self.config.input_features or {}).items()} } and got "
+                f"{sorted(k for k in batch if k.startswith('observation'))} (give the robot that camera, map one "
+                "with --rename_map, or use a checkpoint trained without it)"
+            )
         x = batch[key]
         if not isinstance(x, Tensor) or x.dim() not in (4, 5) or x.shape[-3] != channels:
             shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
@@ -363,6 +371,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             return cot.parse_completion(text, self.config.actions, self.config.limits)
 
         texts = self.generate_completions(batch, **decoding)
+        tasks = self._tasks(batch, len(texts))
         parsed = [parse(t) for t in texts]
         self.last_attempts = [1] * len(texts)
         for _ in range(self.config.answer_retries):
@@ -373,6 +382,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
                 texts[i], parsed[i] = text, parse(text)
                 self.last_attempts[i] += 1
         self.last_reasoning, self.last_decisions = texts, parsed
+        self.decision_log.publish(texts, parsed, tasks)
         commands = torch.stack([torch.from_numpy(p.as_vector()) for p in parsed])
         holds = torch.tensor(
             [max(1, round(p.duration_s * self.config.control_fps)) if p.duration_s else self.config.n_action_steps for p in parsed]
@@ -399,6 +409,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         keeps_history = self.config.num_frames > 1 and batch[rgb_key].dim() == 4
         if keeps_history:
             self._history.push(batch[rgb_key])
+        self.decision_log.tick()
         if self._held is None or self._held.shape[0] != b:
             self._held = torch.zeros(b, 4)
             self._remaining = torch.zeros(b, dtype=torch.long)

@@ -10,7 +10,7 @@ up by its dataset index (see `lerobot_mobilevla/data/cot_targets.py` for why).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -37,8 +37,10 @@ MM_PER_M = 1000.0
 @ProcessorStepRegistry.register(name="mobilevla_r1_depth_to_points")
 @dataclass
 class MobileVLADepthToPointsStep(ProcessorStep):
-    """Depth in metres, and `observation.points` from it when the input has none.
+    """Depth in metres, and `observation.points` from it whenever the input has none.
 
+    Whatever the checkpoint was trained with (a dataset's stored cloud or none), a batch without
+    `points_key` gets the cloud computed here: robots and `lerobot-rollout` give depth, never points.
     Depth `(B, 1, H, W)` (or `(B, T, 1, H, W)`) in `depth_unit` becomes metres; non-finite values and
     values <= 0 become 0 ("no return", documented behaviour for NaN depth), values beyond `max_depth_m`
     are clipped. Points `(B, num_points, 3)` (metres, robot frame) come from the latest depth frame via
@@ -54,7 +56,12 @@ class MobileVLADepthToPointsStep(ProcessorStep):
     intrinsics: dict | None = None  # {fx, fy, cx, cy, width?, height?} pixels
     fovy_deg: float = 90.0
     camera_in_robot_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    make_points: bool = True
+    # Read from processors saved before the cloud was always made (False there for checkpoints trained on a
+    # dataset's cloud) and ignored: such a checkpoint deployed on a robot has no cloud but from depth.
+    make_points: InitVar[bool | None] = None
+
+    def __post_init__(self, make_points: bool | None) -> None:
+        del make_points
 
     def _intrinsics_for(self, height: int, width: int) -> dict[str, float]:
         if not self.intrinsics:
@@ -80,7 +87,7 @@ class MobileVLADepthToPointsStep(ProcessorStep):
         depth = torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0).clamp_(0.0, self.max_depth_m)
         observation = dict(observation)
         observation[self.depth_key] = depth
-        if self.make_points and self.points_key not in observation:
+        if self.points_key not in observation:
             latest = depth[:, -1, 0] if depth.dim() == 5 else depth[:, 0]
             h, w = latest.shape[-2:]
             intrinsics = self._intrinsics_for(h, w)
@@ -98,14 +105,13 @@ class MobileVLADepthToPointsStep(ProcessorStep):
             "depth_key": self.depth_key, "points_key": self.points_key, "depth_unit": self.depth_unit,
             "max_depth_m": self.max_depth_m, "num_points": self.num_points, "voxel_size_m": self.voxel_size_m,
             "intrinsics": self.intrinsics, "fovy_deg": self.fovy_deg, "camera_in_robot_m": list(self.camera_in_robot_m),
-            "make_points": self.make_points,
         }
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
     ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
         obs = features.get(PipelineFeatureType.OBSERVATION, {})
-        if self.make_points and self.depth_key in obs and self.points_key not in obs:
+        if self.depth_key in obs and self.points_key not in obs:
             obs[self.points_key] = PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3))
         return features
 
@@ -129,7 +135,6 @@ def make_mobilevla_r1_pre_post_processors(
         intrinsics=config.camera_intrinsics,
         fovy_deg=config.camera_fovy_deg,
         camera_in_robot_m=list(config.camera_in_robot_m),
-        make_points=not config.has_points_input,
     )
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,

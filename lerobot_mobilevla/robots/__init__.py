@@ -2,7 +2,7 @@
 `--robot.type=mobilevla_sim`, `--teleop.type=mobilevla_keyboard` and `--teleop.type=mobilevla_scripted`.
 
 Action of all three: `x.vel` (m/s), `y.vel` (m/s), `theta.vel` (rad/s, unlike LeKiwi's deg/s) and
-`action_id` (index in `cot.DEFAULT_ACTIONS`). LeRobot's factories find each device class next to its
+`action_id.pos` (index in `cot.DEFAULT_ACTIONS`). LeRobot's factories find each device class next to its
 config by name (`MobileVLASimRobotConfig` -> `MobileVLASimRobot`), so both are exported here.
 """
 

@@ -5,7 +5,7 @@
 - `--teleop.type=mobilevla_scripted`: the privileged scripted expert drives it (headless tests, demos).
 
 The action of all three is LeKiwi's base keys plus the discrete action: `x.vel` (m/s, forward),
-`y.vel` (m/s, left), `theta.vel` (**rad/s**, counter-clockwise; LeKiwi uses deg/s) and `action_id`
+`y.vel` (m/s, left), `theta.vel` (**rad/s**, counter-clockwise; LeKiwi uses deg/s) and `action_id.pos`
 (index in `lerobot_mobilevla.cot.DEFAULT_ACTIONS`).
 """
 
@@ -39,10 +39,10 @@ def task_time_limit_s(task: str) -> float:
 class MobileVLASimRobotConfig(RobotConfig):
     """The MuJoCo quadruped as a LeRobot robot: one scene of `task` per recorded episode.
 
-    Observations: `rgb` (H, W, 3) uint8 and `depth` (H, W, 1) float32 metres from the egocentric camera
+    Observations: `rgb` (H, W, 3) uint8 and `depth` (H, W, 1) uint16 millimetres from the egocentric camera
     (-> `observation.images.rgb` / `observation.images.depth`, the latter flagged `is_depth_map`), and the
     measured state `vx` (m/s), `vy` (m/s), `wz` (rad/s), `body_height` (m), `carrying` (0/1)
-    (-> `observation.state`). Actions: `x.vel` m/s, `y.vel` m/s, `theta.vel` rad/s, `action_id`.
+    (-> `observation.state`). Actions: `x.vel` m/s, `y.vel` m/s, `theta.vel` rad/s, `action_id.pos`.
     The instruction of the scene is logged on connect (pass it as `--dataset.single_task`) and printed by
     `python -m lerobot_mobilevla.robots.instruction --task <task> --seed <seed>`.
     """
@@ -63,6 +63,10 @@ class MobileVLASimRobotConfig(RobotConfig):
     # --dataset.reset_time_s=0; a sim needs no manual reset). The first observation after it starts the
     # next episode's scene. None: the task's time limit (20 s QUARD, 15 s go_through/unload, 60 s vln).
     episode_time_s: float | None = None
+    # JSONL file the robot appends one line to per command it receives: the action as received (its keys and
+    # values), the command sent to the physics after safe_command, the scene, the body's pose [x m, y m, yaw
+    # rad] and its distance to the scene's goal (m). None: no log.
+    command_log: str | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -2,13 +2,16 @@
 behind LeRobot's `Robot` interface, for `lerobot-record`.
 
 Observation (flat dict, what `hw_to_dataset_features` turns into dataset features):
-- `vx`, `vy` (m/s), `wz` (rad/s), `body_height` (m), `carrying` (0/1): floats -> `observation.state`
+- `vx`, `vy` (m/s), `wz` (rad/s), `body_height` (m), `carrying` (0/1): floats -> `observation.state` (in
+  `lerobot-record`; `lerobot-rollout` keeps only `.pos` / `.vel` scalars and drops it, which the policy, whose
+  network reads no state, does not miss)
 - `rgb`: (H, W, 3) uint8 -> `observation.images.rgb`
-- `depth`: (H, W, 1) float32 metres -> `observation.images.depth` (`is_depth_map`; LeRobot stores it
-  quantised and decodes it in mm by default)
-Action: `x.vel` (m/s forward), `y.vel` (m/s left), `theta.vel` (rad/s counter-clockwise, not LeKiwi's
-deg/s), `action_id` (index in `cot.DEFAULT_ACTIONS`). Every command passes `cot.safe_command` before the
-physics (non-finite -> stop, velocities clamped); a missing key is a `KeyError` naming the expected keys.
+- `depth`: (H, W, 1) uint16 millimetres (0 = no return) -> `observation.images.depth` (`is_depth_map`; the
+  unit LeRobot's RealSense camera gives and decodes datasets in by default, and the policy's `depth_unit`)
+Action (`ACTION_NAMES`): `x.vel` (m/s forward), `y.vel` (m/s left), `theta.vel` (rad/s counter-clockwise, not
+LeKiwi's deg/s), `action_id.pos` (index in `cot.DEFAULT_ACTIONS`). Every command passes `cot.safe_command`
+before the physics (non-finite -> stop, velocities clamped); a missing key is a `KeyError` naming the
+expected keys.
 
 Episodes: `lerobot-record` has no reset hook, so the robot keeps the recording's clock. The first
 observation after `episode_time_s` wall-clock seconds of a scene starts the next scene (the same one
@@ -20,18 +23,19 @@ scene. Each `send_action` advances the sim by 1 / fps s; `lerobot-record` paces 
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 
 import numpy as np
 
+from lerobot.datasets.depth_utils import MM_PER_METRE
 from lerobot.robots.robot import Robot
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
 from lerobot_mobilevla.cot import safe_command
 from lerobot_mobilevla.envs.camera import CameraSpec
 from lerobot_mobilevla.envs.episode import Episode
-from lerobot_mobilevla.envs.generate_dataset import ACTION_NAMES
 from lerobot_mobilevla.envs.gym_env import MobileVLAEnv
 from lerobot_mobilevla.envs.world import STATE_NAMES, MobileVLAWorld
 
@@ -39,6 +43,14 @@ from .configs import MobileVLASimRobotConfig
 
 logger = logging.getLogger(__name__)
 
+#: The action keys of every robot, teleoperator, env dataset and converter of this project, in the order of
+#: the command vector `[vx m/s, vy m/s, wz rad/s, action id]`. Each ends in `.vel` or `.pos` because
+#: `lerobot-rollout` keeps only robot action features with those endings (LeRobot 0.6.1, rollout/context.py);
+#: the action id is a discrete selector's position, hence `.pos`.
+ACTION_NAMES = ("x.vel", "y.vel", "theta.vel", "action_id.pos")
+#: The action keys of datasets recorded before `action_id` became `action_id.pos` (rollout dropped it);
+#: `python -m lerobot_mobilevla.data.migrate_action_names --root <dataset>` renames them.
+LEGACY_ACTION_NAMES = ("x.vel", "y.vel", "theta.vel", "action_id")
 #: Connected sim robots of this process by `--robot.id`: how the scripted teleoperator finds its robot.
 _CONNECTED: dict[str | None, MobileVLASimRobot] = {}
 
@@ -58,13 +70,13 @@ def connected_sim_robot(robot_id: str | None = None) -> MobileVLASimRobot:
 
 
 def action_to_vector(action: dict) -> np.ndarray:
-    """`{x.vel, y.vel, theta.vel, action_id}` -> float64 (4,) in `ACTION_NAMES` order (values unchecked).
+    """`{x.vel, y.vel, theta.vel, action_id.pos}` -> float64 (4,) in `ACTION_NAMES` order (values unchecked).
 
     Raises KeyError naming the expected keys when one is missing."""
     missing = [k for k in ACTION_NAMES if k not in action]
     if missing:
         raise KeyError(f"mobilevla_sim action misses {missing}; expected keys {list(ACTION_NAMES)} "
-                       f"(x.vel, y.vel m/s; theta.vel rad/s; action_id), got {sorted(action)}")
+                       f"(x.vel, y.vel m/s; theta.vel rad/s; action_id.pos), got {sorted(action)}")
     values = []
     for k in ACTION_NAMES:
         try:
@@ -77,6 +89,20 @@ def action_to_vector(action: dict) -> np.ndarray:
 def vector_to_action(vector: np.ndarray) -> dict[str, float]:
     """float (4,) `[vx, vy, wz, action_id]` -> the action dict with `ACTION_NAMES` keys."""
     return {k: float(v) for k, v in zip(ACTION_NAMES, vector, strict=True)}
+
+
+def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """Depth (H, W, 1) float metres -> uint16 millimetres (non-finite or <= 0 -> 0, "no return")."""
+    depth = np.nan_to_num(np.asarray(depth_m, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    return np.clip(np.rint(depth * MM_PER_METRE), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+
+
+def _plain(value):
+    """A received action value as JSON data (numbers as floats, anything else as its repr)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return repr(value)
 
 
 class MobileVLASimRobot(Robot):
@@ -187,7 +213,7 @@ class MobileVLASimRobot(Robot):
         return {
             **{name: float(value) for name, value in zip(STATE_NAMES, state, strict=True)},
             "rgb": self._obs["pixels"]["rgb"],
-            "depth": self._obs["depth"],
+            "depth": depth_to_mm(self._obs["depth"]),
         }
 
     @check_if_not_connected
@@ -197,8 +223,11 @@ class MobileVLASimRobot(Robot):
         env = self._require()
         command = safe_command(action_to_vector(action), env.config.actions, env.config.limits)
         if self.scene_ended:
-            return vector_to_action(safe_command([0.0, 0.0, 0.0, env.config.actions.index("stop")]))
+            command = safe_command([0.0, 0.0, 0.0, env.config.actions.index("stop")])
+            self._log_command(action, command)
+            return vector_to_action(command)
         obs, _, terminated, truncated, info = env.step(command)
+        self._log_command(action, command)
         self._obs = obs
         if terminated or truncated:
             self.scene_ended = True
@@ -206,6 +235,17 @@ class MobileVLASimRobot(Robot):
             logger.info("mobilevla_sim scene %d ended (%s): success=%s", self.scene_index,
                         "stop" if terminated else "time limit", info.get("is_success"))
         return vector_to_action(command)
+
+    def _log_command(self, received: dict, command: np.ndarray) -> None:
+        """One line of `command_log` (see the config) for the command just handled."""
+        if not self.config.command_log:
+            return
+        env = self._require()
+        record = {"scene": self.scene_index, "received": {k: _plain(v) for k, v in received.items()},
+                  "command": [float(v) for v in command], "pose": [round(float(v), 4) for v in env.world.pose],
+                  "goal_distance_m": round(env.goal_distance(), 4)}
+        with open(self.config.command_log, "a", encoding="utf-8") as f:
+            f.write(json.dumps(record) + "\n")
 
     def _require(self) -> MobileVLAEnv:
         if self.env is None:

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from lerobot.teleoperators.teleoperator import Teleoperator
 
-from lerobot_mobilevla.envs.generate_dataset import ACTION_NAMES
+from .sim_robot import ACTION_NAMES
 
 
 class MobileVLATeleopBase(Teleoperator):
-    """Actions `{x.vel m/s, y.vel m/s, theta.vel rad/s, action_id}`; subclasses implement connect,
+    """Actions `{x.vel m/s, y.vel m/s, theta.vel rad/s, action_id.pos}`; subclasses implement connect,
     is_connected, get_action and disconnect."""
 
     def __init__(self, config):

@@ -9,7 +9,7 @@ Keys (lerobot-record keeps the arrows, Esc and n / r / q for its own controls; n
     nothing held: `move` at zero velocity (stand still)
 
 Precedence when several are held: space > gesture (lowest number) > U > the moves. The action is
-`{x.vel m/s, y.vel m/s, theta.vel rad/s, action_id}` (ids from `cot.DEFAULT_ACTIONS`).
+`{x.vel m/s, y.vel m/s, theta.vel rad/s, action_id.pos}` (ids from `cot.DEFAULT_ACTIONS`).
 
 Needs `pynput` (pip install pynput) and a keyboard it can read: an X11 session on Linux (not Wayland,
 not headless), a Windows desktop, or macOS with Input Monitoring. Otherwise `connect()` raises a

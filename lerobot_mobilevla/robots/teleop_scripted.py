@@ -3,7 +3,7 @@
 
 It drives a `mobilevla_sim` robot connected in the same process (lerobot-record builds both): each
 `get_action` reads the robot's current scene and true pose and returns the expert's command as
-`{x.vel m/s, y.vel m/s, theta.vel rad/s, action_id}`; it replans when the robot starts a new scene.
+`{x.vel m/s, y.vel m/s, theta.vel rad/s, action_id.pos}`; it replans when the robot starts a new scene.
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ def test_generate_then_resume_without_duplicates(tmp_path):
     depth_info = ds.meta.features["observation.images.depth"]["info"]
     assert depth_info["is_depth_map"] is True
     assert depth_info["camera.fx"] == pytest.approx(16.0) and depth_info["camera.cx"] == pytest.approx(15.5)
-    assert ds.meta.features["action"]["names"] == ["x.vel", "y.vel", "theta.vel", "action_id"]
+    assert ds.meta.features["action"]["names"] == ["x.vel", "y.vel", "theta.vel", "action_id.pos"]
     item = ds[0]
     assert item["observation.images.depth"].shape == (1, 32, 32)
     assert 0.0 < float(item["observation.images.depth"].min()) <= 10000.0  # decoded in mm

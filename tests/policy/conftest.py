@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from lerobot_mobilevla.cot import format_completion
+from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES
 
 H = W = 32
 TASK = "go to the red cube"
@@ -17,7 +18,7 @@ TASK = "go to the red cube"
 def features(rgb: bool = True, depth: bool = True) -> dict:
     feats = {
         "observation.state": {"dtype": "float32", "shape": (5,), "names": ["vx", "vy", "wz", "body_height", "carrying"]},
-        "action": {"dtype": "float32", "shape": (4,), "names": ["x.vel", "y.vel", "theta.vel", "action_id"]},
+        "action": {"dtype": "float32", "shape": (4,), "names": list(ACTION_NAMES)},
     }
     if rgb:
         feats["observation.images.rgb"] = {"dtype": "video", "shape": (H, W, 3), "names": ["height", "width", "channels"]}

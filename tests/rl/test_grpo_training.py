@@ -9,6 +9,7 @@ import torch
 
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS, action_label, build_user_prompt, format_completion
 from lerobot_mobilevla.rewards import action_reward, format_reward, movement_reward
+from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES
 from lerobot_mobilevla.rl.grpo import (
     FramePromptSource,
     GRPOConfig,
@@ -186,7 +187,7 @@ def _tiny_lerobot_dataset(root):
 
     features = {
         "observation.state": {"dtype": "float32", "shape": (5,), "names": ["vx", "vy", "wz", "body_height", "carrying"]},
-        "action": {"dtype": "float32", "shape": (4,), "names": ["x.vel", "y.vel", "theta.vel", "action_id"]},
+        "action": {"dtype": "float32", "shape": (4,), "names": list(ACTION_NAMES)},
     }
     dataset = LeRobotDataset.create("local/grpo_tiny", fps=10, features=features, root=root, use_videos=False)
     for task, action in (("go to the red cube", [0.5, 0.0, 0.0, 0.0]), ("crawl under the bar", [0.3, 0.0, 0.0, 2.0])):

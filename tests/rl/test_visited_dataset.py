@@ -37,7 +37,7 @@ def test_policy_episodes_are_written_with_the_experts_labels_and_true_geometry(s
     assert "this run ran 1 policy episodes" in done.stdout and "wrote 1 of them" in done.stdout
 
     ds = LeRobotDataset(REPO, root=root)
-    assert ds.num_episodes == 1 and ds.meta.features["action"]["names"] == ["x.vel", "y.vel", "theta.vel", "action_id"]
+    assert ds.num_episodes == 1 and ds.meta.features["action"]["names"] == ["x.vel", "y.vel", "theta.vel", "action_id.pos"]
     first = [ds[i] for i in range(ds.meta.episodes[0]["length"])]
     assert first[0]["task"].startswith("go to the")
     # frame 0 is the episode's start: the label is the expert's own first command, the image its first frame

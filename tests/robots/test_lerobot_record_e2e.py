@@ -52,7 +52,7 @@ def test_record_with_scripted_teleop_then_train(tmp_path):
     assert feats["observation.images.depth"]["shape"] == (SIZE, SIZE, 1)
     assert feats["observation.images.depth"]["info"]["is_depth_map"] is True
     assert feats["observation.state"]["names"] == list(STATE_NAMES)
-    assert feats["action"]["names"] == ["x.vel", "y.vel", "theta.vel", "action_id"]
+    assert feats["action"]["names"] == ["x.vel", "y.vel", "theta.vel", "action_id.pos"]
     assert ds.meta.total_episodes == 2 and ds.meta.robot_type == "mobilevla_sim"
     assert 2 * 8 <= ds.num_frames <= 2 * EPISODE_S * FPS + 2, ds.num_frames  # slower on a loaded machine
     first = [ds[int(ds.meta.episodes["dataset_from_index"][e])] for e in range(2)]

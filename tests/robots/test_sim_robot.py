@@ -25,9 +25,9 @@ from lerobot_mobilevla.robots import (
     keys_to_action,
 )
 from lerobot_mobilevla.robots.instruction import scene_instruction
+from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES
 from lerobot_mobilevla.robots.teleop_keyboard import KEYS, RECORD_CONTROL_KEYS, keyboard_unavailable_reason
 
-ACTION_NAMES = ["x.vel", "y.vel", "theta.vel", "action_id"]
 MOVE, STOP = DEFAULT_ACTIONS.index("move"), DEFAULT_ACTIONS.index("stop")
 
 
@@ -54,7 +54,7 @@ def test_features_become_the_dataset_contract(tmp_path):
     assert obs["observation.images.depth"]["info"]["is_depth_map"] is True
     assert obs["observation.images.rgb"]["info"]["is_depth_map"] is False
     assert obs["observation.state"]["names"] == list(STATE_NAMES)
-    assert act["action"]["names"] == ACTION_NAMES and act["action"]["shape"] == (4,)
+    assert act["action"]["names"] == ["x.vel", "y.vel", "theta.vel", "action_id.pos"] and act["action"]["shape"] == (4,)
     assert not bot.is_connected and len(bot.cameras) == 1
 
 
@@ -68,8 +68,10 @@ def test_observation_and_real_steps_move_the_body(robot):
     obs = robot.get_observation()
     assert set(obs) == {*STATE_NAMES, "rgb", "depth"}
     assert obs["rgb"].shape == (32, 32, 3) and obs["rgb"].dtype == np.uint8
-    assert obs["depth"].shape == (32, 32, 1) and obs["depth"].dtype == np.float32
-    assert np.all(np.isfinite(obs["depth"])) and 0.0 < obs["depth"].min() and obs["depth"].max() <= 10.0
+    assert obs["depth"].shape == (32, 32, 1) and obs["depth"].dtype == np.uint16  # millimetres, as RealSense
+    assert 0 < obs["depth"].min() and obs["depth"].max() <= 10_000
+    world_depth_m = robot.world.last_observation["depth"]
+    assert np.abs(obs["depth"][..., 0] / 1000.0 - world_depth_m).max() <= 0.0006
     start = robot.world.pose.copy()
     for _ in range(10):
         sent = robot.send_action(command(vx=0.6))
@@ -92,13 +94,13 @@ def test_every_command_passes_safe_command(robot):
     assert np.all(np.isfinite(robot.world.pose)) and np.allclose(robot.world.pose, pose, atol=0.2)
 
 
-@pytest.mark.parametrize("bad", [{"action_id": 99.0}, {"action_id": "fast"}, {"x.vel": None}])
+@pytest.mark.parametrize("bad", [{"action_id.pos": 99.0}, {"action_id.pos": "fast"}, {"x.vel": None}])
 def test_unknown_or_malformed_values_become_stop(robot, bad):
     assert robot.send_action({**command(vx=0.5), **bad}) == command(action=STOP)
 
 
 def test_missing_action_key_names_the_expected_keys(robot):
-    with pytest.raises(KeyError, match=r"misses \['theta.vel', 'action_id'\].*expected keys"):
+    with pytest.raises(KeyError, match=r"misses \['theta.vel', 'action_id.pos'\].*expected keys"):
         robot.send_action({"x.vel": 0.1, "y.vel": 0.0})
 
 
@@ -142,7 +144,7 @@ def test_scripted_teleop_solves_go_to(robot):
         if robot.scene_ended:
             break
     assert robot.scene_ended and robot.last_info["is_success"] is True
-    assert action["action_id"] == STOP
+    assert action["action_id.pos"] == STOP
     teleop.disconnect()
 
 
