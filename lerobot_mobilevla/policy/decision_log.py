@@ -8,7 +8,8 @@ Every decision of `MobileVLAR1Policy` is published three ways:
 - one JSON line appended to `path` (`--policy.reasoning_log`) when set:
   `{"episode", "frame", "decision", "task", "text", "action", "command", "parsed_ok"}`, where `episode` counts
   the episodes of this process that made a decision (from 0; `policy.reset()` starts the next) and `frame` is
-  the control step in it, so that the lines of episode k sit beside the k-th episode a
+  the control step in it (null where the policy is asked for chunks without control steps, as by LeRobot's
+  async server; `decision` counts them), so that the lines of episode k sit beside the k-th episode a
   `lerobot-rollout --strategy.type=episodic` session records (point the path into the dataset's `meta/`).
 """
 
@@ -55,13 +56,13 @@ class DecisionLog:
 
     def publish(self, texts: Sequence[str], parsed: Sequence[cot.ParsedCommand], tasks: Sequence[str]) -> None:
         """Publish the decisions of one batch (text, parse and instruction of each sample)."""
-        frame = max(self.frame, 0)
+        frame = self.frame if self.frame >= 0 else None  # None: decisions without control steps (async server)
         records = []
         for i, (text, command, task) in enumerate(zip(texts, parsed, tasks, strict=True)):
             vector = [round(float(v), 4) for v in command.as_vector()]
             sample = f" sample {i}" if len(texts) > 1 else ""
             # INFO for one robot; DEBUG for batched evaluation (lerobot-eval's vector envs, GRPO rollouts)
-            logger.log(logging.INFO if len(texts) == 1 else logging.DEBUG, "mobilevla_r1 decision: episode %d frame %d%s -> %s %s: %s", self.episode, frame, sample,
+            logger.log(logging.INFO if len(texts) == 1 else logging.DEBUG, "mobilevla_r1 decision: episode %d frame %s%s -> %s %s: %s", self.episode, "-" if frame is None else frame, sample,
                         command.action, vector[:3], " ".join(text.split()))
             records.append({"episode": self.episode, "frame": frame, "decision": self.decisions, "sample": i,
                             "task": task, "text": text, "action": command.action, "command": vector,

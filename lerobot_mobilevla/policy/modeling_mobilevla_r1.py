@@ -391,11 +391,13 @@ class MobileVLAR1Policy(PreTrainedPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any], decoding: dict[str, Any] | None = None, **kwargs: Any) -> Tensor:
-        """One fresh decision per sample -> (B, 1, 4); `decoding` overrides the config's generation settings
-        (e.g. `{"do_sample": True, "temperature": 0.7}`)."""
+        """One fresh decision per sample, held: -> (B, T, 4), the command repeated for the T control steps it is
+        held (`n_action_steps`, or a primitive's duration; the batch's shortest), what LeRobot's async server sends
+        as one chunk. `decoding` overrides the config's generation settings (e.g. `{"do_sample": True}`)."""
         self.eval()
-        commands, _ = self._decide(batch, **(decoding or {}))
-        return commands.unsqueeze(1).to(batch[self.config.resolved_rgb_key].device)
+        commands, holds = self._decide(batch, **(decoding or {}))
+        steps = int(holds.min())
+        return commands.unsqueeze(1).expand(-1, steps, -1).contiguous().to(batch[self.config.resolved_rgb_key].device)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:

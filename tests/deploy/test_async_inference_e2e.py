@@ -1,0 +1,97 @@
+"""Async inference for real, on 127.0.0.1: LeRobot's own policy server started by our launcher
+(`python -m lerobot_mobilevla.deploy.policy_server`) serves the shipped checkpoint, and LeRobot's unchanged
+`robot_client` drives `--robot.type=mobilevla_sim` with it over gRPC. The robot receives whole commands
+(the action id included) and walks toward its goal; each chunk is one decision held for the checkpoint's
+`n_action_steps`."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cli_env import cli_env
+from lerobot_mobilevla.cot import DEFAULT_ACTIONS
+from lerobot_mobilevla.robots.instruction import scene_instruction
+from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES
+
+pytest.importorskip("grpc", reason="the [async] extra (grpcio) is not installed")
+REPO = Path(__file__).resolve().parents[2]
+CHECKPOINT = REPO / "checkpoints" / "tiny_scenes_stop_sft"
+HOLD = 5  # n_action_steps of the served copy: one decision a 0.5 s chunk at 10 Hz
+pytestmark = pytest.mark.e2e
+
+
+def held_checkpoint(tmp_path: Path, n_action_steps: int) -> Path:
+    """The shipped checkpoint with `n_action_steps` in its config (the server loads the saved config)."""
+    out = tmp_path / "checkpoint"
+    out.mkdir()
+    for item in CHECKPOINT.iterdir():
+        if item.name != "config.json":
+            (out / item.name).symlink_to(item)
+    config = json.loads((CHECKPOINT / "config.json").read_text())
+    (out / "config.json").write_text(json.dumps({**config, "n_action_steps": n_action_steps}))
+    return out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate, timeout_s: float, what: str, proc: subprocess.Popen) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return
+        assert proc.poll() is None, f"{what}: the process exited with {proc.returncode}"
+        time.sleep(0.5)
+    raise AssertionError(f"{what}: not within {timeout_s} s")
+
+
+def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
+    port, commands_log = free_port(), tmp_path / "commands.jsonl"
+    env = cli_env(tmp_path)
+    server_log, client_log = (tmp_path / "server.log").open("w+"), (tmp_path / "client.log").open("w+")
+    server = subprocess.Popen([sys.executable, "-m", "lerobot_mobilevla.deploy.policy_server", "--host=127.0.0.1",
+                               f"--port={port}", "--fps=10"], stdout=server_log, stderr=subprocess.STDOUT, env=env)
+    client = None
+    try:
+        wait_for(lambda: "PolicyServer started" in Path(server_log.name).read_text(), 240, "server start", server)
+        client = subprocess.Popen(
+            [sys.executable, "-m", "lerobot.async_inference.robot_client", f"--server_address=127.0.0.1:{port}",
+             "--robot.type=mobilevla_sim", "--robot.task=go_to", "--robot.seed=0", "--robot.image_size=64",
+             f"--robot.command_log={commands_log}", f"--robot.calibration_dir={tmp_path / 'calib'}",
+             f"--task={scene_instruction('go_to', 0)}", "--policy_type=mobilevla_r1",
+             f"--pretrained_name_or_path={held_checkpoint(tmp_path, HOLD)}", "--policy_device=cpu",
+             f"--actions_per_chunk={HOLD}", "--chunk_size_threshold=0.5", "--fps=10"],
+            stdout=client_log, stderr=subprocess.STDOUT, env=env)
+        wait_for(lambda: commands_log.is_file() and len(commands_log.read_text().splitlines()) >= 3 * HOLD, 240,
+                 "15 commands at the robot", client)
+    finally:
+        for proc in (client, server):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)  # the client's Ctrl-C: it stops and disconnects the robot
+        for proc in (client, server):
+            if proc is not None:
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+    server_text = Path(server_log.name).read_text()
+    assert "Policy type: mobilevla_r1" in server_text
+    assert f"action shape: torch.Size([1, {HOLD}, 4])" in server_text  # one decision, held for the chunk
+    assert "mobilevla_r1 decision: episode 0 frame - -> " in server_text  # the reasoning, logged by the server
+    received = [json.loads(line) for line in commands_log.read_text().splitlines()]
+    for line in received:
+        assert list(line["received"]) == list(ACTION_NAMES)
+        assert line["received"]["action_id.pos"] in range(len(DEFAULT_ACTIONS))
+    assert received[-1]["goal_distance_m"] < received[0]["goal_distance_m"] - 0.2, (received[0], received[-1])
+    assert "Client stopped" in Path(client_log.name).read_text()
