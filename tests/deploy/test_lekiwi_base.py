@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import math
+from pathlib import Path
 
 import pytest
 
@@ -15,6 +16,8 @@ from lerobot_mobilevla.robots.sim_robot import vector_to_action
 
 pytest.importorskip("zmq", reason="the [lekiwi] extra (pyzmq) is not installed")
 from lekiwi_standin import StandInLeKiwiHost  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def command(vx, vy, wz, label):
@@ -59,3 +62,50 @@ def test_commands_reach_lekiwi_base_converted_limited_and_stopped(tmp_path, capl
         assert got == pytest.approx(expected, abs=1e-6)
     assert "LeKiwi has no 'hello': its base stops for it" in caplog.messages
     assert "LeKiwi has no crawl posture: 'crawl' drives its velocities as 'move'" in caplog.messages
+
+
+def rgb_only_checkpoint(path):
+    """An untrained tiny RGB-only mobilevla_r1 (what LeKiwi's cameras can feed), saved with its processors."""
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_mobilevla.policy import MobileVLAR1Config
+    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
+    from lerobot_mobilevla.policy.processor_mobilevla_r1 import make_mobilevla_r1_pre_post_processors
+
+    config = MobileVLAR1Config(input_features={"observation.images.rgb": PolicyFeature(FeatureType.VISUAL, (3, 48, 64))},
+                               output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))}, max_new_tokens=4,
+                               device="cpu")
+    policy = MobileVLAR1Policy(config)
+    policy.save_pretrained(path)
+    for pipeline in make_mobilevla_r1_pre_post_processors(config):
+        pipeline.save_pretrained(path)
+    return path
+
+
+def drive_args(host, checkpoint, duration):
+    return ["lekiwi_drive", "--robot.type=lekiwi_client", "--robot.remote_ip=127.0.0.1",
+            f"--robot.port_zmq_cmd={host.port_cmd}", f"--robot.port_zmq_observations={host.port_observations}",
+            '--robot.cameras={"front": {"type": "opencv", "index_or_path": 0, "width": 64, "height": 48, "fps": 30}}',
+            f"--policy.path={checkpoint}", "--task=go to the red chair", "--fps=10", f"--duration={duration}",
+            '--rename_map={"observation.images.front": "observation.images.rgb"}']
+
+
+def test_lekiwi_drive_runs_an_rgb_only_policy_and_refuses_a_depth_one_before_moving(tmp_path, monkeypatch, caplog):
+    from lerobot_mobilevla.deploy import lekiwi_drive
+
+    checkpoint = rgb_only_checkpoint(tmp_path / "rgb_only")
+    with StandInLeKiwiHost({"front": (48, 64)}) as host:
+        monkeypatch.setattr("sys.argv", drive_args(host, checkpoint, 1.0))
+        with caplog.at_level(logging.INFO):
+            lekiwi_drive.main()
+        received = host.wait_for(1)
+    assert received and all(set(r) == {"x.vel", "y.vel", "theta.vel"} for r in received)
+    assert received[-1] == {"x.vel": 0.0, "y.vel": 0.0, "theta.vel": 0.0}  # the base is stopped at the end
+    assert any(m.startswith("mobilevla_r1 decision: episode 0 frame 0 -> ") for m in caplog.messages)
+
+    depth_checkpoint = REPO / "checkpoints" / "tiny_scenes_stop_sft"
+    with StandInLeKiwiHost({"front": (48, 64)}) as host:
+        monkeypatch.setattr("sys.argv", drive_args(host, depth_checkpoint, 1.0))
+        with pytest.raises(KeyError, match=r"no 'observation.images.depth', a camera this checkpoint needs"):
+            lekiwi_drive.main()
+        assert host.wait_for(1, timeout_s=0.5) == []  # nothing reached the robot
