@@ -15,7 +15,6 @@ Usage: ``OMP_NUM_THREADS=1 python benchmarks/bench_async.py [--decisions 10 --se
 
 from __future__ import annotations
 
-import json
 import re
 import signal
 import socket
@@ -29,21 +28,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lerobot_mobilevla.cli import docstring_parser
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "deploy"))
 
-REPO = Path(__file__).resolve().parents[1]
-CHECKPOINT = REPO / "checkpoints" / "tiny_scenes_stop_sft"
+from deploy_helpers import CHECKPOINT, held_checkpoint  # noqa: E402
 
-
-def held_checkpoint(tmp: Path, hold: int) -> Path:
-    out = tmp / "checkpoint"
-    out.mkdir()
-    for item in CHECKPOINT.iterdir():
-        if item.name != "config.json":
-            (out / item.name).symlink_to(item)
-    config = json.loads((CHECKPOINT / "config.json").read_text())
-    (out / "config.json").write_text(json.dumps({**config, "n_action_steps": hold}))
-    return out
+from lerobot_mobilevla.cli import docstring_parser  # noqa: E402
 
 
 def direct(decisions: int, tmp: Path) -> float:

@@ -17,27 +17,14 @@ from pathlib import Path
 import pytest
 
 from cli_env import cli_env
+from deploy_helpers import held_checkpoint
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 from lerobot_mobilevla.robots.instruction import scene_instruction
 from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES
 
 pytest.importorskip("grpc", reason="the [async] extra (grpcio) is not installed")
-REPO = Path(__file__).resolve().parents[2]
-CHECKPOINT = REPO / "checkpoints" / "tiny_scenes_stop_sft"
 HOLD = 5  # n_action_steps of the served copy: one decision a 0.5 s chunk at 10 Hz
 pytestmark = pytest.mark.e2e
-
-
-def held_checkpoint(tmp_path: Path, n_action_steps: int) -> Path:
-    """The shipped checkpoint with `n_action_steps` in its config (the server loads the saved config)."""
-    out = tmp_path / "checkpoint"
-    out.mkdir()
-    for item in CHECKPOINT.iterdir():
-        if item.name != "config.json":
-            (out / item.name).symlink_to(item)
-    config = json.loads((CHECKPOINT / "config.json").read_text())
-    (out / "config.json").write_text(json.dumps({**config, "n_action_steps": n_action_steps}))
-    return out
 
 
 def free_port() -> int:
