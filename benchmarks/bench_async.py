@@ -15,6 +15,7 @@ Usage: ``OMP_NUM_THREADS=1 python benchmarks/bench_async.py [--decisions 10 --se
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import socket
@@ -68,6 +69,7 @@ def direct(decisions: int, tmp: Path) -> float:
 
 
 def served(seconds: float, hold: int, fps: int, tmp: Path) -> dict:
+    os.chdir(tmp)  # LeRobot's async loggers write ./logs/ (the client's on import)
     from lerobot.async_inference.configs import RobotClientConfig
     from lerobot.async_inference.robot_client import RobotClient
 

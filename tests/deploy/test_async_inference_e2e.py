@@ -48,7 +48,8 @@ def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
     env = cli_env(tmp_path)
     server_log, client_log = (tmp_path / "server.log").open("w+"), (tmp_path / "client.log").open("w+")
     server = subprocess.Popen([sys.executable, "-m", "lerobot_mobilevla.deploy.policy_server", "--host=127.0.0.1",
-                               f"--port={port}", "--fps=10"], stdout=server_log, stderr=subprocess.STDOUT, env=env)
+                               f"--port={port}", "--fps=10"], stdout=server_log, stderr=subprocess.STDOUT, env=env,
+                              cwd=tmp_path)  # LeRobot's async logger writes ./logs/
     client = None
     try:
         wait_for(lambda: "PolicyServer started" in Path(server_log.name).read_text(), 240, "server start", server)
@@ -59,7 +60,7 @@ def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
              f"--task={scene_instruction('go_to', 0)}", "--policy_type=mobilevla_r1",
              f"--pretrained_name_or_path={held_checkpoint(tmp_path, HOLD)}", "--policy_device=cpu",
              f"--actions_per_chunk={HOLD}", "--chunk_size_threshold=0.5", "--fps=10"],
-            stdout=client_log, stderr=subprocess.STDOUT, env=env)
+            stdout=client_log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path)
         wait_for(lambda: commands_log.is_file() and len(commands_log.read_text().splitlines()) >= 3 * HOLD, 240,
                  "15 commands at the robot", client)
     finally:
