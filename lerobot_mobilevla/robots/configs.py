@@ -3,6 +3,7 @@
 - `--robot.type=mobilevla_sim`: the MuJoCo quadruped of `lerobot_mobilevla.envs` as a LeRobot `Robot`.
 - `--teleop.type=mobilevla_keyboard`: drive it from the keyboard (pynput, needs an X11 display).
 - `--teleop.type=mobilevla_scripted`: the privileged scripted expert drives it (headless tests, demos).
+- `--robot.type=unitree_go2`: a real Unitree Go2 in sport mode over DDS (`unitree_go2.py`).
 
 The action of all three is LeKiwi's base keys plus the discrete action: `x.vel` (m/s, forward),
 `y.vel` (m/s, left), `theta.vel` (**rad/s**, counter-clockwise; LeKiwi uses deg/s) and `action_id`
@@ -11,8 +12,9 @@ The action of all three is LeKiwi's base keys plus the discrete action: `x.vel` 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from lerobot.cameras import CameraConfig
 from lerobot.robots.config import RobotConfig
 from lerobot.teleoperators.config import TeleoperatorConfig
 
@@ -119,3 +121,65 @@ class MobileVLAScriptedTeleopConfig(TeleoperatorConfig):
 
     # The --robot.id of the sim robot to drive; None: the only connected mobilevla_sim robot.
     robot_id: str | None = None
+
+
+#: Our discrete actions that the Go2's sport mode plays as a one-shot gesture, and the SportClient
+#: method each one calls (api ids: Hello 1016, Stretch 1017, FrontJump 1031, Dance1 1022).
+GO2_GESTURE_APIS = {"hello": "Hello", "stretch": "Stretch", "jump": "FrontJump", "dance": "Dance1"}
+GO2_CRAWL_MODES = ("refuse", "walk")
+
+
+@RobotConfig.register_subclass("unitree_go2")
+@dataclass(kw_only=True)
+class UnitreeGo2Config(RobotConfig):
+    """A real Unitree Go2 in sport mode over DDS (Unitree's SDK, `pip install '.[go2]'`).
+
+    Observations: `STATE_NAMES` from `rt/sportmodestate` (-> `observation.state`; `carrying` is always
+    0, the Go2 has no sensor for it) and one image per camera of `cameras` under the camera's name; a
+    camera with `use_depth` (a RealSense) also gives `depth` (H, W, 1) float32 metres. Name the colour
+    camera `rgb` to match the policy's `observation.images.rgb`. Actions: as `mobilevla_sim`.
+    """
+
+    # DDS domain (the Go2 uses 0) and the network interface wired to the robot (e.g. "eth0"; "lo" for
+    # the stand-in; None: Cyclone DDS picks one).
+    domain_id: int = 0
+    network_interface: str | None = None
+    # Seconds the SDK waits for an answer (connect fails with SDK code 3102/3104 after it).
+    timeout_s: float = 1.0
+    # Rate (Hz) at which the latest move command is re-sent to the robot as sport `Move`.
+    control_hz: float = 20.0
+    # No fresh send_action for this many seconds -> StopMove (the robot stops walking, keeps standing).
+    watchdog_s: float = 0.5
+    # Velocity limits applied before sending (|vx|, |vy| m/s, |wz| rad/s); at most cot.DEFAULT_LIMITS.
+    max_vx: float = 0.5
+    max_vy: float = 0.3
+    max_wz: float = 0.8
+    # Gestures played on the robot (the others become StopMove); `jump` (FrontJump) only on purpose.
+    allowed_gestures: list[str] = field(default_factory=lambda: ["hello", "stretch", "dance"])
+    # `crawl`: the sport API has no lowered gait, so "refuse" (StopMove, logged) or "walk" (normal height).
+    crawl: str = "refuse"
+    # Log the sport calls instead of sending them (no DDS, no robot; state reads zeros).
+    dry_run: bool = False
+    cameras: dict[str, CameraConfig] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        from lerobot_mobilevla.cot import DEFAULT_LIMITS
+
+        if not 0 <= self.domain_id <= 232:
+            raise ValueError(f"--robot.domain_id={self.domain_id} must be within 0..232 (DDS domains)")
+        for name, value in (("timeout_s", self.timeout_s), ("control_hz", self.control_hz), ("watchdog_s", self.watchdog_s)):
+            if not value > 0:
+                raise ValueError(f"--robot.{name}={value} must be positive")
+        for name, value, limit in (("max_vx", self.max_vx, DEFAULT_LIMITS.vx), ("max_vy", self.max_vy, DEFAULT_LIMITS.vy),
+                                   ("max_wz", self.max_wz, DEFAULT_LIMITS.wz)):
+            if not 0.0 <= value <= limit:
+                raise ValueError(f"--robot.{name}={value} must be within [0, {limit}] (cot.DEFAULT_LIMITS)")
+        unknown = sorted(set(self.allowed_gestures) - set(GO2_GESTURE_APIS))
+        if unknown:
+            raise ValueError(f"--robot.allowed_gestures has {unknown}; valid: {sorted(GO2_GESTURE_APIS)}")
+        if self.crawl not in GO2_CRAWL_MODES:
+            raise ValueError(f"--robot.crawl={self.crawl!r} is not one of {GO2_CRAWL_MODES}")
+        depth = [n for n, c in self.cameras.items() if getattr(c, "use_depth", False)]
+        if len(depth) > 1:
+            raise ValueError(f"--robot.cameras: at most one camera may set use_depth (it gives `depth`); got {depth}")

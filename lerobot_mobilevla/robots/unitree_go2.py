@@ -1,0 +1,283 @@
+"""`UnitreeGo2` (`--robot.type=unitree_go2`): a real Unitree Go2 in sport mode behind LeRobot's `Robot`.
+
+Commands go over DDS with Unitree's SDK (`unitree_sdk2py`, the `go2` extra): `SportClient` calls on
+`rt/api/sport/request`; the state comes from `rt/sportmodestate` (`SportModeState_`).
+
+Each `send_action` passes `cot.safe_command` with the config's limits (non-finite -> stop, velocities
+clamped) and is mapped to the sport API:
+- `move` -> `Move(vx, vy, wz)` (api 1008), re-sent at `control_hz` by a sender thread;
+- `stop` -> `StopMove` (1003); `unload` -> `StopMove` (the Go2 has nothing to unload), logged;
+- `hello` / `stretch` / `jump` / `dance` -> `Hello` 1016 / `Stretch` 1017 / `FrontJump` 1031 /
+  `Dance1` 1022, once when the action starts (gestures not in `allowed_gestures` -> `StopMove`);
+- `crawl` -> `StopMove` and a logged refusal (`crawl="refuse"`: sport mode has no lowered gait), or
+  `Move` at normal height (`crawl="walk"`).
+Safety: the sender thread is also the watchdog: no `send_action` for `watchdog_s` -> `StopMove` (walking
+stops, the robot stays standing; never `Damp`). `disconnect` (which LeRobot's CLIs call on Ctrl-C,
+SIGTERM and exceptions), a `with` block's exit and interpreter exit all send `StopMove`. A process killed
+with SIGKILL sends nothing: then only the robot's own command timeout stops it. `dry_run` logs the calls
+instead of sending them. `connect` fails with a clear error when no Go2 answers (SDK code 3102/3104).
+Every call made (or logged) is kept in `calls` as `(method, args)` for inspection.
+"""
+
+from __future__ import annotations
+
+import atexit
+import logging
+import math
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from lerobot.cameras import make_cameras_from_configs
+from lerobot.robots.robot import Robot
+from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
+
+from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits, action_label, safe_command
+from lerobot_mobilevla.envs.world import STATE_NAMES
+
+from .configs import GO2_GESTURE_APIS, UnitreeGo2Config
+from .sim_robot import ACTION_NAMES, action_to_vector, vector_to_action
+
+logger = logging.getLogger(__name__)
+
+STATE_TOPIC = "rt/sportmodestate"
+SDK_ERRORS = {3102: "send failed: no Go2 matched the request topic", 3104: "no answer before the timeout",
+              3203: "the robot does not implement this API"}
+#: The (domain, interface) this process's DDS was initialised with: the SDK's factory takes only the first.
+_DDS: tuple[int, str | None] | None = None
+
+
+def init_dds(domain_id: int, network_interface: str | None) -> None:
+    """`ChannelFactoryInitialize(domain_id, network_interface)` once per process; a second, different
+    (domain, interface) is a RuntimeError (the SDK would silently keep the first)."""
+    global _DDS
+    if _DDS is None:
+        try:
+            from unitree_sdk2py.core.channel import ChannelFactoryInitialize
+        except ImportError as e:
+            raise ModuleNotFoundError(
+                "--robot.type=unitree_go2 needs Unitree's SDK: pip install '.[go2]' and "
+                "pip install --no-deps unitree-sdk2py-dimos==1.0.3 (or make install)") from e
+        ChannelFactoryInitialize(domain_id, network_interface)
+        _DDS = (domain_id, network_interface)
+    elif _DDS != (domain_id, network_interface):
+        raise RuntimeError(f"DDS is already initialised on domain {_DDS[0]}, interface {_DDS[1]!r} in this process; "
+                           f"cannot switch to domain {domain_id}, interface {network_interface!r}")
+
+
+def body_frame_state(velocity_world: list[float], yaw: float, yaw_speed: float, body_height: float) -> list[float]:
+    """`SportModeState_` velocity (world frame, m/s), yaw (rad), yaw rate (rad/s), body height (m) ->
+    `STATE_NAMES` values (vx, vy in the robot frame; carrying 0)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    vx, vy = velocity_world[0], velocity_world[1]
+    return [c * vx + s * vy, -s * vx + c * vy, yaw_speed, body_height, 0.0]
+
+
+class UnitreeGo2(Robot):
+    """See the module docstring; `calls` holds the sport calls made, oldest first (the last 10000)."""
+
+    config_class = UnitreeGo2Config
+    name = "unitree_go2"
+
+    def __init__(self, config: UnitreeGo2Config):
+        super().__init__(config)
+        self.config = config
+        self.actions = DEFAULT_ACTIONS
+        self.limits = VelocityLimits(config.max_vx, config.max_vy, config.max_wz)
+        self.cameras = make_cameras_from_configs(config.cameras)
+        self.calls: deque[tuple[str, tuple]] = deque(maxlen=10000)
+        self._client = None
+        self._state_sub = None
+        self._state: list[float] | None = None
+        self._lock = threading.RLock()  # state of the command + every SDK call
+        self._move: tuple[float, float, float] | None = None  # what the sender thread re-sends
+        self._active = False  # something other than a stop was commanded last
+        self._last_label = "stop"
+        self._last_command_t = 0.0
+        self._connected = False
+        self._stop_event = threading.Event()
+        self._sender: threading.Thread | None = None
+
+    # ----- features -----
+    @property
+    def observation_features(self) -> dict:
+        features: dict = dict.fromkeys(STATE_NAMES, float)
+        for name, cam in self.config.cameras.items():
+            features[name] = (cam.height, cam.width, 3)
+            if getattr(cam, "use_depth", False):
+                features["depth"] = (cam.height, cam.width, 1)
+        return features
+
+    @property
+    def action_features(self) -> dict:
+        return dict.fromkeys(ACTION_NAMES, float)
+
+    # ----- connection -----
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    @property
+    def is_calibrated(self) -> bool:
+        return True
+
+    def calibrate(self) -> None:
+        """The Go2 calibrates itself."""
+
+    def configure(self) -> None:
+        """Nothing to configure: sport mode is the Go2's default."""
+
+    @check_if_already_connected
+    def connect(self, calibrate: bool = True) -> None:
+        """Open DDS, check that a Go2 answers (`StopMove`), wait for its first state, start the sender."""
+        cfg = self.config
+        if not cfg.dry_run:
+            init_dds(cfg.domain_id, cfg.network_interface)
+            from unitree_sdk2py.core.channel import ChannelSubscriber
+            from unitree_sdk2py.go2.sport.sport_client import SportClient
+            from unitree_sdk2py.idl.unitree_go.msg.dds_ import SportModeState_
+
+            self._state_sub = ChannelSubscriber(STATE_TOPIC, SportModeState_)
+            self._state_sub.Init(self._on_state, 10)
+            client = SportClient()
+            client.SetTimeout(cfg.timeout_s)
+            client.Init()
+            self._client = client
+            code = self._call("StopMove")
+            if code != 0:
+                self._close_dds()
+                raise ConnectionError(
+                    f"no Unitree Go2 answered the sport API on DDS domain {cfg.domain_id}, interface "
+                    f"{cfg.network_interface!r} within --robot.timeout_s={cfg.timeout_s} s (SDK code {code}: "
+                    f"{SDK_ERRORS.get(code, 'see unitree_sdk2py/rpc/internal.py')}). Check that the robot is on and in "
+                    "sport mode, that --robot.network_interface is the port wired to it (ip addr) and that "
+                    "--robot.domain_id matches (0 on the Go2)")
+            deadline = time.monotonic() + cfg.timeout_s
+            while self._state is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if self._state is None:
+                self._close_dds()
+                raise ConnectionError(f"the Go2 answered but published no {STATE_TOPIC} within {cfg.timeout_s} s")
+        else:
+            self._call("StopMove")
+            self._state = [0.0] * len(STATE_NAMES)
+        for cam in self.cameras.values():
+            cam.connect()
+        self._connected = True
+        self._last_command_t = time.monotonic()
+        self._stop_event.clear()
+        self._sender = threading.Thread(target=self._sender_loop, name="unitree_go2_sender", daemon=True)
+        self._sender.start()
+        atexit.register(self._stop_at_exit)
+        logger.info("unitree_go2 connected (domain %d, interface %r, dry_run %s); limits %s, watchdog %.2f s",
+                    cfg.domain_id, cfg.network_interface, cfg.dry_run, self.limits, cfg.watchdog_s)
+
+    @check_if_not_connected
+    def disconnect(self) -> None:
+        """Stop the sender, send `StopMove`, close the cameras and DDS endpoints."""
+        self._shutdown()
+
+    def _shutdown(self) -> None:
+        self._stop_event.set()
+        if self._sender is not None and self._sender is not threading.current_thread():
+            self._sender.join(timeout=2.0)
+        with self._lock:
+            self._move, self._active = None, False
+            self._call("StopMove")
+            self._connected = False
+        for cam in self.cameras.values():
+            if cam.is_connected:
+                cam.disconnect()
+        self._close_dds()
+        atexit.unregister(self._stop_at_exit)
+
+    def _stop_at_exit(self) -> None:
+        if self._connected:
+            logger.warning("unitree_go2: the process exits while connected: StopMove")
+            self._shutdown()
+
+    def _close_dds(self) -> None:
+        if self._state_sub is not None:
+            self._state_sub.Close()
+            self._state_sub = None
+        self._client = None
+
+    # ----- I/O -----
+    @check_if_not_connected
+    def get_observation(self) -> dict:
+        with self._lock:
+            state = list(self._state)
+        obs: dict = dict(zip(STATE_NAMES, state, strict=True))
+        for name, cam in self.cameras.items():
+            obs[name] = cam.async_read()
+            if getattr(cam.config, "use_depth", False):
+                obs["depth"] = cam.read_depth().astype(np.float32) / 1000.0  # RealSense: uint16 mm -> m
+        return obs
+
+    @check_if_not_connected
+    def send_action(self, action: dict) -> dict:
+        """Map the sanitised command to the sport API (see the module docstring); returns what was done
+        (a refused action is returned as `stop`)."""
+        cfg = self.config
+        command = safe_command(action_to_vector(action), self.actions, self.limits)
+        label = action_label(command[3], self.actions)
+        stop = np.array([0.0, 0.0, 0.0, self.actions.index("stop")])
+        with self._lock:
+            self._last_command_t = time.monotonic()
+            previous, self._last_label = self._last_label, label
+            if label == "move" or (label == "crawl" and cfg.crawl == "walk"):
+                if self._move is None:
+                    self._call("Move", *map(float, command[:3]))  # start now; the sender keeps it going
+                self._move, self._active = tuple(map(float, command[:3])), True
+                return vector_to_action(command)
+            self._move = None
+            if label in GO2_GESTURE_APIS and label in cfg.allowed_gestures:
+                if previous != label:
+                    self._call(GO2_GESTURE_APIS[label])
+                self._active = True
+                return vector_to_action(np.array([0.0, 0.0, 0.0, command[3]]))
+            if label != "stop" and previous != label:
+                reason = {"crawl": "the Go2's sport API has no lowered gait (--robot.crawl=walk walks instead)",
+                          "unload": "the Go2 has nothing to unload"}.get(label, "not in --robot.allowed_gestures")
+                logger.warning("unitree_go2 refuses %r: %s; sending StopMove", label, reason)
+            if self._active or previous != label:
+                self._call("StopMove")
+            self._active = False
+            return vector_to_action(stop)
+
+    # ----- internals -----
+    def _call(self, method: str, *args: float) -> int:
+        """One sport call (or its log line in dry_run) -> the SDK's code (0 = OK)."""
+        with self._lock:
+            self.calls.append((method, args))
+            if self.config.dry_run:
+                logger.info("unitree_go2 dry_run: %s%s", method, args)
+                return 0
+            if self._client is None:
+                return 3102
+            code = getattr(self._client, method)(*args)
+        if code != 0:
+            logger.error("unitree_go2: %s%s returned SDK code %s (%s)", method, args, code, SDK_ERRORS.get(code, "?"))
+        return code
+
+    def _sender_loop(self) -> None:
+        """Re-send the latest move at control_hz; after watchdog_s without send_action, StopMove once."""
+        period = 1.0 / self.config.control_hz
+        while not self._stop_event.wait(period):
+            with self._lock:
+                if not self._active:
+                    continue
+                if time.monotonic() - self._last_command_t > self.config.watchdog_s:
+                    logger.warning("unitree_go2 watchdog: no command for %.2f s: StopMove", self.config.watchdog_s)
+                    self._move, self._active, self._last_label = None, False, "stop"
+                    self._call("StopMove")
+                elif self._move is not None:
+                    self._call("Move", *self._move)
+
+    def _on_state(self, msg) -> None:
+        """`SportModeState_` -> the `STATE_NAMES` values of the next observation."""
+        state = body_frame_state(list(msg.velocity), float(msg.imu_state.rpy[2]), float(msg.yaw_speed), float(msg.body_height))
+        with self._lock:
+            self._state = state

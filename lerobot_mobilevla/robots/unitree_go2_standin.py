@@ -1,0 +1,125 @@
+"""A stand-in Unitree Go2 for testing `--robot.type=unitree_go2` without the robot.
+
+It serves the sport API with the SDK's own `Server("sport")` (every api id of the SDK's Go2 sport client
+answers 0) and publishes `rt/sportmodestate` at `state_hz`: a kinematic body that walks at the last `Move`
+velocity (world-frame `velocity`, `position`, `imu_state.rpy`, `yaw_speed`) until a `StopMove` (or any other
+call) stops it. It keeps walking when `Move` stops arriving, like a robot with no timeout of its own, so
+a test shows that the client stops it. Every request is recorded as `{"t": time.time(), "api_id",
+"method", "parameter"}` (in `calls`, and as JSON lines in `log_path` when given).
+
+    python -m lerobot_mobilevla.robots.unitree_go2_standin --domain 1 --interface lo --log calls.jsonl
+
+Use a DDS domain other than 0 (the real robot's) on `lo`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import threading
+import time
+from pathlib import Path
+
+STANDING_BODY_HEIGHT_M = 0.32
+
+
+class StandInGo2:
+    """The sport server and state publisher of one process; `start()` then `stop()`."""
+
+    def __init__(self, domain_id: int, network_interface: str | None = "lo", state_hz: float = 50.0,
+                 log_path: str | Path | None = None):
+        if domain_id == 0:
+            raise ValueError("the stand-in Go2 refuses DDS domain 0 (the real robot's); use 1..232")
+        self.domain_id, self.network_interface, self.state_hz = domain_id, network_interface, state_hz
+        self.log_path = Path(log_path) if log_path else None
+        self.calls: list[dict] = []
+        self.velocity = (0.0, 0.0, 0.0)  # commanded vx, vy (robot frame, m/s), wz (rad/s)
+        self.pose = [0.0, 0.0, 0.0]  # x, y (m), yaw (rad), world frame
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> StandInGo2:
+        from unitree_sdk2py.core.channel import ChannelPublisher
+        from unitree_sdk2py.go2.sport import sport_api
+        from unitree_sdk2py.rpc.server import Server
+
+        from .unitree_go2 import STATE_TOPIC, init_dds
+
+        init_dds(self.domain_id, self.network_interface)
+        api_names = {v: k.removeprefix("SPORT_API_ID_") for k, v in vars(sport_api).items() if k.startswith("SPORT_API_ID_")}
+        server = Server(sport_api.SPORT_SERVICE_NAME)
+        server._SetApiVersion(sport_api.SPORT_API_VERSION)
+        for api_id, name in api_names.items():
+            server._RegistHandler(api_id, self._handler(api_id, name), False)
+        server.Start()
+        self._server = server
+        from unitree_sdk2py.idl.unitree_go.msg.dds_ import SportModeState_
+
+        self._publisher = ChannelPublisher(STATE_TOPIC, SportModeState_)
+        self._publisher.Init()
+        self._thread = threading.Thread(target=self._publish_loop, name="standin_go2_state", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    def calls_since(self, t: float) -> list[dict]:
+        with self._lock:
+            return [c for c in self.calls if c["t"] >= t]
+
+    def _handler(self, api_id: int, name: str):
+        def handle(parameter: str) -> tuple[int, str]:
+            record = {"t": time.time(), "api_id": api_id, "method": name, "parameter": json.loads(parameter or "{}")}
+            with self._lock:
+                self.calls.append(record)
+                p = record["parameter"]
+                self.velocity = (float(p["x"]), float(p["y"]), float(p["z"])) if name == "MOVE" else (0.0, 0.0, 0.0)
+                if self.log_path is not None:
+                    with self.log_path.open("a") as f:
+                        f.write(json.dumps(record) + "\n")
+            return 0, ""
+        return handle
+
+    def _publish_loop(self) -> None:
+        from unitree_sdk2py.idl.default import unitree_go_msg_dds__SportModeState_
+
+        dt = 1.0 / self.state_hz
+        msg = unitree_go_msg_dds__SportModeState_()
+        while not self._stop.wait(dt):
+            with self._lock:
+                vx, vy, wz = self.velocity
+                x, y, yaw = self.pose
+                c, s = math.cos(yaw), math.sin(yaw)
+                world_v = (c * vx - s * vy, s * vx + c * vy)
+                self.pose = [x + world_v[0] * dt, y + world_v[1] * dt, yaw + wz * dt]
+            msg.position = [self.pose[0], self.pose[1], 0.0]
+            msg.velocity = [world_v[0], world_v[1], 0.0]
+            msg.yaw_speed = wz
+            msg.imu_state.rpy = [0.0, 0.0, self.pose[2]]
+            msg.body_height = STANDING_BODY_HEIGHT_M
+            self._publisher.Write(msg, 0.5)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--domain", type=int, default=1, help="DDS domain (not 0, the real robot's)")
+    parser.add_argument("--interface", default="lo", help="network interface (default lo)")
+    parser.add_argument("--state-hz", type=float, default=50.0, help="rt/sportmodestate rate (Hz)")
+    parser.add_argument("--log", default=None, help="append every received request to this JSON-lines file")
+    args = parser.parse_args(argv)
+    standin = StandInGo2(args.domain, args.interface, args.state_hz, args.log).start()
+    print(f"stand-in Go2 ready on DDS domain {args.domain}, interface {args.interface!r}", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        standin.stop()
+
+
+if __name__ == "__main__":
+    main()
