@@ -108,18 +108,24 @@ def add_robot(spec: mujoco.MjSpec, body: BodyConfig, camera_fovy_deg: float, wit
     z_act = spec.add_actuator(name="az", target="z", trntype=mujoco.mjtTrn.mjTRN_JOINT)
     z_act.set_to_position(kp=4000.0, kv=400.0)
     if with_ball:
-        ball = spec.worldbody.add_body(name="ball", pos=[-0.2, 0, body.height + body.ball_radius + 0.005])
-        ball.add_freejoint(name="ball_free")
-        ball.add_geom(
-            name="ball_geom",
-            type=mujoco.mjtGeom.mjGEOM_SPHERE,
-            size=[body.ball_radius, 0, 0],
-            mass=body.ball_mass,
-            rgba=[0.95, 0.55, 0.1, 1],
-            contype=PROP_BITS,
-            conaffinity=PROP_BITS,
-            condim=3,
-            friction=[0.8, 0.01, 0.001],
-            solref=[0.01, 1.0],
-        )
-        spec.add_equality(name="carry", type=mujoco.mjtEq.mjEQ_WELD, name1="ball", name2="base", objtype=mujoco.mjtObj.mjOBJ_BODY)
+        add_ball(spec, body, "base", (-0.2, 0.0, body.height + body.ball_radius + 0.005))
+
+
+def add_ball(spec: mujoco.MjSpec, body: BodyConfig, carrier: str, centre: tuple[float, float, float]) -> None:
+    """Add the ball (free body "ball") at `centre` (m, the model's rest pose) welded to body `carrier`
+    (equality "carry", on while carried)."""
+    ball = spec.worldbody.add_body(name="ball", pos=list(centre))
+    ball.add_freejoint(name="ball_free")
+    ball.add_geom(
+        name="ball_geom",
+        type=mujoco.mjtGeom.mjGEOM_SPHERE,
+        size=[body.ball_radius, 0, 0],
+        mass=body.ball_mass,
+        rgba=[0.95, 0.55, 0.1, 1],
+        contype=PROP_BITS,
+        conaffinity=PROP_BITS,
+        condim=3,
+        friction=[0.8, 0.01, 0.001],
+        solref=[0.01, 1.0],
+    )
+    spec.add_equality(name="carry", type=mujoco.mjtEq.mjEQ_WELD, name1="ball", name2=carrier, objtype=mujoco.mjtObj.mjOBJ_BODY)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from .body import FLOOR_BITS, PROP_BITS, BodyConfig, add_robot
+from .body import FLOOR_BITS, PROP_BITS, BodyConfig, add_ball, add_robot
 from .planning import OccupancyGrid
 
 _SHAPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER, "sphere": mujoco.mjtGeom.mjGEOM_SPHERE}
@@ -62,8 +62,10 @@ class Layout:
         raise KeyError(f"no prop named {name!r}; props: {[p.name for p in self.props]}")
 
 
-def build_model(layout: Layout, body: BodyConfig, camera_fovy_deg: float, timestep: float) -> mujoco.MjModel:
-    """Compile the layout plus the robot into an `MjModel` (no shadows, no reflections)."""
+def build_model(layout: Layout, body: BodyConfig, camera_fovy_deg: float, timestep: float,
+                backend: str = "kinematic") -> mujoco.MjModel:
+    """Compile the layout plus the robot (`backend`: "kinematic" `body.add_robot`, or "go2" the legged Go2 of
+    `go2_legged`) into an `MjModel` (no shadows, no reflections)."""
     spec = mujoco.MjSpec()
     spec.option.timestep = timestep
     spec.option.gravity = [0, 0, -9.81]
@@ -109,7 +111,14 @@ def build_model(layout: Layout, body: BodyConfig, camera_fovy_deg: float, timest
             conaffinity=bits,
             group=0 if p.collide else 1,
         )
-    add_robot(spec, body, camera_fovy_deg, layout.with_ball)
+    if backend == "go2":
+        from .go2_legged import BALL_ABOVE_TRUNK, TRUNK, add_go2, go2_camera_pos
+
+        add_go2(spec, go2_camera_pos(body), camera_fovy_deg)
+        if layout.with_ball:  # the Go2's trunk rests at (0, 0, 0.445) in its MJCF
+            add_ball(spec, body, TRUNK, (-0.05, 0.0, 0.445 + BALL_ABOVE_TRUNK + body.ball_radius))
+    else:
+        add_robot(spec, body, camera_fovy_deg, layout.with_ball)
     model = spec.compile()
     model.vis.map.znear = 0.02 / model.stat.extent
     model.vis.map.zfar = 50.0 / model.stat.extent

@@ -111,8 +111,8 @@ def test_stepping_is_deterministic():
 def test_config_errors_are_clear():
     with pytest.raises(ValueError, match="backend"):
         WorldConfig(backend="isaac")
-    with pytest.raises((NotImplementedError, ModuleNotFoundError), match="go2"):
-        WorldConfig(backend="go2")
+    with pytest.raises(ValueError, match="fps=7 must divide"):
+        WorldConfig(backend="go2", fps=7)
     with pytest.raises(ValueError, match="fovy"):
         CameraSpec(fovy_deg=200)
     with pytest.raises(RuntimeError, match="load"):
