@@ -136,7 +136,7 @@ class UnitreeGo2Config(RobotConfig):
 
     Observations: `STATE_NAMES` from `rt/sportmodestate` (-> `observation.state`; `carrying` is always
     0, the Go2 has no sensor for it) and one image per camera of `cameras` under the camera's name; a
-    camera with `use_depth` (a RealSense) also gives `depth` (H, W, 1) float32 metres. Name the colour
+    camera with `use_depth` (a RealSense) also gives `depth` (H, W, 1) uint16 millimetres. Name the colour
     camera `rgb` to match the policy's `observation.images.rgb`. Actions: as `mobilevla_sim`.
     """
 

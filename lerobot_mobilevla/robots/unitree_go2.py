@@ -213,7 +213,7 @@ class UnitreeGo2(Robot):
         for name, cam in self.cameras.items():
             obs[name] = cam.async_read()
             if getattr(cam.config, "use_depth", False):
-                obs["depth"] = cam.read_depth().astype(np.float32) / 1000.0  # RealSense: uint16 mm -> m
+                obs["depth"] = cam.read_depth()  # (H, W, 1) uint16 mm, as the sim robot's depth
         return obs
 
     @check_if_not_connected

@@ -1,13 +1,15 @@
 """A stand-in Unitree Go2 for testing `--robot.type=unitree_go2` without the robot.
 
 It serves the sport API with the SDK's own `Server("sport")` (every api id of the SDK's Go2 sport client
-answers 0) and publishes `rt/sportmodestate` at `state_hz`: a kinematic body that walks at the last `Move`
-velocity (world-frame `velocity`, `position`, `imu_state.rpy`, `yaw_speed`) until a `StopMove` (or any other
-call) stops it. It keeps walking when `Move` stops arriving, like a robot with no timeout of its own, so
-a test shows that the client stops it. Every request is recorded as `{"t": time.time(), "api_id",
+answers 0) and publishes `rt/sportmodestate` at `state_hz` (world-frame `velocity`, `position`,
+`imu_state.rpy`, `yaw_speed`, `body_height`) of a body that walks at the last `Move` velocity until a
+`StopMove` (or any other call) stops it: a kinematic point, or with `legged` the MuJoCo legged Go2 of
+`envs/go2_legged.py` under its locomotion policy in real time (the sim-to-real check of the same code
+path: the state is what the simulated legs achieve). It keeps walking when `Move` stops arriving, like a
+robot with no timeout of its own, so a test shows that the client stops it. Every request is recorded as `{"t": time.time(), "api_id",
 "method", "parameter"}` (in `calls`, and as JSON lines in `log_path` when given).
 
-    python -m lerobot_mobilevla.robots.unitree_go2_standin --domain 1 --interface lo --log calls.jsonl
+    python -m lerobot_mobilevla.robots.unitree_go2_standin --domain 1 --interface lo --log calls.jsonl [--legged]
 
 Use a DDS domain other than 0 (the real robot's) on `lo`.
 """
@@ -28,16 +30,18 @@ class StandInGo2:
     """The sport server and state publisher of one process; `start()` then `stop()`."""
 
     def __init__(self, domain_id: int, network_interface: str | None = "lo", state_hz: float = 50.0,
-                 log_path: str | Path | None = None):
+                 log_path: str | Path | None = None, legged: bool = False):
         if domain_id == 0:
             raise ValueError("the stand-in Go2 refuses DDS domain 0 (the real robot's); use 1..232")
         self.domain_id, self.network_interface, self.state_hz = domain_id, network_interface, state_hz
         self.log_path = Path(log_path) if log_path else None
+        self.legged = legged
         self.calls: list[dict] = []
         self.velocity = (0.0, 0.0, 0.0)  # commanded vx, vy (robot frame, m/s), wz (rad/s)
         self.pose = [0.0, 0.0, 0.0]  # x, y (m), yaw (rad), world frame
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._published = threading.Event()
         self._thread: threading.Thread | None = None
 
     def start(self) -> StandInGo2:
@@ -59,8 +63,11 @@ class StandInGo2:
 
         self._publisher = ChannelPublisher(STATE_TOPIC, SportModeState_)
         self._publisher.Init()
-        self._thread = threading.Thread(target=self._publish_loop, name="standin_go2_state", daemon=True)
+        loop = self._legged_loop if self.legged else self._publish_loop
+        self._thread = threading.Thread(target=loop, name="standin_go2_state", daemon=True)
         self._thread.start()
+        if not self._published.wait(timeout=60.0):
+            raise RuntimeError("the stand-in Go2 published no state within 60 s")
         return self
 
     def stop(self) -> None:
@@ -85,11 +92,21 @@ class StandInGo2:
             return 0, ""
         return handle
 
-    def _publish_loop(self) -> None:
+    def _publish(self, world_v: tuple[float, float], wz: float, body_height: float) -> None:
         from unitree_sdk2py.idl.default import unitree_go_msg_dds__SportModeState_
 
-        dt = 1.0 / self.state_hz
         msg = unitree_go_msg_dds__SportModeState_()
+        msg.position = [self.pose[0], self.pose[1], 0.0]
+        msg.velocity = [world_v[0], world_v[1], 0.0]
+        msg.yaw_speed = wz
+        msg.imu_state.rpy = [0.0, 0.0, self.pose[2]]
+        msg.body_height = body_height
+        self._publisher.Write(msg, 0.5)
+        self._published.set()
+
+    def _publish_loop(self) -> None:
+        """The kinematic point: integrate the commanded velocity at state_hz."""
+        dt = 1.0 / self.state_hz
         while not self._stop.wait(dt):
             with self._lock:
                 vx, vy, wz = self.velocity
@@ -97,12 +114,33 @@ class StandInGo2:
                 c, s = math.cos(yaw), math.sin(yaw)
                 world_v = (c * vx - s * vy, s * vx + c * vy)
                 self.pose = [x + world_v[0] * dt, y + world_v[1] * dt, yaw + wz * dt]
-            msg.position = [self.pose[0], self.pose[1], 0.0]
-            msg.velocity = [world_v[0], world_v[1], 0.0]
-            msg.yaw_speed = wz
-            msg.imu_state.rpy = [0.0, 0.0, self.pose[2]]
-            msg.body_height = STANDING_BODY_HEIGHT_M
-            self._publisher.Write(msg, 0.5)
+            self._publish(world_v, wz, STANDING_BODY_HEIGHT_M)
+
+    def _legged_loop(self) -> None:
+        """The MuJoCo legged Go2 on an empty floor, one policy tick per 0.02 s of wall time; state each tick."""
+        import mujoco
+
+        from lerobot_mobilevla.envs.body import BodyConfig
+        from lerobot_mobilevla.envs.go2_legged import PHYSICS_DT, POLICY_DT, LeggedGo2
+        from lerobot_mobilevla.envs.scene import Layout, build_model
+
+        model = build_model(Layout((-50, 50, -50, 50)), BodyConfig(), 90.0, PHYSICS_DT, backend="go2")
+        data = mujoco.MjData(model)
+        legs = LeggedGo2(model)
+        legs.reset(data, 0.0, 0.0, 0.0)
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            with self._lock:
+                command = self.velocity
+            legs.tick(data, command)
+            mujoco.mj_forward(model, data)
+            v = data.qvel[legs.base_dof : legs.base_dof + 3]
+            with self._lock:
+                self.pose = [float(p) for p in legs.pose(data)]
+            self._publish((float(v[0]), float(v[1])), float(legs.velocity(data)[2]),
+                          STANDING_BODY_HEIGHT_M + legs.trunk_z_offset(data))
+            next_t += POLICY_DT
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -111,8 +149,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--interface", default="lo", help="network interface (default lo)")
     parser.add_argument("--state-hz", type=float, default=50.0, help="rt/sportmodestate rate (Hz)")
     parser.add_argument("--log", default=None, help="append every received request to this JSON-lines file")
+    parser.add_argument("--legged", action="store_true", help="walk the MuJoCo legged Go2 (needs the go2 extra)")
     args = parser.parse_args(argv)
-    standin = StandInGo2(args.domain, args.interface, args.state_hz, args.log).start()
+    standin = StandInGo2(args.domain, args.interface, args.state_hz, args.log, args.legged).start()
     print(f"stand-in Go2 ready on DDS domain {args.domain}, interface {args.interface!r}", flush=True)
     try:
         while True:

@@ -1,8 +1,9 @@
 """`--robot.type=unitree_go2` against our stand-in Go2 (the SDK's `Server("sport")` + an `rt/sportmodestate`
-publisher) over real DDS on `lo`, on a DDS domain of this test run. The stand-in runs in this process; the
-policy-like clients (`go2_client.py`) run in subprocesses, so every command crosses processes over DDS:
-the api ids and JSON of a command sequence, clamping, the watchdog, Ctrl-C mid-episode, no Go2 at all.
-Exceptions and dry_run are checked with an in-process client."""
+publisher of the MuJoCo legged Go2 walking in real time) over real DDS on `lo`, on a DDS domain of this test
+run. The stand-in runs in this process; the policy-like clients (`go2_client.py`) run in subprocesses, so
+every command crosses processes over DDS: the api ids and JSON of a command sequence, clamping, the
+watchdog, Ctrl-C mid-episode, no Go2 at all. The measured state of the simulated legs, exceptions and
+dry_run are checked with an in-process client."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from lerobot.robots.utils import make_robot_from_config
@@ -34,7 +36,7 @@ ID = DEFAULT_ACTIONS.index
 
 @pytest.fixture(scope="module")
 def standin():
-    go2 = StandInGo2(DOMAIN, "lo").start()
+    go2 = StandInGo2(DOMAIN, "lo", legged=True).start()
     yield go2
     go2.stop()
 
@@ -72,7 +74,7 @@ def collapsed(calls: list[dict]) -> list[tuple[int, dict]]:
 def test_command_sequence_limits_and_watchdog_over_dds(standin, parked_client):
     no_go2 = client("connect", domain=DOMAIN + 30)  # meanwhile: a domain with no Go2 on it
     proc = client("sequence")
-    out, err = proc.communicate(timeout=120)
+    out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err[-3000:]
     t = marks(out)
     calls = standin.calls_since(t["connected"] - 5.0)
@@ -94,7 +96,7 @@ def test_command_sequence_limits_and_watchdog_over_dds(standin, parked_client):
     assert after[stops[0]]["t"] < t["disconnect"] and all(c["api_id"] == STOP for c in after[stops[0]:])
     assert standin.velocity == (0.0, 0.0, 0.0)
 
-    out, err = no_go2.communicate(timeout=120)
+    out, err = no_go2.communicate(timeout=300)
     assert no_go2.returncode != 0
     assert "ConnectionError: no Unitree Go2 answered the sport API on DDS domain" in err
     assert "SDK code 3102" in err and "--robot.network_interface" in err
@@ -117,7 +119,7 @@ def test_ctrl_c_mid_episode_leaves_the_go2_stopped(standin, parked_client):
     assert standin.calls_since(after[-1]["t"] + 1e-6) == [] and standin.velocity == (0.0, 0.0, 0.0)
 
 
-def test_state_features_and_stop_on_exception_in_process(standin, tmp_path):
+def test_legged_state_features_and_stop_on_exception_in_process(standin, tmp_path):
     cfg = UnitreeGo2Config(domain_id=DOMAIN, network_interface="lo", timeout_s=0.5, calibration_dir=tmp_path)
     robot = make_robot_from_config(cfg)
     assert isinstance(robot, UnitreeGo2)
@@ -125,11 +127,16 @@ def test_state_features_and_stop_on_exception_in_process(standin, tmp_path):
     assert hw_to_dataset_features(robot.observation_features, "observation")["observation.state"]["names"] == list(STATE_NAMES)
     t0 = time.time()
     with pytest.raises(RuntimeError, match="policy crashed"), robot:
-        robot.send_action(vector_to_action([0.0, 0.0, 0.5, ID("move")]))
-        time.sleep(0.3)
-        obs = robot.get_observation()
+        measured = []
+        for k in range(30):  # 3 s at 10 Hz: the simulated legs reach the command
+            robot.send_action(vector_to_action([0.4, 0.0, 0.3, ID("move")]))
+            time.sleep(0.1)
+            if k >= 20:
+                obs = robot.get_observation()
+                measured.append([obs[n] for n in ("vx", "vy", "wz")])
         raise RuntimeError("policy crashed")
-    assert obs["wz"] == pytest.approx(0.5) and obs["body_height"] > 0.2 and obs["carrying"] == 0.0
+    assert np.mean(measured, axis=0) == pytest.approx([0.4, 0.0, 0.3], abs=0.15), measured
+    assert 0.2 < obs["body_height"] < 0.4 and obs["carrying"] == 0.0
     assert standin.calls_since(t0)[-1]["api_id"] == STOP and not robot.is_connected
 
 
