@@ -25,7 +25,6 @@ import time
 
 import numpy as np
 
-from lerobot.robots.robot import Robot
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
 from lerobot_mobilevla.cot import safe_command
@@ -35,6 +34,7 @@ from lerobot_mobilevla.envs.generate_dataset import ACTION_NAMES
 from lerobot_mobilevla.envs.gym_env import MobileVLAEnv
 from lerobot_mobilevla.envs.world import STATE_NAMES, MobileVLAWorld
 
+from .calibration_free import CalibrationFreeRobot
 from .configs import MobileVLASimRobotConfig
 
 logger = logging.getLogger(__name__)
@@ -79,7 +79,7 @@ def vector_to_action(vector: np.ndarray) -> dict[str, float]:
     return {k: float(v) for k, v in zip(ACTION_NAMES, vector, strict=True)}
 
 
-class MobileVLASimRobot(Robot):
+class MobileVLASimRobot(CalibrationFreeRobot):
     """See the module docstring. `episode`, `world`, `instruction`, `scene_index` and `last_info`
     (the env's final info: `is_success`, ...) describe the current scene."""
 
@@ -113,16 +113,6 @@ class MobileVLASimRobot(Robot):
     @property
     def is_connected(self) -> bool:
         return self.env is not None
-
-    @property
-    def is_calibrated(self) -> bool:
-        return True
-
-    def calibrate(self) -> None:
-        """Nothing to calibrate in simulation."""
-
-    def configure(self) -> None:
-        """Nothing to configure in simulation."""
 
     @check_if_already_connected
     def connect(self, calibrate: bool = True) -> None:

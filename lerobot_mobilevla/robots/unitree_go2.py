@@ -31,12 +31,12 @@ from collections import deque
 import numpy as np
 
 from lerobot.cameras import make_cameras_from_configs
-from lerobot.robots.robot import Robot
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits, action_label, safe_command
 from lerobot_mobilevla.envs.world import STATE_NAMES
 
+from .calibration_free import CalibrationFreeRobot
 from .configs import GO2_GESTURE_APIS, UnitreeGo2Config
 from .sim_robot import ACTION_NAMES, action_to_vector, vector_to_action
 
@@ -75,7 +75,7 @@ def body_frame_state(velocity_world: list[float], yaw: float, yaw_speed: float, 
     return [c * vx + s * vy, -s * vx + c * vy, yaw_speed, body_height, 0.0]
 
 
-class UnitreeGo2(Robot):
+class UnitreeGo2(CalibrationFreeRobot):
     """See the module docstring; `calls` holds the sport calls made, oldest first (the last 10000)."""
 
     config_class = UnitreeGo2Config
@@ -118,16 +118,6 @@ class UnitreeGo2(Robot):
     @property
     def is_connected(self) -> bool:
         return self._connected
-
-    @property
-    def is_calibrated(self) -> bool:
-        return True
-
-    def calibrate(self) -> None:
-        """The Go2 calibrates itself."""
-
-    def configure(self) -> None:
-        """Nothing to configure: sport mode is the Go2's default."""
 
     @check_if_already_connected
     def connect(self, calibrate: bool = True) -> None:
