@@ -32,6 +32,7 @@ DOMAIN = 100 + os.getpid() % 100  # this run's own domain: parallel runs on one 
 MOVE, STOP, HELLO = 1008, 1003, 1016
 WATCHDOG_S = 0.3  # go2_client.WATCHDOG_S
 ID = DEFAULT_ACTIONS.index
+pytestmark = pytest.mark.e2e  # subprocess clients (each pays the imports): started first in make test
 
 
 @pytest.fixture(scope="module")
