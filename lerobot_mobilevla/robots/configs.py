@@ -135,7 +135,8 @@ class UnitreeGo2Config(RobotConfig):
     """A real Unitree Go2 in sport mode over DDS (Unitree's SDK, `pip install '.[go2]'`).
 
     Observations: `STATE_NAMES` from `rt/sportmodestate` (-> `observation.state`; `carrying` is always
-    0, the Go2 has no sensor for it) and one image per camera of `cameras` under the camera's name; a
+    0, the Go2 has no sensor for it), `rgb` from the Go2's front camera with `front_camera`, and one image
+    per camera of `cameras` under the camera's name; a
     camera with `use_depth` (a RealSense) also gives `depth` (H, W, 1) uint16 millimetres. Name the colour
     camera `rgb` to match the policy's `observation.images.rgb`. Actions: as `mobilevla_sim`.
     """
@@ -161,6 +162,11 @@ class UnitreeGo2Config(RobotConfig):
     # Log the sport calls instead of sending them (no DDS, no robot; state reads zeros).
     dry_run: bool = False
     cameras: dict[str, CameraConfig] = field(default_factory=dict)
+    # The RGB-only fallback: the Go2's front camera through the SDK's video client as observation `rgb`
+    # (a JPEG per get_observation, resized to front_camera_width x front_camera_height pixels).
+    front_camera: bool = False
+    front_camera_width: int = 640
+    front_camera_height: int = 480
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -180,6 +186,11 @@ class UnitreeGo2Config(RobotConfig):
             raise ValueError(f"--robot.allowed_gestures has {unknown}; valid: {sorted(GO2_GESTURE_APIS)}")
         if self.crawl not in GO2_CRAWL_MODES:
             raise ValueError(f"--robot.crawl={self.crawl!r} is not one of {GO2_CRAWL_MODES}")
+        if self.front_camera and "rgb" in self.cameras:
+            raise ValueError("--robot.front_camera gives `rgb`; --robot.cameras has an `rgb` camera too: drop one")
+        if self.front_camera and not (16 <= self.front_camera_width <= 4096 and 16 <= self.front_camera_height <= 4096):
+            raise ValueError(f"--robot.front_camera_width/height={self.front_camera_width}x{self.front_camera_height} "
+                             "must be within 16..4096 pixels")
         depth = [n for n, c in self.cameras.items() if getattr(c, "use_depth", False)]
         if len(depth) > 1:
             raise ValueError(f"--robot.cameras: at most one camera may set use_depth (it gives `depth`); got {depth}")

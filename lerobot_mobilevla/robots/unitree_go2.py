@@ -16,6 +16,8 @@ stops, the robot stays standing; never `Damp`). `disconnect` (which LeRobot's CL
 SIGTERM and exceptions), a `with` block's exit and interpreter exit all send `StopMove`. A process killed
 with SIGKILL sends nothing: then only the robot's own command timeout stops it. `dry_run` logs the calls
 instead of sending them. `connect` fails with a clear error when no Go2 answers (SDK code 3102/3104).
+With `front_camera`, `rgb` is the Go2's front camera (`VideoClient.GetImageSample`, a JPEG, api 1001 of
+`videohub`), resized to the configured size; without it the images come from LeRobot camera configs.
 Every call made (or logged) is kept in `calls` as `(method, args)` for inspection.
 """
 
@@ -89,6 +91,7 @@ class UnitreeGo2(CalibrationFreeRobot):
         self.cameras = make_cameras_from_configs(config.cameras)
         self.calls: deque[tuple[str, tuple]] = deque(maxlen=10000)
         self._client = None
+        self._video = None
         self._state_sub = None
         self._state: list[float] | None = None
         self._lock = threading.RLock()  # state of the command + every SDK call
@@ -104,6 +107,8 @@ class UnitreeGo2(CalibrationFreeRobot):
     @property
     def observation_features(self) -> dict:
         features: dict = dict.fromkeys(STATE_NAMES, float)
+        if self.config.front_camera:
+            features["rgb"] = (self.config.front_camera_height, self.config.front_camera_width, 3)
         for name, cam in self.config.cameras.items():
             features[name] = (cam.height, cam.width, 3)
             if getattr(cam, "use_depth", False):
@@ -144,6 +149,18 @@ class UnitreeGo2(CalibrationFreeRobot):
                     f"{SDK_ERRORS.get(code, 'see unitree_sdk2py/rpc/internal.py')}). Check that the robot is on and in "
                     "sport mode, that --robot.network_interface is the port wired to it (ip addr) and that "
                     "--robot.domain_id matches (0 on the Go2)")
+            if cfg.front_camera:
+                from unitree_sdk2py.go2.video.video_client import VideoClient
+
+                video = VideoClient()
+                video.SetTimeout(cfg.timeout_s)
+                video.Init()
+                self._video = video
+                try:
+                    self._front_image()  # fails clearly now rather than at the first observation
+                except ConnectionError:
+                    self._close_dds()
+                    raise
             deadline = time.monotonic() + cfg.timeout_s
             while self._state is None and time.monotonic() < deadline:
                 time.sleep(0.01)
@@ -193,6 +210,25 @@ class UnitreeGo2(CalibrationFreeRobot):
             self._state_sub.Close()
             self._state_sub = None
         self._client = None
+        self._video = None
+
+    def _front_image(self) -> np.ndarray:
+        """The Go2's front camera: (H, W, 3) uint8 RGB at the configured size (black in dry_run)."""
+        import cv2
+
+        cfg = self.config
+        size = (cfg.front_camera_height, cfg.front_camera_width, 3)
+        if cfg.dry_run:
+            return np.zeros(size, dtype=np.uint8)
+        code, data = self._video.GetImageSample()
+        frame = cv2.imdecode(np.frombuffer(bytes(data), np.uint8), cv2.IMREAD_COLOR) if code == 0 and data else None
+        if frame is None:
+            raise ConnectionError(f"the Go2's front camera gave no image (videohub GetImageSample: SDK code {code}, "
+                                  f"{SDK_ERRORS.get(code, 'no JPEG')}); drop --robot.front_camera to use --robot.cameras")
+        frame = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+        if frame.shape != size:
+            frame = cv2.resize(frame, (cfg.front_camera_width, cfg.front_camera_height), interpolation=cv2.INTER_AREA)
+        return frame
 
     # ----- I/O -----
     @check_if_not_connected
@@ -200,6 +236,8 @@ class UnitreeGo2(CalibrationFreeRobot):
         with self._lock:
             state = list(self._state)
         obs: dict = dict(zip(STATE_NAMES, state, strict=True))
+        if self.config.front_camera:
+            obs["rgb"] = self._front_image()
         for name, cam in self.cameras.items():
             obs[name] = cam.async_read()
             if getattr(cam.config, "use_depth", False):

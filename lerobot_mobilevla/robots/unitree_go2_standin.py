@@ -5,7 +5,8 @@ answers 0) and publishes `rt/sportmodestate` at `state_hz` (world-frame `velocit
 `imu_state.rpy`, `yaw_speed`, `body_height`) of a body that walks at the last `Move` velocity until a
 `StopMove` (or any other call) stops it: a kinematic point, or with `legged` the MuJoCo legged Go2 of
 `envs/go2_legged.py` under its locomotion policy in real time (the sim-to-real check of the same code
-path: the state is what the simulated legs achieve). It keeps walking when `Move` stops arriving, like a
+path: the state is what the simulated legs achieve; its egocentric camera is also served as the Go2's front
+camera, `videohub` api 1001 `GetImageSample`, a JPEG of `image_size` pixels at 10 Hz). It keeps walking when `Move` stops arriving, like a
 robot with no timeout of its own, so a test shows that the client stops it. Every request is recorded as `{"t": time.time(), "api_id",
 "method", "parameter"}` (in `calls`, and as JSON lines in `log_path` when given).
 
@@ -30,12 +31,13 @@ class StandInGo2:
     """The sport server and state publisher of one process; `start()` then `stop()`."""
 
     def __init__(self, domain_id: int, network_interface: str | None = "lo", state_hz: float = 50.0,
-                 log_path: str | Path | None = None, legged: bool = False):
+                 log_path: str | Path | None = None, legged: bool = False, image_size: int = 64):
         if domain_id == 0:
             raise ValueError("the stand-in Go2 refuses DDS domain 0 (the real robot's); use 1..232")
         self.domain_id, self.network_interface, self.state_hz = domain_id, network_interface, state_hz
         self.log_path = Path(log_path) if log_path else None
-        self.legged = legged
+        self.legged, self.image_size = legged, image_size
+        self._jpeg: bytes | None = None  # the latest front-camera frame (legged)
         self.calls: list[dict] = []
         self.velocity = (0.0, 0.0, 0.0)  # commanded vx, vy (robot frame, m/s), wz (rad/s)
         self.pose = [0.0, 0.0, 0.0]  # x, y (m), yaw (rad), world frame
@@ -59,6 +61,15 @@ class StandInGo2:
             server._RegistHandler(api_id, self._handler(api_id, name), False)
         server.Start()
         self._server = server
+        if self.legged:
+            from unitree_sdk2py.go2.video import video_api
+
+            video = Server(video_api.VIDEO_SERVICE_NAME)
+            video._SetApiVersion(video_api.VIDEO_API_VERSION)
+            video._Server__apiBinarySet = set()  # the SDK's Server starts it as a dict, so binary handlers fail
+            video._RegistBinaryHandler(video_api.VIDEO_API_ID_GETIMAGESAMPLE, self._image_sample, False)
+            video.Start()
+            self._video_server = video
         from unitree_sdk2py.idl.unitree_go.msg.dds_ import SportModeState_
 
         self._publisher = ChannelPublisher(STATE_TOPIC, SportModeState_)
@@ -92,6 +103,12 @@ class StandInGo2:
             return 0, ""
         return handle
 
+    def _image_sample(self, _parameter: list) -> tuple[int, list]:
+        """`GetImageSample`: (0, the latest JPEG's bytes), or (1, nothing) before the first frame."""
+        with self._lock:
+            jpeg = self._jpeg
+        return (0, list(jpeg)) if jpeg is not None else (1, [])
+
     def _publish(self, world_v: tuple[float, float], wz: float, body_height: float) -> None:
         from unitree_sdk2py.idl.default import unitree_go_msg_dds__SportModeState_
 
@@ -120,7 +137,10 @@ class StandInGo2:
         """The MuJoCo legged Go2 on an empty floor, one policy tick per 0.02 s of wall time; state each tick."""
         import mujoco
 
+        import cv2
+
         from lerobot_mobilevla.envs.body import BodyConfig
+        from lerobot_mobilevla.envs.camera import CameraSpec, RGBDRenderer
         from lerobot_mobilevla.envs.go2_legged import PHYSICS_DT, POLICY_DT, LeggedGo2
         from lerobot_mobilevla.envs.scene import Layout, build_model
 
@@ -128,8 +148,15 @@ class StandInGo2:
         data = mujoco.MjData(model)
         legs = LeggedGo2(model)
         legs.reset(data, 0.0, 0.0, 0.0)
-        next_t = time.monotonic()
+        renderer = RGBDRenderer(CameraSpec(width=self.image_size, height=self.image_size, fovy_deg=90.0))
+        next_t, tick = time.monotonic(), 0
         while not self._stop.is_set():
+            if tick % 5 == 0:  # the front camera at 10 Hz
+                rgb, _ = renderer.render(model, data, "ego")
+                ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+                with self._lock:
+                    self._jpeg = jpeg.tobytes() if ok else None
+            tick += 1
             with self._lock:
                 command = self.velocity
             legs.tick(data, command)

@@ -120,10 +120,12 @@ def test_ctrl_c_mid_episode_leaves_the_go2_stopped(standin, parked_client):
     assert standin.calls_since(after[-1]["t"] + 1e-6) == [] and standin.velocity == (0.0, 0.0, 0.0)
 
 
-def test_legged_state_features_and_stop_on_exception_in_process(standin, tmp_path):
-    cfg = UnitreeGo2Config(domain_id=DOMAIN, network_interface="lo", timeout_s=0.5, calibration_dir=tmp_path)
+def test_legged_state_front_camera_and_stop_on_exception_in_process(standin, tmp_path):
+    cfg = UnitreeGo2Config(domain_id=DOMAIN, network_interface="lo", timeout_s=0.5, calibration_dir=tmp_path,
+                           front_camera=True, front_camera_width=64, front_camera_height=48)
     robot = make_robot_from_config(cfg)
     assert isinstance(robot, UnitreeGo2)
+    assert hw_to_dataset_features(robot.observation_features, "observation")["observation.images.rgb"]["shape"] == (48, 64, 3)
     assert hw_to_dataset_features(robot.action_features, "action")["action"]["names"] == list(ACTION_NAMES)
     assert hw_to_dataset_features(robot.observation_features, "observation")["observation.state"]["names"] == list(STATE_NAMES)
     t0 = time.time()
@@ -138,6 +140,8 @@ def test_legged_state_features_and_stop_on_exception_in_process(standin, tmp_pat
         raise RuntimeError("policy crashed")
     assert np.mean(measured, axis=0) == pytest.approx([0.4, 0.0, 0.3], abs=0.15), measured
     assert 0.2 < obs["body_height"] < 0.4 and obs["carrying"] == 0.0
+    # the front camera: the legged sim's egocentric render, JPEG over videohub (floor and sky differ)
+    assert obs["rgb"].shape == (48, 64, 3) and obs["rgb"].dtype == np.uint8 and obs["rgb"].std() > 5
     assert standin.calls_since(t0)[-1]["api_id"] == STOP and not robot.is_connected
 
 
