@@ -94,6 +94,7 @@ class UnitreeGo2(CalibrationFreeRobot):
         self._video = None
         self._state_sub = None
         self._state: list[float] | None = None
+        self._state_t = 0.0  # time.monotonic() of the last state
         self._lock = threading.RLock()  # state of the command + every SDK call
         self._move: tuple[float, float, float] | None = None  # what the sender thread re-sends
         self._active = False  # something other than a stop was commanded last
@@ -234,7 +235,9 @@ class UnitreeGo2(CalibrationFreeRobot):
     @check_if_not_connected
     def get_observation(self) -> dict:
         with self._lock:
-            state = list(self._state)
+            state, age_s = list(self._state), time.monotonic() - self._state_t
+        if not self.config.dry_run and age_s > 1.0:
+            logger.warning("unitree_go2: the last %s is %.1f s old (is the robot still there?)", STATE_TOPIC, age_s)
         obs: dict = dict(zip(STATE_NAMES, state, strict=True))
         if self.config.front_camera:
             obs["rgb"] = self._front_image()
@@ -294,18 +297,21 @@ class UnitreeGo2(CalibrationFreeRobot):
         """Re-send the latest move at control_hz; after watchdog_s without send_action, StopMove once."""
         period = 1.0 / self.config.control_hz
         while not self._stop_event.wait(period):
-            with self._lock:
-                if not self._active:
-                    continue
-                if time.monotonic() - self._last_command_t > self.config.watchdog_s:
-                    logger.warning("unitree_go2 watchdog: no command for %.2f s: StopMove", self.config.watchdog_s)
-                    self._move, self._active, self._last_label = None, False, "stop"
-                    self._call("StopMove")
-                elif self._move is not None:
-                    self._call("Move", *self._move)
+            try:
+                with self._lock:
+                    if not self._active:
+                        continue
+                    if time.monotonic() - self._last_command_t > self.config.watchdog_s:
+                        logger.warning("unitree_go2 watchdog: no command for %.2f s: StopMove", self.config.watchdog_s)
+                        self._move, self._active, self._last_label = None, False, "stop"
+                        self._call("StopMove")
+                    elif self._move is not None:
+                        self._call("Move", *self._move)
+            except Exception:  # the thread must outlive an SDK error: it is the watchdog
+                logger.exception("unitree_go2 sender: a sport call failed; the next period retries")
 
     def _on_state(self, msg) -> None:
         """`SportModeState_` -> the `STATE_NAMES` values of the next observation."""
         state = body_frame_state(list(msg.velocity), float(msg.imu_state.rpy[2]), float(msg.yaw_speed), float(msg.body_height))
         with self._lock:
-            self._state = state
+            self._state, self._state_t = state, time.monotonic()

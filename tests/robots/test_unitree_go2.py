@@ -107,8 +107,11 @@ def test_ctrl_c_mid_episode_leaves_the_go2_stopped(standin, parked_client):
     proc = parked_client
     proc.stdin.write("go\n")
     proc.stdin.flush()
-    line = proc.stdout.readline()  # {"mark": "connected"}
-    assert line.startswith('{"mark": "connected"'), proc.stderr.read()[-3000:]
+    line = ""
+    while not line.startswith('{"mark": "connected"'):  # other stdout lines: the SDK's prints
+        line = proc.stdout.readline()
+        if not line:  # the client ended before connecting
+            assert False, proc.communicate(timeout=30)[1][-3000:]
     time.sleep(0.5)
     assert standin.velocity == pytest.approx((0.4, 0.0, 0.0))
     t_kill = time.time()
