@@ -14,13 +14,13 @@ Prints one JSON object.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
 
 import numpy as np
 
+from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 from lerobot_mobilevla.envs import CameraSpec, Layout, MobileVLAEnv, MobileVLAWorld, WorldConfig, expert_rollout
 from lerobot_mobilevla.envs.quard import QUARD_TASKS
@@ -77,7 +77,7 @@ def expert_success(backend: str, episodes: int) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = docstring_parser(__doc__)
     parser.add_argument("--episodes", type=int, default=3, help="expert episodes per task and backend (0: skip)")
     parser.add_argument("--seconds", type=float, default=4.0, help="hold time per tracking command (s)")
     args = parser.parse_args()

@@ -22,6 +22,7 @@ kinematic body). One `LeggedGo2` per compiled model; `tick` advances one policy 
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import math
 from pathlib import Path
@@ -65,6 +66,16 @@ def go2_package_dir() -> Path:
     return root
 
 
+@functools.lru_cache(maxsize=1)
+def policy_session():
+    """The locomotion policy's ONNX Runtime session (CPU, one thread), loaded once per process."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = options.inter_op_num_threads = 1
+    return ort.InferenceSession(str(go2_package_dir() / "data/policy/policy.onnx"), options, providers=["CPUExecutionProvider"])
+
+
 def add_go2(spec: mujoco.MjSpec, camera_pos: tuple[float, float, float], camera_fovy_deg: float) -> None:
     """Attach the fitted Go2 (bodies, joints, actuators prefixed `go2/`) with camera `ego` on its trunk at
     `camera_pos` (trunk frame, m), and the options the policy was fitted under."""
@@ -106,14 +117,9 @@ class LeggedGo2:
     """The Go2 of one compiled model: `reset` it standing, `tick` it toward a (vx, vy, wz) command."""
 
     def __init__(self, model: mujoco.MjModel):
-        import onnxruntime as ort
-
         if abs(model.opt.timestep - PHYSICS_DT) > 1e-9:
             raise ValueError(f"the legged Go2 needs a {PHYSICS_DT} s physics step, the model has {model.opt.timestep}")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = options.inter_op_num_threads = 1
-        self._session = ort.InferenceSession(str(go2_package_dir() / "data/policy/policy.onnx"), options,
-                                             providers=["CPUExecutionProvider"])
+        self._session = policy_session()
         self._input = self._session.get_inputs()[0].name
         self.model = model
         joints = [model.joint(PREFIX + n).id for n in JOINTS]

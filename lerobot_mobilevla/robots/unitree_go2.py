@@ -13,8 +13,10 @@ clamped) and is mapped to the sport API:
   `Move` at normal height (`crawl="walk"`).
 Safety: the sender thread is also the watchdog: no `send_action` for `watchdog_s` -> `StopMove` (walking
 stops, the robot stays standing; never `Damp`). `disconnect` (which LeRobot's CLIs call on Ctrl-C,
-SIGTERM and exceptions), a `with` block's exit and interpreter exit all send `StopMove`. A process killed
-with SIGKILL sends nothing: then only the robot's own command timeout stops it. `dry_run` logs the calls
+SIGTERM and exceptions), a `with` block's exit and interpreter exit all send `StopMove`; while connected,
+a SIGTERM that nothing else handles raises SystemExit in the main thread, so a plain script unwinds
+(and stops the robot) as on Ctrl-C. A process killed with SIGKILL sends nothing: then only the robot's
+own command timeout stops it. `dry_run` logs the calls
 instead of sending them. `connect` fails with a clear error when no Go2 answers (SDK code 3102/3104).
 With `front_camera`, `rgb` is the Go2's front camera (`VideoClient.GetImageSample`, a JPEG, api 1001 of
 `videohub`), resized to the configured size; without it the images come from LeRobot camera configs.
@@ -26,6 +28,7 @@ from __future__ import annotations
 import atexit
 import logging
 import math
+import signal
 import threading
 import time
 from collections import deque
@@ -67,6 +70,11 @@ def init_dds(domain_id: int, network_interface: str | None) -> None:
     elif _DDS != (domain_id, network_interface):
         raise RuntimeError(f"DDS is already initialised on domain {_DDS[0]}, interface {_DDS[1]!r} in this process; "
                            f"cannot switch to domain {domain_id}, interface {network_interface!r}")
+
+
+def _exit_on_sigterm(signum, frame) -> None:
+    """SIGTERM -> SystemExit(143) in the main thread: `with` blocks and `finally` run (and disconnect)."""
+    raise SystemExit(128 + signum)
 
 
 def body_frame_state(velocity_world: list[float], yaw: float, yaw_speed: float, body_height: float) -> list[float]:
@@ -179,6 +187,10 @@ class UnitreeGo2(CalibrationFreeRobot):
         self._sender = threading.Thread(target=self._sender_loop, name="unitree_go2_sender", daemon=True)
         self._sender.start()
         atexit.register(self._stop_at_exit)
+        self._sigterm_installed = (threading.current_thread() is threading.main_thread()
+                                   and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL)
+        if self._sigterm_installed:
+            signal.signal(signal.SIGTERM, _exit_on_sigterm)
         logger.info("unitree_go2 connected (domain %d, interface %r, dry_run %s); limits %s, watchdog %.2f s",
                     cfg.domain_id, cfg.network_interface, cfg.dry_run, self.limits, cfg.watchdog_s)
 
@@ -200,6 +212,9 @@ class UnitreeGo2(CalibrationFreeRobot):
                 cam.disconnect()
         self._close_dds()
         atexit.unregister(self._stop_at_exit)
+        if getattr(self, "_sigterm_installed", False) and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            self._sigterm_installed = False
 
     def _stop_at_exit(self) -> None:
         if self._connected:

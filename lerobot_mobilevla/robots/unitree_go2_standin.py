@@ -17,12 +17,13 @@ Use a DDS domain other than 0 (the real robot's) on `lo`.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import threading
 import time
 from pathlib import Path
+
+from lerobot_mobilevla.cli import docstring_parser
 
 STANDING_BODY_HEIGHT_M = 0.32
 
@@ -171,7 +172,7 @@ class StandInGo2:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = docstring_parser(__doc__)
     parser.add_argument("--domain", type=int, default=1, help="DDS domain (not 0, the real robot's)")
     parser.add_argument("--interface", default="lo", help="network interface (default lo)")
     parser.add_argument("--state-hz", type=float, default=50.0, help="rt/sportmodestate rate (Hz)")

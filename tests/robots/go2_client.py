@@ -2,7 +2,7 @@
 
     python go2_client.py DOMAIN sequence   # connect; the command sequence of the test; go silent; disconnect
     python go2_client.py DOMAIN forever    # after a line on stdin: connect in a `with` block, move at 10 Hz
-                                           # until killed (Ctrl-C); the test starts it early (imports take s)
+                                           # until killed (SIGTERM); the test starts it early (imports take s)
     python go2_client.py DOMAIN connect    # connect only (no Go2 on DOMAIN: the error)
 
 Prints JSON lines: {"mark": name, "t": time.time()} at the points the test times against.

@@ -2,7 +2,7 @@
 publisher of the MuJoCo legged Go2 walking in real time) over real DDS on `lo`, on a DDS domain of this test
 run. The stand-in runs in this process; the policy-like clients (`go2_client.py`) run in subprocesses, so
 every command crosses processes over DDS: the api ids and JSON of a command sequence, clamping, the
-watchdog, Ctrl-C mid-episode, no Go2 at all. The measured state of the simulated legs, exceptions and
+watchdog, SIGTERM mid-episode, no Go2 at all. The measured state of the simulated legs, exceptions and
 dry_run are checked with an in-process client."""
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ def client(scenario: str, domain: int = DOMAIN) -> subprocess.Popen:
 
 @pytest.fixture(scope="module")
 def parked_client():
-    """The Ctrl-C test's client, started early so that its imports overlap the sequence test; it connects
+    """The kill test's client, started early so that its imports overlap the sequence test; it connects
     when told to on stdin."""
     proc = client("forever")
     yield proc
@@ -103,7 +103,7 @@ def test_command_sequence_limits_and_watchdog_over_dds(standin, parked_client):
     assert "SDK code 3102" in err and "--robot.network_interface" in err
 
 
-def test_ctrl_c_mid_episode_leaves_the_go2_stopped(standin, parked_client):
+def test_killing_the_client_mid_episode_leaves_the_go2_stopped(standin, parked_client):
     proc = parked_client
     proc.stdin.write("go\n")
     proc.stdin.flush()
@@ -115,7 +115,7 @@ def test_ctrl_c_mid_episode_leaves_the_go2_stopped(standin, parked_client):
     time.sleep(0.5)
     assert standin.velocity == pytest.approx((0.4, 0.0, 0.0))
     t_kill = time.time()
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGTERM)  # (Ctrl-C unwinds the same `with` block, as the exception test's does)
     proc.communicate(timeout=30)
     after = standin.calls_since(t_kill)
     assert after and after[-1]["api_id"] == STOP and after[-1]["t"] - t_kill < 1.0, after
