@@ -30,7 +30,6 @@ import time
 import numpy as np
 
 from lerobot.datasets.depth_utils import MM_PER_METRE
-from lerobot.robots.robot import Robot
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
 from lerobot_mobilevla.cot import safe_command
@@ -39,6 +38,7 @@ from lerobot_mobilevla.envs.episode import Episode
 from lerobot_mobilevla.envs.gym_env import MobileVLAEnv
 from lerobot_mobilevla.envs.world import STATE_NAMES, MobileVLAWorld
 
+from .calibration_free import CalibrationFreeRobot
 from .configs import MobileVLASimRobotConfig
 
 logger = logging.getLogger(__name__)
@@ -105,7 +105,7 @@ def _plain(value):
         return repr(value)
 
 
-class MobileVLASimRobot(Robot):
+class MobileVLASimRobot(CalibrationFreeRobot):
     """See the module docstring. `episode`, `world`, `instruction`, `scene_index` and `last_info`
     (the env's final info: `is_success`, ...) describe the current scene."""
 
@@ -139,16 +139,6 @@ class MobileVLASimRobot(Robot):
     @property
     def is_connected(self) -> bool:
         return self.env is not None
-
-    @property
-    def is_calibrated(self) -> bool:
-        return True
-
-    def calibrate(self) -> None:
-        """Nothing to calibrate in simulation."""
-
-    def configure(self) -> None:
-        """Nothing to configure in simulation."""
 
     @check_if_already_connected
     def connect(self, calibrate: bool = True) -> None:
