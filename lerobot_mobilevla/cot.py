@@ -165,18 +165,22 @@ def completion_for_action_vector(vector: Sequence[float], think: str = "", actio
     return format_completion(think, float(safe[0]), float(safe[1]), float(safe[2]), action_label(safe[3], actions))
 
 
+def output_format_text(actions: Sequence[str] = DEFAULT_ACTIONS) -> str:
+    """The sentence that asks for the CoT contract's output: reasoning in <think>, the command in <answer>."""
+    return (
+        f"Reason step by step inside {THINK_OPEN}{THINK_CLOSE}, then give the next command inside "
+        f"{ANSWER_OPEN}{ANSWER_CLOSE} as {{\"velocity\": [vx, vy, wz], \"action\": \"<label>\"}} "
+        f"(vx, vy in m/s, wz in rad/s). Actions: {', '.join(actions)}."
+    )
+
+
 def build_user_prompt(instruction: str, actions: Sequence[str] = DEFAULT_ACTIONS) -> str:
     """Text of the user turn: the instruction, the required output format and the action space.
 
     Modality placeholders (``<image>``, ``<depth>``, ``<points>``) are added by the policy's processor.
     """
     instruction = " ".join(str(instruction).split())
-    return (
-        f"Instruction: {instruction}\n"
-        f"Reason step by step inside {THINK_OPEN}{THINK_CLOSE}, then give the next command inside "
-        f"{ANSWER_OPEN}{ANSWER_CLOSE} as {{\"velocity\": [vx, vy, wz], \"action\": \"<label>\"}} "
-        f"(vx, vy in m/s, wz in rad/s). Actions: {', '.join(actions)}."
-    )
+    return f"Instruction: {instruction}\n" + output_format_text(actions)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -471,6 +475,7 @@ __all__ = [
     "action_id",
     "action_label",
     "build_user_prompt",
+    "output_format_text",
     "canonical_action",
     "completion_for_action_vector",
     "completion_text",

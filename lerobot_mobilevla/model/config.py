@@ -66,8 +66,13 @@ class MobileVLAModelConfig:
     `image_size`/`depth_size`: the side (pixels) inputs are resized to before their tower.
     `vision_select_layer`: None = SigLIP's last (post-LayerNorm) state, i = its `hidden_states[i]`.
     `max_depth_m`: metric depth is clipped to [0, max_depth_m] and scaled to [0, 1].
-    `pretrained`: component name -> {"repo": hub id or local dir, "subfolder": str | None}; used only by
-    `MobileVLAModel.from_pretrained_components` (never by the plain constructor).
+    `projector_type`: the RGB projector, "mlp2x_gelu" (frames average-pooled to `tokens_per_image` first)
+    or NaVILA's "mlp_downsample" (every patch of the tower's grid, 2x2-merged: `tokens_per_image` must be
+    ceil(grid side / 2) ** 2); depth and points always use "mlp2x_gelu".
+    `new_token_ids`: the rows `adopt_tokenizer` added to a pretrained LLM's vocabulary (trained under LoRA).
+    `attn_implementation`: transformers' attention kernel of the LLM and SigLIP ("sdpa", "eager").
+    `pretrained`: where the pretrained parts came from ({"navila": path, "depth": path}), a record only;
+    `MobileVLAModel.from_navila` reads them (never the plain constructor).
     """
 
     vision: dict[str, Any]
@@ -95,7 +100,9 @@ class MobileVLAModelConfig:
     freeze_depth_tower: bool = True
     freeze_point_encoder: bool = False
     freeze_llm: bool = False
-    pretrained: dict[str, dict[str, Any]] = field(default_factory=dict)
+    new_token_ids: list[int] = field(default_factory=list)
+    attn_implementation: str = "sdpa"
+    pretrained: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in ("tokens_per_image", "tokens_per_depth"):
@@ -108,8 +115,23 @@ class MobileVLAModelConfig:
                 f"MobileVLAModelConfig.num_points={self.num_points} must be divisible by points.patch_size={patch} "
                 f"and by tokens_per_points={self.tokens_per_points}"
             )
-        if self.projector_type != "mlp2x_gelu":
-            raise ValueError(f"MobileVLAModelConfig.projector_type: only 'mlp2x_gelu' exists, got {self.projector_type!r}")
+        from .projector import PROJECTOR_TYPES, downsampled_tokens
+
+        if self.projector_type not in PROJECTOR_TYPES:
+            raise ValueError(f"MobileVLAModelConfig.projector_type: expected one of {PROJECTOR_TYPES}, got {self.projector_type!r}")
+        if self.projector_type == "mlp_downsample":
+            expected = downsampled_tokens(self.vision_grid_tokens)
+            if self.tokens_per_image != expected:
+                raise ValueError(
+                    f"MobileVLAModelConfig.tokens_per_image={self.tokens_per_image}: mlp_downsample makes {expected} tokens "
+                    f"of the {self.vision_grid_tokens}-patch grid (image_size {self.image_size} / patch_size "
+                    f"{self.vision.get('patch_size')})"
+                )
+
+    @property
+    def vision_grid_tokens(self) -> int:
+        """Patch tokens of one frame at `image_size`: (image_size // vision patch_size) ** 2."""
+        return (self.image_size // int(self.vision["patch_size"])) ** 2
 
     def placeholder_counts(self, num_frames: int | None = None) -> dict[str, int]:
         """Placeholder tokens a prompt must hold per modality: {"image": T * tokens_per_image, ...}."""
@@ -208,12 +230,13 @@ def tiny() -> MobileVLAModelConfig:
 
 
 def paper() -> MobileVLAModelConfig:
-    """The paper's sizes: NaVILA (8 frames, SigLIP so400m/14 at 384, Llama-3-8B) + Depth Anything V2 Small.
+    """The paper's sizes: NaVILA (8 frames, SigLIP so400m/14 at 384, Llama-3-8B, `mlp_downsample`) + Depth
+    Anything V2 Small.
 
-    The dicts here document the architecture; `MobileVLAModel.from_pretrained_components(cfg)` loads the
-    real weights named in `pretrained` (safetensors only, no remote code) and replaces these dicts with the
-    loaded configs. The token ids are placeholders until the Llama-3 tokenizer is extended with
-    `<image> <depth> <points>` (the tiny tokenizer's ids are not the Llama-3 ones).
+    The dicts here document the architecture; `MobileVLAModel.from_navila` replaces them with the configs of
+    the checkpoints it loads (`navila.navila_network`), so a miniature checkpoint of the same layout gives
+    a miniature network. The token ids are placeholders until `adopt_tokenizer` extends the Llama-3
+    tokenizer with `<image> <depth> <points>`.
     """
     from transformers import DepthAnythingConfig, Dinov2Config, LlamaConfig, SiglipVisionConfig
 
@@ -234,13 +257,9 @@ def paper() -> MobileVLAModelConfig:
     return MobileVLAModelConfig(
         vision=vision.to_dict(), depth=depth.to_dict(), llm=llm.to_dict(),
         points=asdict(PointEncoderConfig(hidden_size=256, num_layers=6, num_heads=8, patch_size=128, voxel_size=0.02)),
-        vision_select_layer=-2, tokens_per_image=196, tokens_per_depth=64, tokens_per_points=64, num_frames=8,
+        projector_type="mlp_downsample", vision_select_layer=-2, tokens_per_image=196, tokens_per_depth=64, tokens_per_points=64, num_frames=8,
         image_size=384, depth_size=518, num_points=4096,
         image_token_id=-200, depth_token_id=-201, points_token_id=-202, pad_token_id=128001,
         bos_token_id=128000, eos_token_id=128009,
-        pretrained={
-            "llm": {"repo": NAVILA_REPO, "subfolder": "llm"},
-            "vision_tower": {"repo": NAVILA_REPO, "subfolder": "vision_tower"},
-            "depth_tower": {"repo": DEPTH_ANYTHING_V2_SMALL, "subfolder": None},
-        },
+        pretrained={"navila": NAVILA_REPO, "depth": DEPTH_ANYTHING_V2_SMALL},
     )

@@ -40,14 +40,15 @@ class RGBTower(nn.Module):
     """SigLIP vision tower over T past frames.
 
     forward: `pixel_values (B, T, 3, H, W)` floats in [0, 1] -> `(B, T * tokens_per_image, C_vision)`,
-    frames in the given order, each frame's patch grid average-pooled to `tokens_per_image` tokens.
+    frames in the given order, each frame's patch grid average-pooled to `tokens_per_image` tokens (None:
+    every patch token, for a projector that merges the grid itself, NaVILA's `mlp_downsample`).
     Frames are resized to `image_size` and normalised with SigLIP's mean = std = 0.5 (i.e. to [-1, 1]).
     Module layout `vision_tower.vision_model.*` = the transformers `SiglipVisionModel` keys.
     """
 
     def __init__(
-        self, vision_config: dict, tokens_per_image: int, image_size: int, model: nn.Module | None = None,
-        select_layer: int | None = None,
+        self, vision_config: dict, tokens_per_image: int | None, image_size: int, model: nn.Module | None = None,
+        select_layer: int | None = None, attn_implementation: str | None = None,
     ):
         """`model`: an already built (e.g. pretrained) `SiglipVisionModel` to use instead of a random one.
         `select_layer`: None = the post-LayerNorm last hidden state; an int i = encoder `hidden_states[i]`
@@ -55,7 +56,12 @@ class RGBTower(nn.Module):
         super().__init__()
         from transformers import SiglipVisionConfig, SiglipVisionModel
 
-        self.vision_tower = model if model is not None else SiglipVisionModel(SiglipVisionConfig.from_dict(vision_config))
+        if model is None:
+            config = SiglipVisionConfig.from_dict(vision_config)
+            if attn_implementation is not None:
+                config._attn_implementation = attn_implementation
+            model = SiglipVisionModel(config)
+        self.vision_tower = model
         self.tokens_per_image = tokens_per_image
         self.image_size = image_size
         self.select_layer = select_layer
@@ -77,7 +83,9 @@ class RGBTower(nn.Module):
             hidden = self.vision_tower(pixel_values=frames.to(dtype)).last_hidden_state  # (B*T, n, C)
         else:
             hidden = self.vision_tower(pixel_values=frames.to(dtype), output_hidden_states=True).hidden_states[self.select_layer]
-        return pool_patch_tokens(hidden, self.tokens_per_image).reshape(b, t * self.tokens_per_image, -1)
+        if self.tokens_per_image is not None:
+            hidden = pool_patch_tokens(hidden, self.tokens_per_image)
+        return hidden.reshape(b, -1, hidden.shape[-1])
 
 
 class DepthTower(nn.Module):

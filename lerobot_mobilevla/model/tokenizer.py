@@ -186,6 +186,29 @@ def load_tiny_tokenizer(path: str | Path = TINY_TOKENIZER_DIR) -> PreTrainedToke
     return tok
 
 
+def decode_completions(tokenizer, completion_ids, completion_mask=None) -> list[str]:
+    """Completion token ids (B, C) -> texts, the one decoding rule of the policy and GRPO: positions where
+    `completion_mask` is 0 (after EOS) are dropped, then every special token (pad, BOS, EOS, Llama-3's
+    `<|eot_id|>`, the modality placeholders) is skipped; the CoT tags are plain added tokens and stay."""
+    if completion_mask is not None:
+        pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
+        completion_ids = completion_ids.masked_fill(completion_mask == 0, pad)
+    return tokenizer.batch_decode(completion_ids.tolist(), skip_special_tokens=True)
+
+
+def fit_target_ids(ids: list[int], budget: int, think_close_id: int | None) -> list[int]:
+    """A CoT target's token ids cut to at most `budget`, never losing the answer: an over-long target is cut
+    inside its reasoning and keeps `</think><answer>...</answer>` (from `think_close_id` on). Only a target
+    whose answer alone exceeds the budget (or that has no `</think>`) is cut from the end."""
+    if len(ids) <= budget:
+        return ids
+    if think_close_id is not None and think_close_id in ids:
+        tail = ids[ids.index(think_close_id):]
+        if len(tail) < budget:
+            return ids[: budget - len(tail)] + tail
+    return ids[:budget]
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = docstring_parser(__doc__)
     parser.add_argument("--out", type=Path, default=TINY_TOKENIZER_DIR, help="output directory")

@@ -1,16 +1,14 @@
 """`MobileVLAModel`: RGB/depth/point encoders + projectors + a Llama causal LM, LLaVA style.
 
-Module names follow the LLaVA / VILA (NaVILA) checkpoint layout so that NaVILA weights can be loaded by a
-key mapping later (no mapping code here). NaVILA key -> ours:
+Module names follow the LLaVA / VILA (NaVILA) checkpoint layout; `from_navila` loads NaVILA's three folders
+and Depth Anything V2 (`navila.py`, with a load report). NaVILA key -> ours:
 
 - `llm.model.*`, `llm.lm_head.*` (LlamaForCausalLM) -> `llm.model.*`, `llm.lm_head.*` (same; after
   `apply_lora`, peft nests them as `llm.base_model.model.model.*` with `...q_proj.base_layer.weight`);
 - `vision_tower.vision_tower.vision_model.*` (SigLIP) -> `vision_tower.vision_tower.vision_model.*` (same);
-- `mm_projector.*` -> `mm_projector.*` only for LLaVA's `mlp2x_gelu` (`0.*`, `2.*`). NaVILA trains with
-  `--mm_projector mlp_downsample` (VILA: a 2x2 token merge, then LayerNorm / Linear / GELU / Linear, which
-  we believe sit at `layers.{1,2,4}`; not checked against a downloaded checkpoint): its input width is 4x
-  the tower's, so it does not load into our `mlp2x_gelu` as is. NaVILA also feeds the penultimate SigLIP
-  layer (`--mm_vision_select_layer -2`): `paper()` sets `vision_select_layer=-2` to match.
+- `mm_projector/` (`layers.{1,2,4}.*`, `mlp_downsample`: 2x2 token merge, LayerNorm / Linear / GELU /
+  Linear) -> `mm_projector.layers.*` (`projector.MLPDownsampleProjector`), fed SigLIP's `hidden_states[-2]`,
+  every token (NaVILA's `mm_vision_select_layer` / `cls_patch`). The tiny preset uses LLaVA's `mlp2x_gelu`.
 - Depth Anything V2's `backbone.*` (Dinov2) -> `depth_tower.backbone.*`; its `neck.*`/`head.*` are unused.
 - ours only: `depth_projector.*`, `point_encoder.*`, `point_projector.*` (trained from scratch).
 """
@@ -64,17 +62,24 @@ class MobileVLAModel(nn.Module):
         from transformers import LlamaConfig, LlamaForCausalLM
 
         self.config = config
-        self.llm = llm if llm is not None else LlamaForCausalLM(LlamaConfig.from_dict(config.llm))
-        self.vision_tower = RGBTower(config.vision, config.tokens_per_image, config.image_size, model=vision_model,
-                                     select_layer=config.vision_select_layer)
+        if llm is None:
+            llm_config = LlamaConfig.from_dict(config.llm)
+            llm_config._attn_implementation = config.attn_implementation
+            llm = LlamaForCausalLM(llm_config)
+        self.llm = llm
+        downsample = config.projector_type == "mlp_downsample"  # the projector merges the full patch grid
+        self.vision_tower = RGBTower(config.vision, None if downsample else config.tokens_per_image, config.image_size,
+                                     model=vision_model, select_layer=config.vision_select_layer,
+                                     attn_implementation=config.attn_implementation)
         self.depth_tower = DepthTower(
             config.depth, config.tokens_per_depth, config.depth_size, config.max_depth_m, backbone=depth_backbone
         )
         self.point_encoder = PointTransformerEncoder(config.points, config.tokens_per_points)
         width = self.llm.config.hidden_size
-        self.mm_projector = build_projector(self.vision_tower.hidden_size, width, config.projector_type)
-        self.depth_projector = build_projector(self.depth_tower.hidden_size, width, config.projector_type)
-        self.point_projector = build_projector(self.point_encoder.hidden_size, width, config.projector_type)
+        self.mm_projector = build_projector(self.vision_tower.hidden_size, width, config.projector_type,
+                                            grid_tokens=config.vision_grid_tokens)
+        self.depth_projector = build_projector(self.depth_tower.hidden_size, width)
+        self.point_projector = build_projector(self.point_encoder.hidden_size, width)
         self._frozen = {
             "vision_tower": config.freeze_vision_tower,
             "depth_tower": config.freeze_depth_tower,
@@ -88,39 +93,27 @@ class MobileVLAModel(nn.Module):
 
     # ----------------------------------------------------------------------------------------- building
     @classmethod
-    def from_pretrained_components(cls, config: MobileVLAModelConfig, dtype: torch.dtype | None = None) -> MobileVLAModel:
-        """Load the components named in `config.pretrained` (hub ids or local dirs in the same layout):
-        `llm` (LlamaForCausalLM), `vision_tower` (SiglipVisionModel), `depth_tower`
-        (DepthAnythingForDepthEstimation, its backbone kept). Safetensors only, no remote code. The
-        returned model's config holds the loaded sub-configs, so `MobileVLAModel(model.config)` rebuilds
-        the same architecture offline (then load a state dict). `dtype` (e.g. torch.bfloat16 for the 8B
-        LLM) loads the components in it and casts the whole model to it."""
-        from transformers import DepthAnythingForDepthEstimation, LlamaForCausalLM, SiglipVisionModel
+    def from_navila(cls, config: MobileVLAModelConfig, navila_path: str, depth_path: str, dtype: torch.dtype | None = None,
+                    allow_partial: bool = False) -> tuple[MobileVLAModel, Any]:
+        """NaVILA's checkpoint (hub id or local dir in its layout) + Depth Anything V2 -> (model, `navila.LoadReport`).
 
-        def load(kind: type, name: str) -> nn.Module | None:
-            spec = config.pretrained.get(name)
-            if not spec:
-                return None
-            if "repo" not in spec:
-                raise ValueError(f"config.pretrained[{name!r}] must be {{'repo': ..., 'subfolder': ...}}, got {spec}")
-            kwargs = {"subfolder": spec["subfolder"]} if spec.get("subfolder") else {}
-            if dtype is not None:
-                kwargs["dtype"] = dtype
-            return kind.from_pretrained(spec["repo"], use_safetensors=True, trust_remote_code=False, **kwargs)
+        The sizes come from the checkpoints' configs (`navila.navila_network`; `config` gives ours: point
+        encoder, depth tokens); the LLM, SigLIP and Depth Anything's backbone load in `dtype` (None: as
+        saved), the projector loads NaVILA's `mm_projector/` tensors into float32 (trained), our depth / point
+        towers are new. Missing or shape-mismatched tensors raise a ValueError naming them unless
+        `allow_partial`. `MobileVLAModel(model.config)` rebuilds the same architecture offline."""
+        from . import navila
 
-        llm = load(LlamaForCausalLM, "llm")
-        vision = load(SiglipVisionModel, "vision_tower")
-        depth = load(DepthAnythingForDepthEstimation, "depth_tower")
-        updates: dict[str, Any] = {}
-        if llm is not None:
-            updates["llm"] = llm.config.to_dict()
-        if vision is not None:
-            updates["vision"] = vision.config.to_dict()
-        if depth is not None:
-            updates["depth"] = depth.config.to_dict()
-        merged = MobileVLAModelConfig.from_dict({**config.to_dict(), **updates})
-        model = cls(merged, llm=llm, vision_model=vision, depth_backbone=None if depth is None else depth.backbone)
-        return model if dtype is None else model.to(dtype)
+        navila_dir = navila.local_checkpoint(navila_path, "navila_path")
+        depth_dir = navila.local_checkpoint(depth_path, "depth_model_path")
+        network = navila.navila_network(config, navila_dir, depth_dir)
+        parts = navila.load_pretrained_parts(network, navila_dir, depth_dir, dtype)
+        model = cls(network, llm=parts.llm, vision_model=parts.vision, depth_backbone=parts.depth_backbone)
+        navila.load_projector(model.mm_projector, parts.projector, navila_dir / "mm_projector", parts.report)
+        parts.report.new = navila.new_modules(model)
+        navila.log_report(parts.report)
+        parts.report.check(allow_partial)
+        return model, parts.report
 
     def adopt_tokenizer(self, tokenizer: Any) -> Any:
         """Make a (pretrained, e.g. NaVILA's Llama-3) tokenizer and this model agree; returns the tokenizer.
@@ -128,13 +121,15 @@ class MobileVLAModel(nn.Module):
         Adds what is missing (in place): `<image> <depth> <points>` (and `<pad>` when the tokenizer has no
         pad token) as special tokens, the CoT tags `<think> </think> <answer> </answer>` as plain added
         tokens; grows the LLM's embeddings to `len(tokenizer)` (new rows = the mean embedding); writes the
-        token ids and the new vocabulary size into `self.config` (so a checkpoint rebuilds). Call it before
-        `apply_lora`. A no-op for the shipped tiny tokenizer with the tiny preset.
+        token ids, the new vocabulary size and the added rows (`new_token_ids`, which `apply_lora` makes
+        trainable) into `self.config` (so a checkpoint rebuilds). Call it before `apply_lora`. A no-op for
+        the shipped tiny tokenizer with the tiny preset.
         """
         from tokenizers import AddedToken
 
         from .tokenizer import DEPTH_TOKEN, IMAGE_TOKEN, PAD, POINTS_TOKEN, TAG_TOKENS
 
+        before = len(tokenizer)
         specials = [t for t in (IMAGE_TOKEN, DEPTH_TOKEN, POINTS_TOKEN) if t not in tokenizer.get_vocab()]
         if specials:
             tokenizer.add_special_tokens({"additional_special_tokens": specials}, replace_extra_special_tokens=False)
@@ -145,6 +140,8 @@ class MobileVLAModel(nn.Module):
             tokenizer.add_tokens(tags)
         if len(tokenizer) > self.llm.get_input_embeddings().num_embeddings:
             self.llm.resize_token_embeddings(len(tokenizer))
+        added = [i for i in range(before, len(tokenizer)) if i not in self.config.new_token_ids]
+        self.config.new_token_ids = sorted(self.config.new_token_ids + added)
         ids = {name: tokenizer.convert_tokens_to_ids(token) for name, token in
                (("image_token_id", IMAGE_TOKEN), ("depth_token_id", DEPTH_TOKEN), ("points_token_id", POINTS_TOKEN))}
         for name, value in {**ids, "pad_token_id": tokenizer.pad_token_id, "eos_token_id": tokenizer.eos_token_id,
@@ -215,7 +212,7 @@ class MobileVLAModel(nn.Module):
             raise ValueError(f"unknown modality {modality!r}; expected one of {MODALITIES}")
         name, projector = towers[modality]
         features = self._run(name, getattr(self, name), values)
-        return projector(features.to(projector[0].weight.dtype))
+        return projector(features.to(next(projector.parameters()).dtype))
 
     def _token_id(self, modality: str) -> int:
         return {"image": self.config.image_token_id, "depth": self.config.depth_token_id,

@@ -17,8 +17,11 @@ from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTr
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits
+from lerobot_mobilevla.model.config import DEPTH_ANYTHING_V2_SMALL, NAVILA_REPO
 
 PRESETS = ("tiny", "paper")
+DTYPES = ("float32", "bfloat16", "float16")
+CHECKPOINT_WEIGHTS = ("full", "trainable")
 ACTION_DIM = 4  # [vx, vy, wz, action_id]: docs/CONTRACTS.md section 2
 
 _EXPONENT_FLOAT = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)[eE][+-]?\d+")
@@ -63,8 +66,27 @@ class MobileVLAR1Config(PreTrainedConfig):
     # RGB tokens per frame (a perfect square; the patch grid is average-pooled to it): None = the preset's
     # (tiny: 4 of its 4x4 grid). Applied when the network is resolved from `preset`; a checkpoint keeps its own.
     tokens_per_image: int | None = None
-    # Load the real pretrained components named by the preset when training from scratch (needs network).
-    init_from_pretrained_components: bool = False
+    # Load the pretrained parts (NaVILA + Depth Anything V2) when training from scratch: None = the preset's
+    # (paper: yes; tiny: no, random init). The network's sizes then come from those checkpoints' own configs.
+    init_from_pretrained_components: bool | None = None
+    # NaVILA checkpoint (hub id or local directory in its layout: config.json, llm/, vision_tower/,
+    # mm_projector/) and Depth Anything V2 (hub id or directory of a DepthAnythingForDepthEstimation).
+    navila_path: str = NAVILA_REPO
+    depth_model_path: str = DEPTH_ANYTHING_V2_SMALL
+    # Missing or shape-mismatched pretrained tensors are an error naming them; true trains them from scratch.
+    allow_partial_init: bool = False
+    # Precision of the pretrained parts (LLM, SigLIP, Depth Anything): None = the preset's (paper bfloat16,
+    # tiny float32). Trainable adapters, projectors and our towers stay float32.
+    dtype: str | None = None
+    # Recompute the LLM's activations in the backward pass (transformers' gradient checkpointing).
+    gradient_checkpointing: bool = False
+    # What a checkpoint's model.safetensors holds: "full" (every weight) or "trainable" (LoRA adapter, the
+    # new vocabulary rows, projectors and our towers; the frozen base reloads from navila_path /
+    # depth_model_path). None = the preset's (paper with LoRA: trainable; else full).
+    checkpoint_weights: str | None = None
+    # Prompt text and past-frame choice (policy/prompt_recipes.py): "mobilevla" (ours) or "navila" (NaVILA's
+    # question and conversation, history spread over the episode). None = the preset's (paper navila, tiny mobilevla).
+    prompt_recipe: str | None = None
 
     # --- Inputs (docs/CONTRACTS.md section 3) ---------------------------------------------------
     # Which visual features are RGB and depth: None = found from the features (3 channels = RGB,
@@ -213,6 +235,26 @@ class MobileVLAR1Config(PreTrainedConfig):
             )
         if self.use_lora is None:
             self.use_lora = self.preset == "paper"
+        paper_preset = self.preset == "paper"
+        if self.init_from_pretrained_components is None:
+            self.init_from_pretrained_components = paper_preset
+        if self.dtype is None:
+            self.dtype = "bfloat16" if paper_preset else "float32"
+        if self.dtype not in DTYPES:
+            raise ValueError(f"--policy.dtype={self.dtype!r}: expected one of {list(DTYPES)}")
+        if self.checkpoint_weights is None:
+            self.checkpoint_weights = "trainable" if self.init_from_pretrained_components and self.use_lora else "full"
+        if self.checkpoint_weights not in CHECKPOINT_WEIGHTS:
+            raise ValueError(f"--policy.checkpoint_weights={self.checkpoint_weights!r}: expected one of {list(CHECKPOINT_WEIGHTS)}")
+        if self.checkpoint_weights == "trainable" and not (self.init_from_pretrained_components and self.use_lora):
+            raise ValueError("--policy.checkpoint_weights=trainable needs a pretrained base to reload "
+                             "(--policy.init_from_pretrained_components=true) and LoRA (--policy.use_lora=true)")
+        from lerobot_mobilevla.policy.prompt_recipes import PROMPT_RECIPES
+
+        if self.prompt_recipe is None:
+            self.prompt_recipe = "navila" if paper_preset else "mobilevla"
+        if self.prompt_recipe not in PROMPT_RECIPES:
+            raise ValueError(f"--policy.prompt_recipe={self.prompt_recipe!r}: expected one of {list(PROMPT_RECIPES)}")
 
     # --- LeRobot interface -------------------------------------------------------------------------
     @property
@@ -220,10 +262,17 @@ class MobileVLAR1Config(PreTrainedConfig):
         return VelocityLimits(self.max_vx, self.max_vy, self.max_wz)
 
     @property
+    def torch_dtype(self):
+        import torch
+
+        return getattr(torch, self.dtype)
+
+    @property
     def observation_delta_indices(self) -> list[int] | None:
         # RGB frames t-(T-1)s ... t-s, t (LeRobot applies the same offsets to every observation key; the
-        # policy reads only the last one of depth, points and state).
-        if self.num_frames == 1:
+        # policy reads only the last one of depth, points and state). The navila recipe reads its episode-wide
+        # history itself (`episode_frames.EpisodeFrames`), so only the current frame comes from LeRobot.
+        if self.num_frames == 1 or self.prompt_recipe == "navila":
             return None
         return list(range(-(self.num_frames - 1) * self.frame_stride, 1, self.frame_stride))
 

@@ -23,11 +23,15 @@ from torch import Tensor
 
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.data.cot_targets import CoTTargets
+from lerobot_mobilevla.data.episode_frames import EpisodeFrames
 from lerobot_mobilevla.data.frame_column import FrameColumn, frames_to_episode_end
 from lerobot_mobilevla.model.config import MobileVLAModelConfig
 from lerobot_mobilevla.model.lora import apply_lora
+from lerobot_mobilevla.model.navila import REPORT_NAME
+from lerobot_mobilevla.model.tokenizer import decode_completions, fit_target_ids
 from lerobot_mobilevla.model.vla import MobileVLAModel
 
+from . import prompt_recipes
 from .configuration_mobilevla_r1 import MobileVLAR1Config
 from .frame_history import FrameHistory
 
@@ -83,15 +87,28 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         model_config = MobileVLAModelConfig.from_dict(
             {**config.model, "freeze_vision_tower": config.freeze_vision_tower, "freeze_depth_tower": config.freeze_depth_tower}
         )
-        if config.init_from_pretrained_components and config.pretrained_path is None:
-            self.model = MobileVLAModel.from_pretrained_components(model_config)
-            config.model = self.model.config.to_dict()
+        # The pretrained base loads from navila_path / depth_model_path when training starts, and again when a
+        # "trainable"-weights checkpoint reloads (its file holds only what training changed).
+        from_base = config.init_from_pretrained_components and (
+            config.pretrained_path is None or config.checkpoint_weights == "trainable")
+        self.load_report = None
+        if from_base:
+            self.model, self.load_report = MobileVLAModel.from_navila(
+                model_config, config.navila_path, config.depth_model_path, dtype=config.torch_dtype,
+                allow_partial=config.allow_partial_init)
         else:
             self.model = MobileVLAModel(model_config)
+            for part in (self.model.llm, self.model.vision_tower, self.model.depth_tower):  # the base's precision
+                part.to(config.torch_dtype)
+        self.tokenizer = self._load_tokenizer(config.tokenizer_name_or_path, self.model.config.pretrained.get("navila") if from_base else None)
+        self.model.adopt_tokenizer(self.tokenizer)  # placeholders and tags as real ids; a no-op for the tiny one
+        config.model = self.model.config.to_dict()
+        if config.gradient_checkpointing:
+            self.model.llm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
         if config.use_lora:
             apply_lora(self.model, {"enabled": True, "r": config.lora_r, "alpha": config.lora_alpha,
                                     "dropout": config.lora_dropout, "target_modules": tuple(config.lora_target_modules)})
-        self.tokenizer = self._load_tokenizer(config.tokenizer_name_or_path)
+        self.think_close_id = self.tokenizer.convert_tokens_to_ids(cot.THINK_CLOSE)
         # Auxiliary goal head: the LLM's state (layer goal_head_layer) at the last prompt token (B, D) ->
         # goal_regression_target (B, 3); training only.
         width = self.model.llm.config.hidden_size
@@ -114,6 +131,9 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         # The stop window's frames to each training frame's episode end, by frame index (None outside training).
         window_on = config.stop_loss_window_s > 0 and dataset_meta is not None
         self.frames_to_end = frames_to_episode_end(dataset_meta) if window_on else None
+        # The navila recipe's episode-wide history of training frames, read from the dataset by index.
+        navila_history = config.prompt_recipe == "navila" and config.num_frames > 1 and dataset_meta is not None
+        self.episode_frames = EpisodeFrames(dataset_meta, config.resolved_rgb_key) if navila_history else None
         self.stop_window_frames = round(config.stop_loss_window_s * dataset_meta.fps) if window_on else 0
         self.last_reasoning: list[str] = []
         self.last_decisions: list[cot.ParsedCommand] = []
@@ -123,20 +143,51 @@ class MobileVLAR1Policy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------------------------ save / load
     @staticmethod
-    def _load_tokenizer(name_or_path: str | None):
+    def _load_tokenizer(name_or_path: str | None, navila_dir: str | None = None):
+        """The checkpoint's own tokenizer (`name_or_path`), else NaVILA's `llm/` one (a base loaded from
+        `navila_dir`), else the shipped tiny one."""
         from transformers import AutoTokenizer
 
         from lerobot_mobilevla.model.tokenizer import load_tiny_tokenizer
 
-        if name_or_path is None:
-            return load_tiny_tokenizer()
-        return AutoTokenizer.from_pretrained(name_or_path, trust_remote_code=False)
+        if name_or_path is not None:
+            return AutoTokenizer.from_pretrained(name_or_path, trust_remote_code=False)
+        if navila_dir is not None:
+            return AutoTokenizer.from_pretrained(navila_dir, subfolder="llm", trust_remote_code=False)
+        return load_tiny_tokenizer()
+
+    def trainable_state_dict(self) -> dict[str, Tensor]:
+        """What a "trainable" checkpoint saves: every entry but the frozen pretrained base (LLM, SigLIP, Depth
+        Anything): the LoRA adapter, the new vocabulary rows, the projectors, our towers, the goal head."""
+        trained = {name for name, p in self.named_parameters() if p.requires_grad}
+        base = ("model.llm.", "model.vision_tower.", "model.depth_tower.")
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(base) or k in trained}
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        if state_dict is None and self.config.checkpoint_weights == "trainable":
+            state_dict = {k: v.detach().contiguous() for k, v in self.trainable_state_dict().items()}
         super()._save_pretrained(save_directory, state_dict=state_dict)
         # The tokenizer travels with the weights; its chat template inside tokenizer_config.json because
         # LeRobot's push uploads only *.safetensors, *.json, *.yaml and *.md.
         self.tokenizer.save_pretrained(str(save_directory), save_jinja_files=False)
+        if self.load_report is not None:
+            self.load_report.save(save_directory)
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """LeRobot's loading; a "trainable" checkpoint must hold every non-base entry and nothing else."""
+        if model.config.checkpoint_weights != "trainable":
+            return super()._load_as_safetensor(model, model_file, map_location, strict)
+        from safetensors.torch import load_file
+
+        saved = load_file(model_file, device="cpu")
+        expected = set(model.trainable_state_dict())
+        missing, unexpected = sorted(expected - set(saved)), sorted(set(saved) - expected)
+        if missing or unexpected:
+            raise ValueError(f"{model_file}: a 'trainable' checkpoint of this network lacks {missing[:10]} and has "
+                             f"unknown {unexpected[:10]} (was it saved from another base or LoRA setting?)")
+        model.load_state_dict(saved, strict=False)
+        return model
 
     @classmethod
     def from_pretrained(cls: builtins.type[MobileVLAR1Policy], pretrained_name_or_path: str | Path, *, config: PreTrainedConfig | None = None, **kwargs: Any) -> MobileVLAR1Policy:
@@ -157,7 +208,8 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         """Forget held commands and past frames (call at every episode start)."""
         self._held: Tensor | None = None
         self._remaining: Tensor | None = None
-        self._history = FrameHistory(self.config.num_frames, self.config.frame_stride)
+        sampling = "episode" if self.config.prompt_recipe == "navila" else "stride"
+        self._history = FrameHistory(self.config.num_frames, self.config.frame_stride, sampling)
 
     # ---------------------------------------------------------------------------------------- inputs
     def _tasks(self, batch: dict[str, Any], batch_size: int) -> list[str]:
@@ -213,15 +265,10 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         return inputs
 
     def prompt_text(self, task: str) -> str:
-        """The chat-formatted prompt: modality placeholders, then the CoT contract's user prompt."""
+        """The chat-formatted prompt of the config's `prompt_recipe` (`prompt_recipes.prompt_text`)."""
         counts = self.model.config.placeholder_counts(self.config.num_frames)
-        placeholders = "<image>" * counts["image"]
-        if self.use_depth:
-            placeholders += "<depth>" * counts["depth"]
-        if self.use_points:
-            placeholders += "<points>" * counts["points"]
-        user = placeholders + "\n" + cot.build_user_prompt(task, self.config.actions)
-        return self.tokenizer.apply_chat_template([{"role": "user", "content": user}], tokenize=False, add_generation_prompt=True)
+        return prompt_recipes.prompt_text(self.config.prompt_recipe, self.tokenizer, task, counts, self.config.num_frames,
+                                          self.use_depth, self.use_points, self.config.actions)
 
     def _encode(self, texts: list[str]) -> list[list[int]]:
         return [self.tokenizer(t, add_special_tokens=False)["input_ids"] for t in texts]
@@ -255,7 +302,9 @@ class MobileVLAR1Policy(PreTrainedPolicy):
     # -------------------------------------------------------------------------------------- training
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
         """Masked next-token CE on the target completion (its stop frames and the stop window's weighted
-        `stop_loss_weight` times; + the weighted goal loss when on). -> (loss, logs)."""
+        `stop_loss_weight` times; + the weighted goal loss when on); a CoT longer than `max_target_tokens` is
+        cut inside its reasoning, keeping the answer (`fit_target_ids`). -> (loss, logs)."""
+        batch = self._with_episode_history(batch)
         inputs = self.model_inputs(batch)
         b = inputs["pixel_values"].shape[0]
         tasks = self._tasks(batch, b)
@@ -263,7 +312,8 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         target_texts = self.targets_for(batch, tasks)
         targets = self._encode(target_texts)
         eos = self.tokenizer.eos_token_id
-        rows = [(p, t[: self.config.max_target_tokens - 1] + [eos]) for p, t in zip(prompts, targets, strict=True)]
+        budget = self.config.max_target_tokens - 1
+        rows = [(p, fit_target_ids(t, budget, self.think_close_id) + [eos]) for p, t in zip(prompts, targets, strict=True)]
         length = max(len(p) + len(t) for p, t in rows)
         device = inputs["pixel_values"].device
         ids = torch.full((b, length), self.tokenizer.pad_token_id, dtype=torch.long)
@@ -289,6 +339,19 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             logs["goal_loss"] = float(goal_loss.detach())
         logs["loss"] = float(loss.detach())
         return loss, logs
+
+    def _with_episode_history(self, batch: dict[str, Any]) -> dict[str, Any]:
+        """The navila recipe in training: the RGB frames of each sample's episode so far (`EpisodeFrames`), read
+        by its `index` and `frame_index`, in place of the single current frame LeRobot gives."""
+        key = self.config.resolved_rgb_key
+        if self.episode_frames is None or not isinstance(batch.get(key), Tensor) or batch[key].dim() != 4:
+            return batch
+        for name in ("index", "frame_index"):
+            if not isinstance(batch.get(name), Tensor):
+                raise ValueError(f"--policy.prompt_recipe=navila with num_frames={self.config.num_frames} needs each "
+                                 f"training frame's batch['{name}'] (lerobot-train passes it)")
+        frames = self.episode_frames.history(batch["index"], batch["frame_index"], batch[key], self.config.num_frames)
+        return {**batch, key: frames}
 
     def _in_stop_window(self, batch: dict[str, Any], b: int) -> Tensor:
         """`(B,)` bool: the frames at most `stop_loss_window_s` before their episode's last frame, the last included
@@ -350,9 +413,8 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         return self._generator
 
     def decode(self, completion_ids: Tensor) -> list[str]:
-        """Token ids -> text, keeping the CoT tags (special tokens) and dropping pad/eos/bos."""
-        drop = {self.tokenizer.pad_token_id, self.tokenizer.eos_token_id, self.tokenizer.bos_token_id}
-        return [self.tokenizer.decode([t for t in row.tolist() if t not in drop], skip_special_tokens=False) for row in completion_ids]
+        """Token ids -> text by the rule GRPO uses too (`tokenizer.decode_completions`: specials dropped, CoT tags kept)."""
+        return decode_completions(self.tokenizer, completion_ids)
 
     def _decide(self, batch: dict[str, Any], **decoding: Any) -> tuple[Tensor, Tensor]:
         """One decision per sample -> commands (B, 4) [vx m/s, vy m/s, wz rad/s, action id] and how many control
