@@ -17,8 +17,19 @@ class EpisodeFrames:
     """
 
     def __init__(self, meta: Any, rgb_key: str) -> None:
+        import numpy as np
+
+        from .frame_column import FrameColumn
+
         self.meta, self.rgb_key = meta, rgb_key
         self._dataset = None
+        episodes = getattr(meta, "episodes", None)
+        if episodes is None or len(episodes) == 0:
+            raise ValueError(f"{getattr(meta, 'root', 'the dataset')}: no episode metadata (meta/episodes) to find episode starts in")
+        spans = list(zip(episodes["dataset_from_index"], episodes["dataset_to_index"], strict=True))
+        index = np.concatenate([np.arange(start, end) for start, end in spans])
+        position = np.concatenate([np.arange(end - start) for start, end in spans])
+        self.position = FrameColumn.from_values("frames since episode start", index, position)
 
     def _frame(self, index: int) -> Tensor:
         if self._dataset is None:
@@ -27,14 +38,14 @@ class EpisodeFrames:
             self._dataset = LeRobotDataset(self.meta.repo_id, root=self.meta.root)
         return self._dataset[index][self.rgb_key]
 
-    def history(self, index: Tensor, frame_index: Tensor, current: Tensor, num_frames: int) -> Tensor:
+    def history(self, index: Tensor, current: Tensor, num_frames: int) -> Tensor:
         """`(B, T, 3, H, W)` frames, oldest first, the batch's `current (B, 3, H, W)` last: NaVILA's picks over
-        each sample's episode so far (global `index`, position in its episode `frame_index`), black (0) before
-        the episode's start."""
+        each sample's episode so far (by global `index`), black (0) before the episode's start."""
         from lerobot_mobilevla.policy.prompt_recipes import navila_frame_indices
 
         rows = []
-        for i, (global_index, position) in enumerate(zip(index.tolist(), frame_index.tolist(), strict=True)):
+        positions = self.position.lookup(index.cpu()).reshape(-1).tolist()
+        for i, (global_index, position) in enumerate(zip(index.reshape(-1).tolist(), positions, strict=True)):
             start = int(global_index) - int(position)
             picks = navila_frame_indices(int(position) + 1, num_frames)[:-1]
             frames = [self._frame(start + p).to(current) if p >= 0 else torch.zeros_like(current[i]) for p in picks]

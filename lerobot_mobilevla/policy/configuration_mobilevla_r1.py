@@ -56,10 +56,10 @@ class MobileVLAR1Config(PreTrainedConfig):
     # Tokenizer: None = the shipped tiny tokenizer (tiny preset) or the preset's hub id; a checkpoint
     # directory's own tokenizer files always win when loading with `from_pretrained`.
     tokenizer_name_or_path: str | None = None
-    # RGB frames given to the model, the current one last (NaVILA uses 8; the tiny preset 1): the policy's
+    # RGB frames given to the model, the current one last (None = the preset's: paper 8 as NaVILA, tiny 1): the policy's
     # memory of where things were. Training reads them from the dataset (LeRobot's delta timestamps);
     # `select_action` keeps them itself. At an episode's start the first frame stands in for older ones.
-    num_frames: int = 1
+    num_frames: int | None = None
     # Control steps (dataset frames) between those frames: num_frames=3, frame_stride=10 at 10 fps shows the
     # model the frames of 2 s ago, 1 s ago and now.
     frame_stride: int = 1
@@ -191,6 +191,8 @@ class MobileVLAR1Config(PreTrainedConfig):
             raise ValueError(f"--policy.preset={self.preset!r}: expected one of {list(PRESETS)}")
         if self.depth_unit not in ("mm", "m"):
             raise ValueError(f"--policy.depth_unit={self.depth_unit!r}: expected 'mm' or 'm'")
+        if self.num_frames is None:
+            self.num_frames = 8 if self.preset == "paper" else 1
         if self.num_frames < 1:
             raise ValueError(f"--policy.num_frames={self.num_frames}: expected at least 1")
         if self.frame_stride < 1:

@@ -342,15 +342,14 @@ class MobileVLAR1Policy(PreTrainedPolicy):
 
     def _with_episode_history(self, batch: dict[str, Any]) -> dict[str, Any]:
         """The navila recipe in training: the RGB frames of each sample's episode so far (`EpisodeFrames`), read
-        by its `index` and `frame_index`, in place of the single current frame LeRobot gives."""
+        by its `index`, in place of the single current frame LeRobot gives."""
         key = self.config.resolved_rgb_key
         if self.episode_frames is None or not isinstance(batch.get(key), Tensor) or batch[key].dim() != 4:
             return batch
-        for name in ("index", "frame_index"):
-            if not isinstance(batch.get(name), Tensor):
-                raise ValueError(f"--policy.prompt_recipe=navila with num_frames={self.config.num_frames} needs each "
-                                 f"training frame's batch['{name}'] (lerobot-train passes it)")
-        frames = self.episode_frames.history(batch["index"], batch["frame_index"], batch[key], self.config.num_frames)
+        if not isinstance(batch.get("index"), Tensor):
+            raise ValueError(f"--policy.prompt_recipe=navila with num_frames={self.config.num_frames} needs each "
+                             "training frame's batch['index'] (lerobot-train passes it)")
+        frames = self.episode_frames.history(batch["index"], batch[key], self.config.num_frames)
         return {**batch, key: frames}
 
     def _in_stop_window(self, batch: dict[str, Any], b: int) -> Tensor:

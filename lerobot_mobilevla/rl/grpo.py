@@ -51,6 +51,8 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from lerobot_mobilevla.model.tokenizer import decode_completions
+
 RewardFunc = Callable[..., list]
 
 LOSS_TYPES = ("dapo", "grpo")
@@ -386,7 +388,8 @@ def token_logps(
     return torch.gather(logits, -1, targets.unsqueeze(-1)).squeeze(-1) - torch.logsumexp(logits, dim=-1)
 
 
-ADAPTER_PARAM_MARKERS = ("lora_", "modules_to_save")  # peft parameters that `disable_adapter()` switches off
+# peft parameters that `disable_adapter()` switches off (LoRA, modules_to_save, trainable vocabulary rows)
+ADAPTER_PARAM_MARKERS = ("lora_", "modules_to_save", "trainable_tokens_")
 
 
 def freeze_all_but_adapters(model: nn.Module) -> list[str]:
@@ -505,7 +508,7 @@ def generate_groups(model: nn.Module, tokenizer: Any, batch: PromptBatch, cfg: G
     model.train(was_training)
     completion_ids = output[:, prompt_ids.shape[1] :]
     mask = completion_mask(completion_ids, [eos])
-    completions = tokenizer.batch_decode(completion_ids * mask + pad * (1 - mask), skip_special_tokens=True)
+    completions = decode_completions(tokenizer, completion_ids, mask)  # the policy's decoding rule
     columns = {key: [v for v in values for _ in range(n)] for key, values in batch.reward_columns.items()}
     prompts = [p for p in batch.prompts for _ in range(n)]
     repeat = {key: value.repeat_interleave(n, dim=0) for key, value in extras.items()}

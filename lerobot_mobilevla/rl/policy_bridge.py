@@ -62,12 +62,14 @@ def load_checkpoint(policy_path: str | Path, device: str | None = None) -> tuple
 
 def merge_adapter(policy: Any) -> None:
     """Fold a LoRA adapter on `policy.model.llm` into its base weights (peft's `merge_and_unload`), in place;
-    the config then says `use_lora=False`. A policy without an adapter is left as it is."""
+    the config then says `use_lora=False` and `checkpoint_weights="full"` (the base no longer equals the
+    pretrained one, so checkpoints hold every weight). A policy without an adapter is left as it is."""
     from peft import PeftModel
 
     if isinstance(policy.model.llm, PeftModel):
         policy.model.llm = policy.model.llm.merge_and_unload()
         policy.config.use_lora = False
+        policy.config.checkpoint_weights = "full"
 
 
 def load_for_grpo(
