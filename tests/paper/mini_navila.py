@@ -60,6 +60,8 @@ def write_tokenizer(directory: Path):
                                   model_max_length=4096, padding_side="right")
     tok.chat_template = LLAMA3_CHAT_TEMPLATE
     tok.save_pretrained(str(directory), save_jinja_files=False)
+    specials = {"bos_token": tok.bos_token, "eos_token": tok.eos_token}  # the 8B's file set (transformers 5 writes none)
+    (directory / "special_tokens_map.json").write_text(json.dumps(specials, indent=2))
     return tok
 
 
