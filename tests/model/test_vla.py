@@ -45,7 +45,8 @@ def test_presets(model, cfg, tokenizer):
     big = paper()
     assert big.to_dict()["lora"] == {"enabled": True, "r": 16, "alpha": 32, "dropout": 0.05,
                         "target_modules": ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]}
-    assert big.pretrained["llm"] == {"repo": "a8cheng/navila-llama3-8b-8f", "subfolder": "llm"}
+    assert big.pretrained == {"navila": "a8cheng/navila-llama3-8b-8f", "depth": "depth-anything/Depth-Anything-V2-Small-hf"}
+    assert (big.projector_type, big.tokens_per_image) == ("mlp_downsample", 196)  # 27x27 SigLIP grid, 2x2-merged
     assert big.num_frames == 8 and big.llm["hidden_size"] == 4096
 
 
@@ -206,41 +207,13 @@ def test_save_load_round_trip(model, tokenizer, cfg, tmp_path):
         MobileVLAModel.from_pretrained(tmp_path)
 
 
-def test_from_pretrained_components_loads_local_directories(cfg, tokenizer, tmp_path):
-    """The `paper()` loading path, on local directories with NaVILA's layout (llm/, vision_tower/)."""
-    from transformers import (DepthAnythingConfig, DepthAnythingForDepthEstimation, LlamaConfig, LlamaForCausalLM,
-                              SiglipVisionConfig, SiglipVisionModel)
-
-    torch.manual_seed(5)
-    LlamaForCausalLM(LlamaConfig.from_dict(cfg.llm)).save_pretrained(tmp_path / "navila" / "llm")
-    SiglipVisionModel(SiglipVisionConfig.from_dict(cfg.vision)).save_pretrained(tmp_path / "navila" / "vision_tower")
-    depth = DepthAnythingForDepthEstimation(DepthAnythingConfig.from_dict(cfg.depth))
-    depth.save_pretrained(tmp_path / "depth_anything")
-    cfg.pretrained = {
-        "llm": {"repo": str(tmp_path / "navila"), "subfolder": "llm"},
-        "vision_tower": {"repo": str(tmp_path / "navila"), "subfolder": "vision_tower"},
-        "depth_tower": {"repo": str(tmp_path / "depth_anything"), "subfolder": None},
-    }
-    model = MobileVLAModel.from_pretrained_components(cfg)
-    saved_llm = LlamaForCausalLM.from_pretrained(tmp_path / "navila" / "llm")
-    torch.testing.assert_close(model.llm.model.layers[0].self_attn.q_proj.weight, saved_llm.model.layers[0].self_attn.q_proj.weight)
-    torch.testing.assert_close(model.depth_tower.backbone.embeddings.patch_embeddings.projection.weight,
-                               depth.backbone.embeddings.patch_embeddings.projection.weight)
-    assert not any(p.requires_grad for p in model.vision_tower.parameters())
-    # the merged config rebuilds the same architecture offline
-    rebuilt = MobileVLAModel(MobileVLAModelConfig.from_dict(json.loads(json.dumps(model.config.to_dict()))))
-    rebuilt.load_state_dict(model.state_dict())
-    inputs = _inputs(tokenizer, cfg)
-    torch.testing.assert_close(rebuilt(**inputs).logits, model(**inputs).logits)
-
-
 def test_positions_from_mask():
     mask = torch.tensor([[0, 0, 1, 1, 1], [1, 1, 1, 1, 1]])
     assert positions_from_mask(mask).tolist() == [[0, 0, 0, 1, 2], [0, 1, 2, 3, 4]]
 
 
 def test_bfloat16_model_runs(model, tokenizer, cfg):
-    """The dtype path `from_pretrained_components(dtype=torch.bfloat16)` uses for the 8B model."""
+    """The dtype the paper preset loads the 8B model in (`from_navila(dtype=torch.bfloat16)`)."""
     model.to(torch.bfloat16)
     inputs = _inputs(tokenizer, cfg)
     logits = model(**inputs).logits
