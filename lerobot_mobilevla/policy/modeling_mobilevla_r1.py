@@ -314,16 +314,19 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         eos = self.tokenizer.eos_token_id
         budget = self.config.max_target_tokens - 1
         rows = [(p, fit_target_ids(t, budget, self.think_close_id) + [eos]) for p, t in zip(prompts, targets, strict=True)]
-        length = max(len(p) + len(t) for p, t in rows)
+        # Prompts left-padded to end at one column P, targets right-padded after it: the LM head then runs on
+        # the target positions only (`logits_to_keep`), not on the ~2K prompt tokens of the paper preset.
+        prompt_len, target_len = max(len(p) for p, _ in rows), max(len(t) for _, t in rows)
+        length = prompt_len + target_len
         device = inputs["pixel_values"].device
         ids = torch.full((b, length), self.tokenizer.pad_token_id, dtype=torch.long)
-        labels = torch.full((b, length), IGNORE_INDEX, dtype=torch.long)
+        labels = torch.full((b, target_len + 1), IGNORE_INDEX, dtype=torch.long)  # positions P-1 .. L-1
         mask = torch.zeros((b, length), dtype=torch.long)
-        for i, (p, t) in enumerate(rows):  # right padding; the prompt is masked out of the loss
-            ids[i, : len(p) + len(t)] = torch.tensor(p + t)
-            labels[i, len(p) : len(p) + len(t)] = torch.tensor(t)
-            mask[i, : len(p) + len(t)] = 1
-        out = self.model(input_ids=ids.to(device), attention_mask=mask.to(device),
+        for i, (p, t) in enumerate(rows):  # the prompt is masked out of the loss
+            ids[i, prompt_len - len(p) : prompt_len + len(t)] = torch.tensor(p + t)
+            labels[i, 1 : 1 + len(t)] = torch.tensor(t)
+            mask[i, prompt_len - len(p) : prompt_len + len(t)] = 1
+        out = self.model(input_ids=ids.to(device), attention_mask=mask.to(device), logits_to_keep=target_len + 1,
                          output_hidden_states=self.goal_head is not None, **inputs)
         is_stop = torch.tensor([self._is_stop(t) for t in target_texts], dtype=torch.bool)
         weighted = is_stop | self._in_stop_window(batch, b)
@@ -332,9 +335,8 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         logs = {"ce_loss": float(loss.detach()), "target_tokens": float((labels != IGNORE_INDEX).sum()) / b,
                 "stop_frames": float(is_stop.float().mean()), "weighted_frames": float(weighted.float().mean())}
         if self.goal_head is not None:
-            last_prompt = torch.tensor([len(p) - 1 for p, _ in rows], device=device)
             state = out.hidden_states[self.config.goal_head_layer]
-            goal_loss = self.goal_loss(state[torch.arange(b, device=device), last_prompt], batch)
+            goal_loss = self.goal_loss(state[:, prompt_len - 1], batch)  # every prompt ends at column P - 1
             loss = loss + self.config.goal_loss_weight * goal_loss
             logs["goal_loss"] = float(goal_loss.detach())
         logs["loss"] = float(loss.detach())
