@@ -132,8 +132,9 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         window_on = config.stop_loss_window_s > 0 and dataset_meta is not None
         self.frames_to_end = frames_to_episode_end(dataset_meta) if window_on else None
         # The navila recipe's episode-wide history of training frames, read from the dataset by index.
-        navila_history = config.prompt_recipe == "navila" and config.num_frames > 1 and dataset_meta is not None
-        self.episode_frames = EpisodeFrames(dataset_meta, config.resolved_rgb_key) if navila_history else None
+        self.episode_frames = None
+        if dataset_meta is not None:
+            self.read_history_from(dataset_meta)
         self.stop_window_frames = round(config.stop_loss_window_s * dataset_meta.fps) if window_on else 0
         self.last_reasoning: list[str] = []
         self.last_decisions: list[cot.ParsedCommand] = []
@@ -304,7 +305,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         """Masked next-token CE on the target completion (its stop frames and the stop window's weighted
         `stop_loss_weight` times; + the weighted goal loss when on); a CoT longer than `max_target_tokens` is
         cut inside its reasoning, keeping the answer (`fit_target_ids`). -> (loss, logs)."""
-        batch = self._with_episode_history(batch)
+        batch = self.with_episode_history(batch)
         inputs = self.model_inputs(batch)
         b = inputs["pixel_values"].shape[0]
         tasks = self._tasks(batch, b)
@@ -342,15 +343,20 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         logs["loss"] = float(loss.detach())
         return loss, logs
 
-    def _with_episode_history(self, batch: dict[str, Any]) -> dict[str, Any]:
-        """The navila recipe in training: the RGB frames of each sample's episode so far (`EpisodeFrames`), read
-        by its `index`, in place of the single current frame LeRobot gives."""
+    def read_history_from(self, dataset_meta: Any) -> None:
+        """Read the navila recipe's past frames of dataset samples from this dataset (`EpisodeFrames`); a no-op
+        for the mobilevla recipe (LeRobot's delta timestamps give its frames) and for a single frame."""
+        if self.config.prompt_recipe == "navila" and self.config.num_frames > 1:
+            self.episode_frames = EpisodeFrames(dataset_meta, self.config.resolved_rgb_key)
+
+    def with_episode_history(self, batch: dict[str, Any]) -> dict[str, Any]:
+        """The navila recipe on dataset samples: the RGB frames of each sample's episode so far (`EpisodeFrames`),
+        read by its `index`, in place of the single current frame LeRobot gives. Unchanged without a dataset to
+        read from (`read_history_from`) or without `index` (observations from an env keep their own history)."""
         key = self.config.resolved_rgb_key
-        if self.episode_frames is None or not isinstance(batch.get(key), Tensor) or batch[key].dim() != 4:
+        if (self.episode_frames is None or not isinstance(batch.get(key), Tensor) or batch[key].dim() != 4
+                or not isinstance(batch.get("index"), Tensor)):
             return batch
-        if not isinstance(batch.get("index"), Tensor):
-            raise ValueError(f"--policy.prompt_recipe=navila with num_frames={self.config.num_frames} needs each "
-                             "training frame's batch['index'] (lerobot-train passes it)")
         frames = self.episode_frames.history(batch["index"], batch[key], self.config.num_frames)
         return {**batch, key: frames}
 

@@ -135,7 +135,7 @@ def observation_prompt_batch(policy: Any, batch: dict[str, Any], reward_columns:
     tasks = batch.get("task")
     if isinstance(tasks, str):
         tasks = [tasks]
-    inputs = policy.model_inputs(batch)
+    inputs = policy.model_inputs(policy.with_episode_history(batch))  # the navila recipe's frames, as in SFT
     n = inputs["pixel_values"].shape[0]
     if not isinstance(tasks, list) or len(tasks) != n or not all(isinstance(t, str) and t.strip() for t in tasks):
         raise ValueError(f"batch['task']: expected {n} non-empty instruction strings, got {tasks!r}")

@@ -262,6 +262,7 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
         if dataset_root is None or repo_id is None:
             raise SystemExit(f"--mode {settings.mode} needs --dataset-root and --repo-id (the LeRobotDataset of step-level frames)")
         dataset = policy_dataset(policy.config, repo_id, dataset_root)
+        policy.read_history_from(dataset.meta)
         return FramePromptSource(dataset, frames_to_prompt_batch(policy, pre), cfg.samples_per_step, seed=cfg.seed)
 
     def visited_source() -> Any:

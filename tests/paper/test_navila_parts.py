@@ -101,3 +101,23 @@ def test_an_over_long_cot_is_cut_inside_think_and_keeps_the_answer():
     decoded = decode_completions(tok, torch.tensor([cut]))[0]
     assert decoded.startswith("<think>the cube") and decoded.endswith("</think><answer>{\"velocity\": [0.5, 0, 0], \"action\": \"move\"}</answer>")
     assert fit_target_ids(ids[:10], 40, 5) == ids[:10]
+
+
+def test_training_history_is_navilas_frames_of_the_episode_so_far(tmp_path):
+    """`EpisodeFrames` on a real LeRobotDataset: frame 4 of episode 1 sees 3 black frames, then its episode's
+    frames 0..3, then itself (from the batch); frames of episode 0 never leak in."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from policy.conftest import write_dataset
+
+    from lerobot_mobilevla.data.episode_frames import EpisodeFrames
+
+    dataset = LeRobotDataset("local/tiny", root=write_dataset(tmp_path / "ds", with_cot=False, depth=False))
+    key = "observation.images.rgb"
+    frames = EpisodeFrames(dataset.meta, key)
+    current = torch.rand(1, *dataset[10][key].shape)
+    history = frames.history(torch.tensor([10]), current, num_frames=8)  # episode 1 starts at index 6
+    assert history.shape == (1, 8, *current.shape[1:])
+    assert not history[0, :3].any()
+    for slot, index in zip(range(3, 7), range(6, 10)):
+        torch.testing.assert_close(history[0, slot], dataset[index][key])
+    torch.testing.assert_close(history[0, 7], current[0])
