@@ -121,3 +121,20 @@ def test_training_history_is_navilas_frames_of_the_episode_so_far(tmp_path):
     for slot, index in zip(range(3, 7), range(6, 10)):
         torch.testing.assert_close(history[0, slot], dataset[index][key])
     torch.testing.assert_close(history[0, 7], current[0])
+
+
+def test_cot_length_distribution_of_a_dataset(tmp_path, mini_checkpoints):
+    """`python -m lerobot_mobilevla.data.cot_lengths` on a LeRobotDataset with CoT rows, NaVILA's tokenizer."""
+    from policy.conftest import write_dataset
+
+    from lerobot_mobilevla.data.cot_lengths import cot_texts, length_summary
+    from transformers import AutoTokenizer
+
+    root = write_dataset(tmp_path / "ds", with_cot=True, episodes=2, frames=3, depth=False)
+    texts = cot_texts(root)
+    assert {k: len(v) for k, v in texts.items()} == {"cot_step": 6, "cot_episode": 2}
+    tokenizer = AutoTokenizer.from_pretrained(mini_checkpoints[0], subfolder="llm")
+    summary = length_summary(tokenizer, texts)
+    step = summary["cot_step"]
+    expected = [len(tokenizer(t, add_special_tokens=False).input_ids) + 1 for t in texts["cot_step"]]
+    assert (step["rows"], step["min"], step["max"]) == (6, min(expected), max(expected))

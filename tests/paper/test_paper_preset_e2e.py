@@ -75,6 +75,11 @@ def test_paper_preset_trains_grpo_reloads_and_evaluates_on_a_mini_navila(mini_ch
         name = next(k for k in sorted(saved) if "lora_B" in k)
         torch.testing.assert_close(policy.state_dict()[name], f.get_tensor(name))
     mc = policy.model.config
+    llm = policy.model.llm.get_base_model()
+    assert llm.config._attn_implementation == "sdpa" and llm.is_gradient_checkpointing
+    assert policy.model.vision_tower.vision_tower.config._attn_implementation == "sdpa"
+    assert llm.model.layers[0].mlp.up_proj.base_layer.weight.dtype == torch.bfloat16  # the frozen base in bf16
+    assert llm.model.layers[0].mlp.up_proj.lora_A.default.weight.dtype == torch.float32  # adapters train in fp32
     ids = policy.tokenizer(policy.prompt_text("go to the red cube"), add_special_tokens=False).input_ids
     assert ids.count(mc.image_token_id) == 8 * 9 and ids.count(mc.depth_token_id) == mc.tokens_per_depth
     assert ids.count(mc.points_token_id) == 8 and policy.tokenizer.convert_tokens_to_ids("<image>") == mc.image_token_id
