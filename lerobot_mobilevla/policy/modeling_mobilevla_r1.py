@@ -27,7 +27,6 @@ from lerobot_mobilevla.data.episode_frames import EpisodeFrames
 from lerobot_mobilevla.data.frame_column import FrameColumn, frames_to_episode_end
 from lerobot_mobilevla.model.config import MobileVLAModelConfig
 from lerobot_mobilevla.model.lora import apply_lora
-from lerobot_mobilevla.model.navila import REPORT_NAME
 from lerobot_mobilevla.model.tokenizer import decode_completions, fit_target_ids
 from lerobot_mobilevla.model.vla import MobileVLAModel
 

@@ -8,13 +8,14 @@ import json
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
 from cli_env import cli_env
 from rl.grpo_stage_helpers import REPO_ID, write_expert_dataset
 
-BIN = __import__("pathlib").Path(sys.executable).parent
+BIN = Path(sys.executable).parent
 # Our point encoder at a CPU size (ours, trained from scratch; NaVILA and Depth Anything fix everything else).
 SMALL_POINTS = json.dumps({"num_points": 64, "points": {"hidden_size": 32, "num_layers": 1, "patch_size": 32}, "tokens_per_points": 8})
 
