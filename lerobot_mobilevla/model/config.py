@@ -6,7 +6,7 @@ can embed `asdict(cfg)` and a checkpoint rebuilds offline with `MobileVLAModelCo
 Two presets:
 - `tiny()`: a few million parameters, random init, built offline from configs (CPU tests, smoke runs);
 - `paper()`: the sizes of the paper and the hub ids of the real components (NaVILA's Llama-3-8B LLM and
-  SigLIP tower, Depth Anything V2 Small) that `MobileVLAModel.from_pretrained_components` loads (online).
+  SigLIP tower and `mlp_downsample` projector, Depth Anything V2 Small) that `MobileVLAModel.from_navila` loads.
 """
 
 from __future__ import annotations

@@ -57,7 +57,7 @@ class MobileVLAModel(nn.Module):
         depth_backbone: nn.Module | None = None,
     ):
         """Build from `config` with random init (offline). The keyword modules replace the built ones
-        (used by `from_pretrained_components`; their configs must match `config`)."""
+        (used by `from_navila`; their configs must match `config`)."""
         super().__init__()
         from transformers import LlamaConfig, LlamaForCausalLM
 
