@@ -53,7 +53,7 @@ class MobileVLAR1Config(PreTrainedConfig):
     # e.g. '{"vision": {"hidden_size": 128, "num_hidden_layers": 3}}' (nested dicts merge into the sub-config
     # of the same name; unknown fields raise). With `model` given (a checkpoint), it must already hold them.
     model_overrides: dict | None = None
-    # Tokenizer: None = the shipped tiny tokenizer (tiny preset) or the preset's hub id; a checkpoint
+    # Tokenizer: None = the shipped tiny tokenizer (tiny preset) or NaVILA's llm/ one (paper preset); a checkpoint
     # directory's own tokenizer files always win when loading with `from_pretrained`.
     tokenizer_name_or_path: str | None = None
     # RGB frames given to the model, the current one last (None = the preset's: paper 8 as NaVILA, tiny 1): the policy's
