@@ -52,14 +52,15 @@ class RGBTower(nn.Module):
     """SigLIP vision tower over T past frames.
 
     forward: `pixel_values (B, T, 3, H, W)` floats in [0, 1] -> `(B, T * tokens_per_image, C_vision)`,
-    frames in the given order, each frame's patch grid average-pooled to `tokens_per_image` tokens.
+    frames in the given order, each frame's patch grid average-pooled to `tokens_per_image` tokens (None:
+    every patch token, for a projector that merges the grid itself, NaVILA's `mlp_downsample`).
     Frames are resized to `image_size` and normalised with SigLIP's mean = std = 0.5 (i.e. to [-1, 1]).
     Module layout `vision_tower.vision_model.*` = the transformers `SiglipVisionModel` keys.
     """
 
     def __init__(
-        self, vision_config: dict, tokens_per_image: int, image_size: int, model: nn.Module | None = None,
-        select_layer: int | None = None,
+        self, vision_config: dict, tokens_per_image: int | None, image_size: int, model: nn.Module | None = None,
+        select_layer: int | None = None, attn_implementation: str | None = None,
     ):
         """`model`: an already built (e.g. pretrained) `SiglipVisionModel` to use instead of a random one.
         `select_layer`: None = the post-LayerNorm last hidden state; an int i = encoder `hidden_states[i]`
@@ -67,7 +68,12 @@ class RGBTower(nn.Module):
         super().__init__()
         from transformers import SiglipVisionConfig, SiglipVisionModel
 
-        self.vision_tower = model if model is not None else SiglipVisionModel(SiglipVisionConfig.from_dict(vision_config))
+        if model is None:
+            config = SiglipVisionConfig.from_dict(vision_config)
+            if attn_implementation is not None:
+                config._attn_implementation = attn_implementation
+            model = SiglipVisionModel(config)
+        self.vision_tower = model
         self.tokens_per_image = tokens_per_image
         self.image_size = image_size
         self.select_layer = select_layer
@@ -84,7 +90,9 @@ class RGBTower(nn.Module):
             hidden = self.vision_tower(pixel_values=frames.to(dtype)).last_hidden_state  # (B*T, n, C)
         else:
             hidden = self.vision_tower(pixel_values=frames.to(dtype), output_hidden_states=True).hidden_states[self.select_layer]
-        return pool_patch_tokens(hidden, self.tokens_per_image).reshape(b, t * self.tokens_per_image, -1)
+        if self.tokens_per_image is not None:
+            hidden = pool_patch_tokens(hidden, self.tokens_per_image)
+        return hidden.reshape(b, -1, hidden.shape[-1])
 
 
 EFFICIENTNET_LITE0 = "efficientnet-lite0"
@@ -184,8 +192,9 @@ def build_rgb_tower(config, vision_model: nn.Module | None = None) -> nn.Module:
         if vision_model is not None:
             raise ValueError("vision_tower_type='efficientnet_lite0' loads its own weights; a SigLIP vision_model was given")
         return EfficientNetLiteTower(config.efficientnet, config.tokens_per_image, config.image_size)
-    return RGBTower(config.vision, config.tokens_per_image, config.image_size, model=vision_model,
-                    select_layer=config.vision_select_layer)
+    downsample = config.projector_type == "mlp_downsample"  # the projector merges the full patch grid
+    return RGBTower(config.vision, None if downsample else config.tokens_per_image, config.image_size, model=vision_model,
+                    select_layer=config.vision_select_layer, attn_implementation=config.attn_implementation)
 
 
 class DepthTower(nn.Module):
