@@ -82,5 +82,7 @@ def test_bad_settings_are_refused():
         MobileVLAModel(MobileVLAModelConfig.from_dict({**effnet_config().to_dict(), "image_size": 80}))
     with pytest.raises(ValueError, match=r"trainable_blocks=17: expected None or 0\.\.16"):
         MobileVLAModel(effnet_config(trainable_blocks=17))
+    with pytest.raises(ValueError, match="tower takes 'mlp2x_gelu' only"):
+        MobileVLAModelConfig.from_dict({**effnet_config().to_dict(), "projector_type": "mlp_downsample"})
     with pytest.raises(ValueError, match="vision_tower_type: expected one of"):
         MobileVLAModelConfig.from_dict({**tiny().to_dict(), "vision_tower_type": "resnet"})
