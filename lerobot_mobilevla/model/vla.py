@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from .config import MobileVLAModelConfig
-from .encoders import DepthTower, PointTransformerEncoder, RGBTower
+from .encoders import DepthTower, PointTransformerEncoder, build_rgb_tower
 from .projector import build_projector
 
 MODALITIES = ("image", "depth", "points")
@@ -67,10 +67,7 @@ class MobileVLAModel(nn.Module):
             llm_config._attn_implementation = config.attn_implementation
             llm = LlamaForCausalLM(llm_config)
         self.llm = llm
-        downsample = config.projector_type == "mlp_downsample"  # the projector merges the full patch grid
-        self.vision_tower = RGBTower(config.vision, None if downsample else config.tokens_per_image, config.image_size,
-                                     model=vision_model, select_layer=config.vision_select_layer,
-                                     attn_implementation=config.attn_implementation)
+        self.vision_tower = build_rgb_tower(config, vision_model)
         self.depth_tower = DepthTower(
             config.depth, config.tokens_per_depth, config.depth_size, config.max_depth_m, backbone=depth_backbone
         )
