@@ -24,6 +24,7 @@ from torch import Tensor
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.data.cot_targets import CoTTargets
 from lerobot_mobilevla.data.frame_column import FrameColumn, frames_to_episode_end
+from lerobot_mobilevla.distributed import data_parallel_denominator, world_size
 from lerobot_mobilevla.model.config import MobileVLAModelConfig
 from lerobot_mobilevla.model.lora import apply_lora
 from lerobot_mobilevla.model.vla import MobileVLAModel
@@ -41,11 +42,16 @@ def frame_weighted_ce(logits: Tensor, labels: Tensor, frame_weights: Tensor) -> 
 
     `logits (B, L, V)` at t predict `labels (B, L)` at t + 1 (transformers' shift; -100 = not in the loss);
     `frame_weights (B,)`. Returns sum_i w_i sum_t ce_it / sum_i w_i n_i, transformers' token mean when all w_i = 1.
+    Under DDP (a loss that carries gradients, several processes) the denominator is the global batch's
+    (`distributed.data_parallel_denominator`): the update equals one process's on the whole global batch.
     """
     shifted_logits, shifted_labels = logits[:, :-1].float(), labels[:, 1:]
     token_ce = F.cross_entropy(shifted_logits.transpose(1, 2), shifted_labels, ignore_index=IGNORE_INDEX, reduction="none")
     token_weights = frame_weights[:, None].float() * (shifted_labels != IGNORE_INDEX).float()
-    return (token_ce * token_weights).sum() / token_weights.sum().clamp_min(1e-12)
+    denominator = token_weights.sum()
+    if token_ce.requires_grad and world_size() > 1:
+        denominator = data_parallel_denominator(denominator)
+    return (token_ce * token_weights).sum() / denominator.clamp_min(1e-12)
 
 
 def goal_regression_target(goal: Tensor) -> Tensor:
@@ -101,6 +107,12 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         )
         self.use_depth = config.resolved_depth_key is not None
         self.use_points = config.has_points_input or self.use_depth
+        # The towers of a modality this policy never feeds get no gradient: kept out of the optimiser and of
+        # DDP's gradient reduction (which otherwise waits for them or needs find_unused_parameters).
+        unused = [] if self.use_depth else [self.model.depth_tower, self.model.depth_projector]
+        unused += [] if self.use_points else [self.model.point_encoder, self.model.point_projector]
+        for module in unused:
+            module.requires_grad_(False)
         # CoT targets of the training dataset, looked up by frame index (None outside training).
         self.cot_targets = CoTTargets.from_dataset_meta(dataset_meta, config.recipe) if dataset_meta is not None else None
         # The goal loss's targets, by frame index (the processor drops non-observation columns).
