@@ -51,6 +51,8 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from .distributed import SingleProcess
+
 RewardFunc = Callable[..., list]
 
 LOSS_TYPES = ("dapo", "grpo")
@@ -574,6 +576,8 @@ def train_grpo(
     generate_fn: Callable[[nn.Module, Any, PromptBatch, GRPOConfig], Groups] = generate_groups,
     first_step: int = 1,
     reference_model: nn.Module | None = None,
+    processes: SingleProcess | None = None,
+    on_log: Callable[[dict[str, float]], None] | None = None,
 ) -> list[dict[str, float]]:
     """Run GRPO steps `first_step..cfg.max_steps` on `model` in place; returns the per-step logs (also JSONL / stdout).
 
@@ -584,12 +588,16 @@ def train_grpo(
     first_step > 1 continues a run that saved after step `first_step - 1` (the caller restores the weights
     and passes a fresh `cfg.seed`; the optimiser's moments restart). reference_model: pi_ref for a model
     without adapter (default: a frozen copy of `model` as it is now; a resumed run passes the SFT model).
+    processes: `distributed.AcceleratedProcesses` under `accelerate launch` (`prompt_source` then yields this rank's
+    share of each step's groups; the logs and the history are the global batch's), default one process.
+    on_log(record): called on rank 0 with each step's log record (e.g. W&B, `stage.wandb_logger`).
     """
     if not 1 <= first_step <= cfg.max_steps:
         raise ValueError(f"train_grpo: first_step={first_step}, expected 1 <= first_step <= max_steps={cfg.max_steps}")
     if not reward_funcs:
         raise ValueError("train_grpo: reward_funcs is empty; GRPO needs at least one reward function")
-    torch.manual_seed(cfg.seed)
+    processes = processes or SingleProcess()
+    torch.manual_seed(processes.seed_for(cfg.seed))
     weights = effective_reward_weights(cfg, len(reward_funcs))
     reward_names = [_name(f) for f in reward_funcs]
     params = [p for p in model.parameters() if p.requires_grad]
@@ -599,24 +607,28 @@ def train_grpo(
         params, lr=cfg.learning_rate, betas=cfg.adam_betas, weight_decay=cfg.weight_decay
     )
     reference = Reference(model, reference_model) if cfg.beta != 0.0 else None
+    train_model, optimizer = processes.prepare(model, optimizer)  # the reference and generation stay unwrapped
     keep_logits = _accepts_logits_to_keep(model)
     answer_id = answer_token_id(tokenizer) if cfg.loss_tokens == "answer" else None
-    log_file = _open_log(cfg.log_path)
+    log_file = _open_log(cfg.log_path if processes.is_main else None)
     batches = iter(prompt_source)
     history: list[dict[str, float]] = []
     model.train()
 
-    for step in (bar := tqdm(range(first_step, cfg.max_steps + 1), desc="GRPO", disable=not cfg.progress)):
+    for step in (bar := tqdm(range(first_step, cfg.max_steps + 1), desc="GRPO", disable=not (cfg.progress and processes.is_main))):
         t0 = time.perf_counter()
 
         # 1-2. N responses per prompt in one batch, then every reward function on every response
         groups = generate_fn(model, tokenizer, next(batches), cfg)
         generation_time_s = time.perf_counter() - t0
         rewards_per_func = score_completions(reward_funcs, groups)  # (B*N, K)
+        rows_here = slice(processes.rank * len(groups.completions), (processes.rank + 1) * len(groups.completions))
+        rewards_per_func = processes.gather(rewards_per_func)  # the global batch's, in rank order
         rewards = total_rewards(rewards_per_func, weights)
 
         # 3. group-relative advantages
         advantages, reward_std = group_advantages(rewards, cfg.num_generations, cfg.scale_rewards)
+        advantages = advantages[rows_here]
 
         # 4. old (generation-time) and reference log-probs, no gradient
         input_ids = torch.cat([groups.prompt_ids, groups.completion_ids], dim=1)
@@ -642,23 +654,26 @@ def train_grpo(
                     ref_logps = torch.cat([logps_of(ref_module, r) for r in chunks])
 
         # 5. num_iterations clipped-objective updates on this generation batch
-        normalizer = float(mask.sum().clamp(min=1)) if cfg.loss_type == "dapo" else float(mask.shape[0])
+        normalizer = processes.denominator(float(mask.sum().clamp(min=1)) if cfg.loss_type == "dapo" else float(mask.shape[0]))
         totals = {"loss": 0.0, "kl": 0.0, "clipped": 0.0, "grad_norm": 0.0}
         for _ in range(cfg.num_iterations):
             optimizer.zero_grad(set_to_none=True)
-            sums = {"kl": 0.0, "clipped": 0.0, "tokens": 0.0}
+            sums = {"loss": 0.0, "kl": 0.0, "clipped": 0.0, "tokens": 0.0}
             for rows in chunks:
-                logps = logps_of(model, rows)
-                old = logps.detach() if old_logps is None else old_logps[rows]
-                ref = None if ref_logps is None else ref_logps[rows]
-                loss, stats = grpo_loss(
-                    logps, old, ref, advantages[rows], mask[rows], cfg.epsilon, cfg.beta, cfg.loss_type, normalizer
-                )
-                loss.backward()
-                totals["loss"] += loss.item() / cfg.num_iterations
-                for key in sums:
+                with processes.no_sync(train_model) if rows != chunks[-1] else contextlib.nullcontext():
+                    logps = logps_of(train_model, rows)  # the last micro-batch's backward reduces the gradients
+                    old = logps.detach() if old_logps is None else old_logps[rows]
+                    ref = None if ref_logps is None else ref_logps[rows]
+                    loss, stats = grpo_loss(
+                        logps, old, ref, advantages[rows], mask[rows], cfg.epsilon, cfg.beta, cfg.loss_type, normalizer
+                    )
+                    processes.backward(loss)
+                sums["loss"] += loss.item()
+                for key in ("kl", "clipped", "tokens"):
                     sums[key] += stats[key].item()
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            sums = {key: processes.mean(value) if key == "loss" else processes.total(value) for key, value in sums.items()}
+            totals["loss"] += sums["loss"] / cfg.num_iterations
+            grad_norm = processes.clip_grad_norm_(params, cfg.max_grad_norm)
             optimizer.step()
             totals["kl"] += sums["kl"] / max(sums["tokens"], 1.0) / cfg.num_iterations
             totals["clipped"] += sums["clipped"] / max(sums["tokens"], 1.0) / cfg.num_iterations
@@ -674,17 +689,20 @@ def train_grpo(
             frac_reward_zero_std=_zero_std_share(rewards, cfg.num_generations),
             kl=totals["kl"],
             clip_ratio=totals["clipped"],
-            completion_length=float(groups.completion_mask.sum(dim=1).float().mean()),
-            loss_length=float(mask.sum(dim=1).float().mean()),  # tokens a completion gives the loss
+            completion_length=float(processes.gather(groups.completion_mask.sum(dim=1).float()).mean()),
+            loss_length=float(processes.gather(mask.sum(dim=1).float()).mean()),  # tokens a completion gives the loss
             loss=totals["loss"],
             grad_norm=totals["grad_norm"],
             step_time_s=time.perf_counter() - t0,
             generation_time_s=generation_time_s,
         )
         history.append(record)
-        _write_log(log_file, record, bar, step, cfg.log_every)
+        if processes.is_main:
+            _write_log(log_file, record, bar, step, cfg.log_every)
+            if on_log is not None:
+                on_log(record)
         if save_fn is not None and ((cfg.save_steps and step % cfg.save_steps == 0) or step == cfg.max_steps):
-            save_fn(step)
+            processes.save(save_fn, step)
 
     if log_file is not None:
         log_file.close()

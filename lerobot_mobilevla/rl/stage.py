@@ -39,6 +39,11 @@
   (`episodes.EpisodeSettings`).
 - `device`: where to train (default: the checkpoint's).
 
+Several processes: `accelerate launch --multi_gpu --num_processes N -m lerobot_mobilevla.rl.stage ...` (the same
+arguments; `--multi_gpu` also on CPU, where it runs gloo): each rank generates its share of every step's
+`samples_per_step` groups (a multiple of N), Accelerate reduces the gradients, rank 0 writes what follows
+(`lerobot_mobilevla.rl.distributed`). `--wandb` also logs each step to Weights & Biases (`wandb_logger`).
+
 Outputs in `--output-dir`: `pretrained_model/` (loadable by `lerobot-eval --policy.path` and
 `MobileVLAR1Policy.from_pretrained`), `grpo_log.jsonl` (one line per step), `grpo_progress.json` (the last
 saved step), `grpo_summary.json` (steps, first/last mean of each reward component, wall time, peak RSS);
@@ -61,6 +66,7 @@ import resource
 import sys
 import time
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 from lerobot_mobilevla.cli import docstring_parser
@@ -212,9 +218,28 @@ def policy_dataset(policy_config: Any, repo_id: str, root: str | Path) -> Any:
     return LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(policy_config, meta))
 
 
+def wandb_logger(project: str, run_id: str, out: Path, config: dict[str, Any]) -> Callable[[dict], None]:
+    """`train_grpo`'s `on_log` sending each step's record to Weights & Biases under `grpo/` (the reward components,
+    reward, kl, clip_ratio, completion and loss lengths, frac_reward_zero_std = groups without spread, loss, grad
+    norm, times); mode from `WANDB_MODE` (online, offline, disabled), files under `out/wandb`. The W&B run id
+    is the run's fingerprint, so a resumed run continues its W&B run."""
+    import wandb
+
+    run = wandb.init(project=project, id=f"grpo-{run_id}", resume="allow", dir=str(out), config=config, job_type="grpo")
+
+    def log(record: dict) -> None:
+        run.log({f"grpo/{key}": value for key, value in record.items() if key != "step"}, step=int(record["step"]))
+
+    return log
+
+
 def run_stage(policy_path: str, output_dir: str, settings: StageSettings, dataset_root: str | None = None,
-              repo_id: str | None = None) -> dict[str, Any]:
-    """Train, save and summarise one GRPO stage. -> the summary dict (also `grpo_summary.json`)."""
+              repo_id: str | None = None, wandb_project: str | None = None) -> dict[str, Any]:
+    """Train, save and summarise one GRPO stage (`wandb_project`: also log each step to W&B). -> the summary dict
+    (also `grpo_summary.json`; {} on the ranks other than 0 under `accelerate launch`)."""
+    import torch
+
+    from .distributed import processes_from_environment, shared_frames, shared_source
     from .grpo import FramePromptSource, InterleavedSource, train_grpo
     from .policy_bridge import (
         bound_rewards,
@@ -225,6 +250,11 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
     )
 
     start = time.perf_counter()
+    processes = processes_from_environment(settings.device)  # several under `accelerate launch`; rank 0 writes
+    device = settings.device if processes.device is None else str(processes.device)  # cuda:<local rank>, or cpu
+    if device is not None and device.startswith("cpu"):
+        device = "cpu"
+    main_only = (lambda path: path) if processes.is_main else (lambda path: None)
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / CHECKPOINT_NAME
@@ -241,18 +271,18 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
     if last_step >= cfg.max_steps:
         print(f"GRPO stage already finished ({last_step} steps) in {out}; nothing to do")
         return json.loads((out / SUMMARY_NAME).read_text())
-    if last_step == 0:  # a run that never saved starts over
+    if last_step == 0 and processes.is_main:  # a run that never saved starts over
         for name in (LOG_NAME, VISITED_LOG_NAME, EPISODES_LOG_NAME):
             (out / name).unlink(missing_ok=True)
     reference_model = None  # trainable "adapter": the adapter disabled; "all": a frozen copy made by train_grpo
     if last_step:
         print(f"resuming GRPO after step {last_step} from {checkpoint}")
-        policy, pre, post = load_for_grpo(checkpoint, settings.lora, settings.device, fresh_adapter=False,
+        policy, pre, post = load_for_grpo(checkpoint, settings.lora, device, fresh_adapter=False,
                                           trainable=settings.trainable)
         if settings.trainable == "all":  # pi_ref stays the SFT model, not the checkpoint resumed from
-            reference_model = load_checkpoint(policy_path, settings.device)[0].model
+            reference_model = load_checkpoint(policy_path, device)[0].model
     else:
-        policy, pre, post = load_for_grpo(policy_path, adapter_settings(settings), settings.device, trainable=settings.trainable)
+        policy, pre, post = load_for_grpo(policy_path, adapter_settings(settings), device, trainable=settings.trainable)
     # the world keeps the run's seed (start i is episode seed + i, and a resumed run's sources begin at start
     # last_step * samples_per_step: the starts an uninterrupted run would draw); sampling gets a fresh stream
     world_fields = {"seed": cfg.seed, **settings.online}  # the MuJoCo world's settings (online, visited, episodes)
@@ -262,13 +292,18 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
         if dataset_root is None or repo_id is None:
             raise SystemExit(f"--mode {settings.mode} needs --dataset-root and --repo-id (the LeRobotDataset of step-level frames)")
         dataset = policy_dataset(policy.config, repo_id, dataset_root)
-        return FramePromptSource(dataset, frames_to_prompt_batch(policy, pre), cfg.samples_per_step, seed=cfg.seed)
+        # every rank draws the run's global batch of frames and preprocesses its own share
+        return FramePromptSource(dataset, shared_frames(frames_to_prompt_batch(policy, pre), processes), cfg.samples_per_step,
+                                 seed=cfg.seed)
 
     def visited_source() -> Any:
+        from .distributed import share_bounds
         from .visited import VisitedSettings, VisitedStateSource
 
-        return VisitedStateSource(policy, pre, VisitedSettings(**world_fields), cfg.samples_per_step, first_round=last_step,
-                                  log_path=out / VISITED_LOG_NAME)
+        share = share_bounds(cfg.samples_per_step, processes)  # each rank its own rounds of the policy's episodes
+        own = {**world_fields, "seed": processes.seed_for(world_fields["seed"])}
+        return VisitedStateSource(policy, pre, VisitedSettings(**own), share.stop - share.start, first_round=last_step,
+                                  log_path=main_only(out / VISITED_LOG_NAME))
 
     generate_fn = None
     if settings.mode == "offline":
@@ -280,9 +315,9 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
     elif settings.mode == "episodes":
         from .episodes import EpisodeSettings, EpisodeWorld
 
-        world = EpisodeWorld(policy, pre, EpisodeSettings(**world_fields), log_path=out / EPISODES_LOG_NAME,
-                             first_step=last_step + 1)
-        source = world.start_source(cfg.samples_per_step, first_start=last_step * cfg.samples_per_step)
+        world = EpisodeWorld(policy, pre, EpisodeSettings(**world_fields), log_path=main_only(out / EPISODES_LOG_NAME),
+                             first_step=last_step + 1)  # under several processes the log holds rank 0's share
+        source = shared_source(world.start_source(cfg.samples_per_step, first_start=last_step * cfg.samples_per_step), processes)
         generate_fn = world.generate_fn
     else:
         from .rollouts import OnlineSettings, RolloutWorld
@@ -291,17 +326,29 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
             world = RolloutWorld(policy, pre, OnlineSettings(**world_fields))
         except ValueError as exc:
             raise SystemExit(f"--mode online, {policy_path}: {exc}") from exc
-        source = world.start_source(cfg.samples_per_step, first_start=last_step * cfg.samples_per_step)
+        source = shared_source(world.start_source(cfg.samples_per_step, first_start=last_step * cfg.samples_per_step), processes)
         generate_fn = world.generate_fn
     rewards = bound_rewards(reward_functions_for(settings.mode), settings.reward_names, policy)
 
     def save(step: int) -> None:
+        run_device = policy.config.device  # cuda:<rank> during the run; the checkpoint records the device type
+        policy.config.device = run_device if run_device is None else str(torch.device(run_device).type)
         save_checkpoint(policy, pre, post, checkpoint)
+        policy.config.device = run_device
         progress_path.write_text(json.dumps({"run": run_id, "step": step, "max_steps": cfg.max_steps}))
 
     kwargs = {} if generate_fn is None else {"generate_fn": generate_fn}
+    if wandb_project and processes.is_main:
+        kwargs["on_log"] = wandb_logger(wandb_project, run_id, out, {"mode": settings.mode, "grpo": config_to_dict(cfg),
+                                                                      "world_size": processes.world_size})
     train_grpo(policy.model, policy.tokenizer, source, rewards, cfg, save_fn=save, first_step=last_step + 1,
-               reference_model=reference_model, **kwargs)
+               reference_model=reference_model, processes=processes, **kwargs)
+    if not processes.is_main:
+        return {}
+    if "on_log" in kwargs:
+        import wandb
+
+        wandb.finish()
     summary = summarize(out / LOG_NAME, settings.reward_names, time.perf_counter() - start)
     summary.update(mode=settings.mode, checkpoint=str(checkpoint), config=config_to_dict(settings.grpo),
                    rewards_enabled=[n for n, on in zip(settings.reward_names, settings.grpo.reward_switches) if on])
@@ -317,6 +364,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--output-dir", required=True)
     parser.add_argument("--config-json", default="{}", help="the preset's 'grpo' section as JSON (see above)")
     parser.add_argument("--mode", choices=MODES, default=None, help="overrides the config's mode")
+    parser.add_argument("--wandb", action="store_true", help="also log each step to Weights & Biases (WANDB_MODE: online, offline)")
+    parser.add_argument("--wandb-project", default="mobilevla-r1", help="the W&B project (with --wandb)")
     args = parser.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     try:
@@ -327,7 +376,10 @@ def main(argv: list[str] | None = None) -> None:
         settings = parse_stage_config(raw, args.mode)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
-    summary = run_stage(args.policy_path, args.output_dir, settings, args.dataset_root, args.repo_id)
+    summary = run_stage(args.policy_path, args.output_dir, settings, args.dataset_root, args.repo_id,
+                        args.wandb_project if args.wandb else None)
+    if not summary:  # a rank other than 0 under `accelerate launch`: rank 0 reports
+        return
     first, last = summary["first"], summary["last"]
     print(f"GRPO {summary['steps']} steps in {summary['wall_s']:.0f} s; reward {first['reward']:.3f} -> {last['reward']:.3f}; "
           f"checkpoint {summary['checkpoint']}")
