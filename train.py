@@ -21,6 +21,10 @@ last checkpoint) and each checkpoint kept under `<output-dir>/`:
 
 The final checkpoint is printed, a few of its decisions (reasoning text and command) are shown, and with
 `--push-to-hub` it is uploaded with a model card stating data, stages and measured results.
+
+Scaling out: `--num-processes N` runs both training stages under `accelerate launch` (N processes, DDP;
+`--accelerate-config FILE` for a DeepSpeed / FSDP config such as `policy_configs/accelerate/`);
+`--wandb` logs both stages to Weights & Biases (project `--wandb-project`, mode from `WANDB_MODE`).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from pathlib import Path
 from lerobot_mobilevla.cli import docstring_parser
 
 BIN = Path(sys.executable).parent
+WANDB_PROJECT = "mobilevla-r1"
 DONE = "stage_done.json"
 PEAK_RSS = Path(__file__).resolve().parent / "scripts" / "peak_rss.py"  # the stages' launcher (peak memory)
 
@@ -123,12 +128,33 @@ def stage_data(preset: dict, out: Path) -> tuple[Path, str]:
     return root, repo_id
 
 
+def launcher(num_processes: int = 1, accelerate_config: Path | None = None) -> list[str]:
+    """The prefix that starts a training stage's script: nothing for one process, else `accelerate launch`
+    (`--multi_gpu`, i.e. DDP, also on CPU where it runs gloo, unless a config file says what to run)."""
+    if num_processes <= 1 and accelerate_config is None:
+        return []
+    cmd = [str(BIN / "accelerate"), "launch", f"--num_processes={num_processes}", "--num_machines=1"]
+    if accelerate_config is not None:
+        return [*cmd, f"--config_file={accelerate_config}"]
+    return [*cmd, "--multi_gpu", "--dynamo_backend=no"]
+
+
+def wandb_sft_flags(project: str | None) -> list[str]:
+    """lerobot-train's W&B flags: off, or on in `project` with the mode of `WANDB_MODE` (lerobot-train would
+    otherwise force "online")."""
+    if project is None:
+        return ["--wandb.enable=false"]
+    mode = os.environ.get("WANDB_MODE", "online")
+    return ["--wandb.enable=true", f"--wandb.project={project}", f"--wandb.mode={mode if mode != 'dryrun' else 'offline'}"]
+
+
 def _policy_flags(policy: dict) -> list[str]:
     return [f"--policy.{key}={value if isinstance(value, str) else json.dumps(value)}" for key, value in policy.items()]
 
 
-def stage_sft(preset: dict, data_root: Path, repo_id: str, out: Path) -> Path:
-    """The cold start, phase by phase through lerobot-train. -> the last phase's pretrained_model dir."""
+def stage_sft(preset: dict, data_root: Path, repo_id: str, out: Path, launch: list[str] = (), wandb: str | None = None) -> Path:
+    """The cold start, phase by phase through lerobot-train (`launch`: the `launcher` prefix, `wandb`: a W&B
+    project). -> the last phase's pretrained_model dir."""
     sft = preset["sft"]
     previous: Path | None = None
     for phase in sft["phases"]:
@@ -139,10 +165,10 @@ def stage_sft(preset: dict, data_root: Path, repo_id: str, out: Path) -> Path:
             continue
         common = [f"--dataset.repo_id={repo_id}", f"--dataset.root={data_root}", f"--steps={phase['steps']}",
                   f"--batch_size={sft.get('batch_size', 8)}", f"--log_freq={sft.get('log_freq', 25)}",
-                  f"--save_freq={phase['steps']}", f"--num_workers={sft.get('num_workers', 0)}", "--wandb.enable=false",
+                  f"--save_freq={phase['steps']}", f"--num_workers={sft.get('num_workers', 0)}", *wandb_sft_flags(wandb),
                   f"--seed={phase.get('seed', sft.get('seed', 1000))}"]
         if checkpoint.is_dir():  # interrupted after a checkpoint: lerobot-train's own resume
-            cmd = [str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true"]
+            cmd = [*launch, str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true"]
         else:
             shutil.rmtree(phase_dir, ignore_errors=True)
             policy = {**preset["policy"], **phase.get("policy", {}), "recipe": phase["recipe"], "push_to_hub": "false"}
@@ -153,7 +179,7 @@ def stage_sft(preset: dict, data_root: Path, repo_id: str, out: Path) -> Path:
                 for key in ("preset", "model"):  # fixed by the checkpoint
                     policy.pop(key, None)
                 source = [f"--policy.path={previous}"]
-            cmd = [str(BIN / "lerobot-train"), *source, *_policy_flags(policy), f"--output_dir={phase_dir}", *common]
+            cmd = [*launch, str(BIN / "lerobot-train"), *source, *_policy_flags(policy), f"--output_dir={phase_dir}", *common]
         usage = run(cmd, out / "logs" / f"sft_{phase['name']}.log")
         mark_finished(phase_dir / "stage", {"checkpoint": str(checkpoint), **usage, "recipe": phase["recipe"], "steps": phase["steps"]})
         previous = checkpoint
@@ -161,21 +187,28 @@ def stage_sft(preset: dict, data_root: Path, repo_id: str, out: Path) -> Path:
     return previous
 
 
-def stage_grpo(preset: dict, sft_checkpoint: Path, data_root: Path, repo_id: str, out: Path) -> Path:
+def stage_grpo(preset: dict, sft_checkpoint: Path, data_root: Path, repo_id: str, out: Path, launch: list[str] = (),
+               wandb: str | None = None) -> Path:
     """GRPO from the SFT checkpoint (lerobot_mobilevla.rl.stage). -> its pretrained_model dir."""
     grpo = preset.get("grpo")
     if not grpo:
         return sft_checkpoint
-    return run_grpo(grpo, sft_checkpoint, data_root, repo_id, out / "grpo", out / "logs" / "grpo.log")
+    return run_grpo(grpo, sft_checkpoint, data_root, repo_id, out / "grpo", out / "logs" / "grpo.log", launch, wandb)
 
 
-def run_grpo(grpo: dict, sft_checkpoint: Path, data_root: Path, repo_id: str, grpo_dir: Path, log: Path) -> Path:
-    """One GRPO run (`grpo` = the preset's section) into `grpo_dir`, skipped when finished. -> its pretrained_model."""
+def run_grpo(grpo: dict, sft_checkpoint: Path, data_root: Path, repo_id: str, grpo_dir: Path, log: Path,
+             launch: list[str] = (), wandb: str | None = None) -> Path:
+    """One GRPO run (`grpo` = the preset's section) into `grpo_dir`, skipped when finished (`launch`: the
+    `launcher` prefix; `wandb`: a W&B project). -> its pretrained_model."""
     checkpoint = grpo_dir / "pretrained_model"
     if finished(grpo_dir / "stage"):
         return checkpoint
-    cmd = [sys.executable, "-m", "lerobot_mobilevla.rl.stage", f"--policy-path={sft_checkpoint}", f"--dataset-root={data_root}",
-           f"--repo-id={repo_id}", f"--output-dir={grpo_dir}", f"--config-json={json.dumps(grpo)}"]
+    script = ["-m", "lerobot_mobilevla.rl.stage"]
+    cmd = [*launch, *script] if launch else [sys.executable, *script]
+    cmd += [f"--policy-path={sft_checkpoint}", f"--dataset-root={data_root}", f"--repo-id={repo_id}", f"--output-dir={grpo_dir}",
+            f"--config-json={json.dumps(grpo)}"]
+    if wandb is not None:
+        cmd += ["--wandb", f"--wandb-project={wandb}"]
     usage = run(cmd, log)
     mark_finished(grpo_dir / "stage", {"checkpoint": str(checkpoint), **usage})
     return checkpoint
@@ -264,16 +297,25 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--push-to-hub", metavar="REPO_ID", default=None, help="upload the final checkpoint with a model card")
     parser.add_argument("--skip-grpo", action="store_true", help="stop after stage 1 (SFT)")
     parser.add_argument("--skip-eval", action="store_true", help="do not train baselines nor run eval.py")
+    parser.add_argument("--num-processes", type=int, default=1, help="run SFT and GRPO under `accelerate launch` on N processes")
+    parser.add_argument("--accelerate-config", type=Path, default=None,
+                        help="an `accelerate launch` config file (DeepSpeed / FSDP, e.g. policy_configs/accelerate/*.yaml)")
+    parser.add_argument("--wandb", action="store_true", help="log SFT and GRPO to Weights & Biases (WANDB_MODE: online, offline)")
+    parser.add_argument("--wandb-project", default=WANDB_PROJECT, help="the W&B project (with --wandb)")
     args = parser.parse_args(argv)
+    if args.accelerate_config is not None and not args.accelerate_config.is_file():
+        raise SystemExit(f"--accelerate-config {args.accelerate_config}: no such file")
+    launch = launcher(args.num_processes, args.accelerate_config)
+    wandb = args.wandb_project if args.wandb else None
     preset = load_preset(args.config)
     out = args.output_dir or Path("outputs") / preset.get("name", args.config.stem)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     data_root, repo_id = stage_data(preset, out)
-    sft_checkpoint = checkpoint = stage_sft(preset, data_root, repo_id, out)
+    sft_checkpoint = checkpoint = stage_sft(preset, data_root, repo_id, out, launch, wandb)
     checkpoints = {"sft": sft_checkpoint}
     if not args.skip_grpo and preset.get("grpo"):
-        checkpoint = checkpoints["grpo"] = stage_grpo(preset, sft_checkpoint, data_root, repo_id, out)
+        checkpoint = checkpoints["grpo"] = stage_grpo(preset, sft_checkpoint, data_root, repo_id, out, launch, wandb)
     print(f"\nfinal checkpoint: {checkpoint}  ({time.perf_counter() - start:.0f} s this run so far)")
     show_decisions(checkpoint, data_root, repo_id)
     if not args.skip_eval:

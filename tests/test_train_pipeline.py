@@ -57,7 +57,7 @@ def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining_and_
     preset = tmp_path / "micro.json"
     preset.write_text(json.dumps(MICRO_PRESET))
     out = tmp_path / "out"
-    first = run_train(preset, out, tmp_path)
+    first = run_train(preset, out, tmp_path, "--wandb", env={"WANDB_MODE": "offline"})
 
     for stage in ("data_stage", "sft/reasoning/stage", "sft/step/stage", "grpo/stage", "data_rgb_stage",
                   "baselines/act/stage", "eval_stage"):
@@ -71,6 +71,8 @@ def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining_and_
     # phase 2 starts from phase 1's checkpoint (the paper's cold start order)
     assert f"--policy.path={out / 'sft' / 'reasoning' / 'checkpoints' / 'last' / 'pretrained_model'}" in first.stdout
     assert "goal_loss:" in first.stdout  # lerobot-train's log line carries the auxiliary loss
+    for stage in ("sft/reasoning", "sft/step", "grpo"):  # --wandb reaches both stages (offline runs on disk)
+        assert list((out / stage / "wandb").glob("offline-run-*/*.wandb")), stage
     grpo = out / "grpo" / "pretrained_model"
     assert (grpo / "config.json").is_file() and (grpo / "model.safetensors").is_file()
     summary = json.loads((out / "grpo" / "grpo_summary.json").read_text())
