@@ -37,3 +37,15 @@ def refusal(main: Callable[[list[str]], object], args: list[str], capsys: pytest
     code = stopped.value.code
     assert code not in (0, None), f"{args}: expected a refusal, got exit {code!r}"
     return (code if isinstance(code, str) else "") + capsys.readouterr().err
+
+
+def accelerate_launch(num_processes: int = 2) -> list[str]:
+    """The command prefix `accelerate launch` of `num_processes` DDP processes on this machine (`--multi_gpu`:
+    gloo on CPU; plain `--cpu` would run one process), on a free port of 127.0.0.1."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    return [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", f"--num_processes={num_processes}",
+            "--num_machines=1", "--mixed_precision=no", "--dynamo_backend=no", f"--main_process_port={port}"]

@@ -9,4 +9,6 @@
 - `visited`: the visited mode (prompts at the states the current policy reaches in the MuJoCo world, each
   labelled with the scripted expert's command there; the paper's rewards), a `PromptSource`.
 - `stage`: the command `python -m lerobot_mobilevla.rl.stage` that `train.py` runs as stage 2.
+- `distributed`: the stage on several processes under `accelerate launch` (groups split by rank, gradients
+  reduced by Accelerate, rank 0 writes).
 """

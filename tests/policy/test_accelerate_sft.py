@@ -7,12 +7,11 @@ dataset index on each rank, and the token-mean CE is normalised over the global 
 from __future__ import annotations
 
 import re
-import socket
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from cli_env import accelerate_launch
 from policy_cli_helpers import BIN, run_cli
 from safetensors.torch import load_file
 
@@ -20,12 +19,6 @@ from safetensors.torch import load_file
 #: at lr <= 2e-4 move weights by up to ~1e-3; the two runs agree to about 1e-6 (measured 9e-7).
 WEIGHT_TOLERANCE = 1e-5
 LOSS_TOLERANCE = 2e-3  # the losses as lerobot-train logs them (3 decimals)
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def sft_args(dataset: Path, out: Path, batch_size: int) -> list[str]:
@@ -47,9 +40,7 @@ def weights(out: Path) -> dict[str, torch.Tensor]:
 def test_two_process_sft_matches_one_process_with_the_same_global_batch(cot_dataset, tmp_path):
     single = run_cli(sft_args(cot_dataset, tmp_path / "one", batch_size=4), tmp_path)
     assert single.returncode == 0, single.stderr[-4000:]
-    launch = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes=2", "--num_machines=1",
-              "--mixed_precision=no", "--dynamo_backend=no", f"--main_process_port={free_port()}"]
-    double = run_cli([*launch, *sft_args(cot_dataset, tmp_path / "two", batch_size=2)], tmp_path)
+    double = run_cli([*accelerate_launch(2), *sft_args(cot_dataset, tmp_path / "two", batch_size=2)], tmp_path)
     log = double.stdout + double.stderr
     assert double.returncode == 0, log[-4000:]
     assert "Effective batch size: 2 x 2 = 4" in log  # two ranks, each a half of the global batch

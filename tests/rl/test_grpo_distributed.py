@@ -5,14 +5,12 @@ from rank 0 alone."""
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-from cli_env import cli_env
+from cli_env import accelerate_launch, cli_env
 from grpo_stage_helpers import REPO_ID, expert_dataset, sft_checkpoint  # noqa: F401 (fixtures)
 from safetensors.torch import load_file
 
@@ -24,18 +22,12 @@ ADAPTER_TOLERANCE = 1e-5
 
 def launch(args: list[str], tmp_path: Path, env: dict | None = None, timeout: int = 240) -> subprocess.CompletedProcess:
     """`accelerate launch --multi_gpu --num_processes 2 ARGS` (on CPU: torchrun + gloo)."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    command = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes=2", "--num_machines=1",
-               "--mixed_precision=no", "--dynamo_backend=no", f"--main_process_port={port}", *args]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=timeout, env={**cli_env(tmp_path), **(env or {})})
+    done = subprocess.run([*accelerate_launch(2), *args], capture_output=True, text=True, timeout=timeout, env={**cli_env(tmp_path), **(env or {})})
     assert done.returncode == 0, (done.stdout[-2000:], done.stderr[-4000:])
     return done
 
 
 def test_two_process_step_equals_the_one_process_step_on_the_same_groups(tmp_path):
-    sys.path.insert(0, str(HERE))
     from grpo_one_step import one_step
 
     from lerobot_mobilevla.rl.distributed import SingleProcess
