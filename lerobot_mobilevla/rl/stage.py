@@ -239,7 +239,7 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
     (also `grpo_summary.json`; {} on the ranks other than 0 under `accelerate launch`)."""
     import torch
 
-    from .distributed import processes_from_environment, shared_frames, shared_source
+    from .distributed import processes_from_environment, share_bounds, shared_frames, shared_source
     from .grpo import FramePromptSource, InterleavedSource, train_grpo
     from .policy_bridge import (
         bound_rewards,
@@ -255,6 +255,10 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
     if device is not None and device.startswith("cpu"):
         device = "cpu"
     main_only = (lambda path: path) if processes.is_main else (lambda path: None)
+    try:
+        share_bounds(settings.grpo.samples_per_step, processes)
+    except ValueError as exc:  # e.g. the paper's 5 groups per step on 8 processes
+        raise SystemExit(f"{exc}: launch a number of processes that divides it, or change samples_per_step") from exc
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / CHECKPOINT_NAME
@@ -297,7 +301,6 @@ def run_stage(policy_path: str, output_dir: str, settings: StageSettings, datase
                                  seed=cfg.seed)
 
     def visited_source() -> Any:
-        from .distributed import share_bounds
         from .visited import VisitedSettings, VisitedStateSource
 
         share = share_bounds(cfg.samples_per_step, processes)  # each rank its own rounds of the policy's episodes
