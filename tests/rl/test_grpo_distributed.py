@@ -71,3 +71,14 @@ def test_stage_under_two_processes_resumes_and_rank_0_alone_writes_and_logs_to_w
     for key in ("grpo/rewards/movement_reward", "grpo/kl", "grpo/clip_ratio", "grpo/completion_length",
                 "grpo/frac_reward_zero_std"):
         assert key.encode() in history, key
+
+
+def test_groups_that_the_processes_do_not_divide_are_refused_with_the_numbers():
+    from lerobot_mobilevla.rl.distributed import SingleProcess, share_bounds
+
+    ranks = SingleProcess()
+    ranks.rank, ranks.world_size = 3, 4
+    assert share_bounds(8, ranks) == slice(6, 8)
+    ranks.world_size = 8
+    with pytest.raises(ValueError, match="samples_per_step=5: expected a multiple of the 8 processes"):
+        share_bounds(5, ranks)  # the paper's 5 groups per step on 8 GPUs
