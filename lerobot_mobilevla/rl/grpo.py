@@ -25,6 +25,7 @@ Loss reduction (`loss_type`, TRL's definitions, single process):
 - "dapo" (TRL's default, ours too): sum of `per_token_loss` over every completion token of the generation
   batch divided by the number of those tokens (a token-level mean; every token weighs the same).
 - "grpo": the mean over completions of each completion's per-token mean (the original GRPO paper).
+Under several processes (`distributed.py`, `accelerate launch`) both reduce over the global batch of every rank.
 
 Modes. Offline (the paper's): a `PromptSource` yields `PromptBatch`es (model inputs + prompt texts + ground
 truth columns for the rewards), e.g. `FramePromptSource` over a LeRobotDataset with the policy's
