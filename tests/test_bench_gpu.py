@@ -8,11 +8,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from cli_env import cli_env
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.e2e
 def test_bench_gpu_tiny_runs_every_section(tmp_path):
     out = tmp_path / "tiny.json"
     done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_gpu.py"), "--tiny", "--decisions=1", "--new-tokens", "6", "12",

@@ -27,6 +27,7 @@ def launch(args: list[str], tmp_path: Path, env: dict | None = None, timeout: in
     return done
 
 
+@pytest.mark.e2e
 def test_two_process_step_equals_the_one_process_step_on_the_same_groups(tmp_path):
     from grpo_one_step import one_step
 
