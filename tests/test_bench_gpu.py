@@ -1,6 +1,7 @@
 """`benchmarks/bench_gpu.py --tiny` on CPU: every section of the GPU benchmark (decision latency with the KV cache,
-one SFT step and one GRPO step with LoRA and gradient checkpointing, the 2-process SFT step under accelerate
-launch with gloo) runs and reports finite figures, so the script is known to work before a GPU is lent."""
+one SFT step and one GRPO step with LoRA and gradient checkpointing) runs and reports finite figures, so the
+script is known to work before a GPU is lent. Its `--scaling` section (a 2-process SFT step) is left out here:
+two-process lerobot-train runs in tests/policy/test_accelerate_sft.py."""
 
 import json
 import math
@@ -18,7 +19,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_bench_gpu_tiny_runs_every_section(tmp_path):
     out = tmp_path / "tiny.json"
     done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_gpu.py"), "--tiny", "--decisions=1", "--new-tokens", "6", "12",
-                           "--sft-steps=1", "--target-tokens=8", "--grpo-tokens=4", "--scaling", f"--json={out}"],
+                           "--sft-steps=1", "--target-tokens=8", "--grpo-tokens=4", f"--json={out}"],
                           capture_output=True, text=True, timeout=400, env=cli_env(tmp_path))
     assert done.returncode == 0, done.stderr[-4000:]
     figures = json.loads(out.read_text())
@@ -29,5 +30,3 @@ def test_bench_gpu_tiny_runs_every_section(tmp_path):
     assert figures["sft_step"]["step_s"] > 0 and math.isfinite(figures["sft_step"]["loss"])
     grpo = figures["grpo_step"]
     assert grpo["groups"] == "8 x 5" and 0 < grpo["generation_s"] < grpo["step_s"] and 0 < grpo["completion_length"] <= 4
-    scaling = figures["sft_scaling"]
-    assert scaling["processes"] == 2 and scaling["samples_per_s"] > 0 and scaling["efficiency"] > 0
