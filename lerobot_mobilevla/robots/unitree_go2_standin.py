@@ -8,7 +8,7 @@ answers 0) and publishes `rt/sportmodestate` at `state_hz` (world-frame `velocit
 path: the state is what the simulated legs achieve; its egocentric camera is also served as the Go2's front
 camera, `videohub` api 1001 `GetImageSample`, a JPEG of `image_size` pixels at 10 Hz). It keeps walking when `Move` stops arriving, like a
 robot with no timeout of its own, so a test shows that the client stops it. Every request is recorded as `{"t": time.time(), "api_id",
-"method", "parameter"}` (in `calls`, and as JSON lines in `log_path` when given).
+"method", "parameter", "pose"}` (pose: the body's `[x, y, yaw]` when it arrived) (in `calls`, and as JSON lines in `log_path` when given).
 
     python -m lerobot_mobilevla.robots.unitree_go2_standin --domain 1 --interface lo --log calls.jsonl [--legged]
 
@@ -93,8 +93,9 @@ class StandInGo2:
 
     def _handler(self, api_id: int, name: str):
         def handle(parameter: str) -> tuple[int, str]:
-            record = {"t": time.time(), "api_id": api_id, "method": name, "parameter": json.loads(parameter or "{}")}
             with self._lock:
+                record = {"t": time.time(), "api_id": api_id, "method": name, "parameter": json.loads(parameter or "{}"),
+                          "pose": list(self.pose)}
                 self.calls.append(record)
                 p = record["parameter"]
                 self.velocity = (float(p["x"]), float(p["y"]), float(p["z"])) if name == "MOVE" else (0.0, 0.0, 0.0)

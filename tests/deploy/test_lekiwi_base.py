@@ -16,6 +16,7 @@ from lerobot_mobilevla.robots.sim_robot import vector_to_action
 
 pytest.importorskip("zmq", reason="the [lekiwi] extra (pyzmq) is not installed")
 from lekiwi_standin import StandInLeKiwiHost  # noqa: E402
+from rgb_checkpoint import rgb_only_checkpoint  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -62,24 +63,6 @@ def test_commands_reach_lekiwi_base_converted_limited_and_stopped(tmp_path, capl
         assert got == pytest.approx(expected, abs=1e-6)
     assert "LeKiwi has no 'hello': its base stops for it" in caplog.messages
     assert "LeKiwi has no crawl posture: 'crawl' drives its velocities as 'move'" in caplog.messages
-
-
-def rgb_only_checkpoint(path):
-    """An untrained tiny RGB-only mobilevla_r1 (what LeKiwi's cameras can feed), saved with its processors."""
-    from lerobot.configs import FeatureType, PolicyFeature
-
-    from lerobot_mobilevla.policy import MobileVLAR1Config
-    from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
-    from lerobot_mobilevla.policy.processor_mobilevla_r1 import make_mobilevla_r1_pre_post_processors
-
-    config = MobileVLAR1Config(input_features={"observation.images.rgb": PolicyFeature(FeatureType.VISUAL, (3, 48, 64))},
-                               output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))}, max_new_tokens=4,
-                               device="cpu")
-    policy = MobileVLAR1Policy(config)
-    policy.save_pretrained(path)
-    for pipeline in make_mobilevla_r1_pre_post_processors(config):
-        pipeline.save_pretrained(path)
-    return path
 
 
 def drive_args(host, checkpoint, duration):

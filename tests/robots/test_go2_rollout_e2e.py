@@ -1,0 +1,92 @@
+"""LeRobot 0.6.1's own `lerobot-rollout --strategy.type=base` drives `--robot.type=unitree_go2` with its front
+camera, for real, against our stand-in Go2 (`python -m lerobot_mobilevla.robots.unitree_go2_standin --legged`:
+the MuJoCo legged Go2, its egocentric render served as the front camera's JPEG) over DDS on `lo`, both in
+subprocesses. The checkpoint is a tiny RGB-only one (the shipped ones need depth, which the front camera does not
+give) fitted in a few seconds to answer one move beyond the robot's limits (an untrained one only stops): it walks
+the same way whatever it sees, so "toward a goal" is a fixed heading here. Checked: rollout runs for its duration
+and exits 0; each decision is logged; the sport calls the stand-in received are those the decisions make after
+the robot's limits (`Move` api 1008 JSON = the clamped command, else `StopMove` 1003), starting and ending with
+`StopMove`; the legged sim body walked."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cli_env import cli_env
+from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits, action_label, safe_command
+from lerobot_mobilevla.robots import UnitreeGo2Config
+from rgb_checkpoint import rgb_only_checkpoint
+
+pytest.importorskip("unitree_sdk2py", reason="the [go2] extra (unitree-sdk2py-dimos) is not installed")
+
+BIN = Path(sys.executable).parent
+DOMAIN = 150 + os.getpid() % 80  # not test_unitree_go2's 100..199 of the same pid
+MOVE, STOP = 1008, 1003
+DURATION_S = 4
+FITTED = [0.8, 0.4, 1.2, float(DEFAULT_ACTIONS.index("move"))]  # within the policy's limits, not the robot's
+pytestmark = pytest.mark.e2e
+
+
+def expected_moves(decisions: list[dict]) -> list[dict]:
+    """The `Move` JSON each logged decision makes after the robot's default limits (non-moves: none)."""
+    cfg = UnitreeGo2Config()
+    limits = VelocityLimits(cfg.max_vx, cfg.max_vy, cfg.max_wz)
+    moves = []
+    for d in decisions:
+        command = safe_command(d["command"], DEFAULT_ACTIONS, limits)
+        if action_label(command[3], DEFAULT_ACTIONS) == "move":
+            moves.append({"x": float(command[0]), "y": float(command[1]), "z": float(command[2])})
+    return moves
+
+
+def test_lerobot_rollout_drives_the_go2_standin_over_dds(tmp_path):
+    env = cli_env(tmp_path)
+    env.pop("DISPLAY", None)
+    calls_log, reasoning = tmp_path / "calls.jsonl", tmp_path / "reasoning.jsonl"
+    standin = subprocess.Popen([sys.executable, "-m", "lerobot_mobilevla.robots.unitree_go2_standin", "--domain",
+                                str(DOMAIN), "--interface", "lo", "--legged", "--log", str(calls_log)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        checkpoint = rgb_only_checkpoint(tmp_path / "rgb_only", height=48, width=64, fit=FITTED)  # meanwhile the stand-in starts
+        for line in standin.stdout:
+            if line.startswith("stand-in Go2 ready"):
+                break
+        else:
+            assert False, standin.communicate(timeout=30)[1][-3000:]
+        started = time.monotonic()
+        done = subprocess.run(
+            [str(BIN / "lerobot-rollout"), "--strategy.type=base", f"--policy.path={checkpoint}",
+             f"--policy.reasoning_log={reasoning}", "--robot.type=unitree_go2", f"--robot.domain_id={DOMAIN}",
+             "--robot.network_interface=lo", "--robot.front_camera=true", "--robot.front_camera_width=64",
+             "--robot.front_camera_height=48", f"--robot.calibration_dir={tmp_path / 'calib'}",
+             "--task=go to the red chair", "--fps=10", f"--duration={DURATION_S}", "--play_sounds=false"],
+            capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=300)
+        log = done.stdout + done.stderr
+        assert done.returncode == 0, log[-4000:]
+        assert time.monotonic() - started >= DURATION_S and f"Duration limit reached ({DURATION_S}s)" in log
+    finally:
+        standin.terminate()
+        standin.communicate(timeout=30)
+
+    decisions = [json.loads(line) for line in reasoning.read_text().splitlines()]
+    assert len(decisions) >= DURATION_S, len(decisions)  # a decision per control step (10 Hz): >= 1 Hz on a loaded machine
+    assert "mobilevla_r1 decision: episode 0 frame 0 -> " in log
+    calls = [json.loads(line) for line in calls_log.read_text().splitlines()]
+    assert calls[0]["api_id"] == STOP and calls[-1]["api_id"] == STOP, calls[:3] + calls[-3:]  # connect, disconnect
+    assert {c["api_id"] for c in calls} <= {MOVE, STOP}  # no gesture: the policy chose none
+    moves = [c["parameter"] for c in calls if c["api_id"] == MOVE]
+    distinct = [m for i, m in enumerate(moves) if i == 0 or m != moves[i - 1]]  # Move is re-sent at control_hz
+    expected = expected_moves(decisions)
+    assert expected and expected[0] == pytest.approx({"x": 0.5, "y": 0.3, "z": 0.8}), decisions[:3]  # fitted, clamped
+    assert distinct == [m for i, m in enumerate(expected) if i == 0 or m != expected[i - 1]]  # exactly what was sent
+    assert all(c["parameter"] == {} for c in calls if c["api_id"] == STOP)
+    start, end = calls[0]["pose"], calls[-1]["pose"]  # at connect, at disconnect
+    assert math.dist(start[:2], end[:2]) > 0.3 and abs(end[2] - start[2]) > 0.3, (start, end)
