@@ -28,7 +28,7 @@ from rgb_checkpoint import rgb_only_checkpoint
 pytest.importorskip("unitree_sdk2py", reason="the [go2] extra (unitree-sdk2py-dimos) is not installed")
 
 BIN = Path(sys.executable).parent
-DOMAIN = 150 + os.getpid() % 80  # not test_unitree_go2's 100..199 of the same pid
+DOMAIN = 1 + os.getpid() % 99  # 1..99: apart from test_unitree_go2.py's 100..229 (its domains and its no-Go2 domain)
 MOVE, STOP = 1008, 1003
 DURATION_S = 4
 FITTED = [0.8, 0.4, 1.2, float(DEFAULT_ACTIONS.index("move"))]  # within the policy's limits, not the robot's
