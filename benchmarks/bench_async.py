@@ -5,12 +5,16 @@
    `lerobot-rollout` hands them over (`--decisions` decisions, `n_action_steps=1`).
 2. Served: `python -m lerobot_mobilevla.deploy.policy_server` in a subprocess on 127.0.0.1 and LeRobot's own
    `RobotClient` (its class, driven as `robot_client.async_client` drives it: the control loop in the main thread) in this process with the sim robot,
-   for `--seconds`, with the checkpoint's copy holding each decision for `--hold` steps (a chunk) at `--fps`.
+   for `--seconds`, with the checkpoint's copy holding each decision for `--hold` steps (a chunk) at `--fps`,
+   once per `--similarity-atols` value (the launcher's `--obs_similarity_atol`: 1 is LeRobot's own, 0 ours), the
+   client aggregating overlapping chunks with `latest_only`.
    Decisions/s = server decisions over the time from the first to the last; queue occupancy = the client's
    queue length before each command it performs (LeRobot's own `action_queue_size`), and the share of control
-   periods in which its queue was empty (the robot got no command).
+   periods in which its queue was empty (the robot got no command); decisions started before the queue was
+   empty = the server's `must_go: False` decisions (on a timestep > 0).
 
-Usage: ``OMP_NUM_THREADS=1 python benchmarks/bench_async.py [--decisions 10 --seconds 30 --hold 5 --fps 10]``
+Usage: ``OMP_NUM_THREADS=1 python benchmarks/bench_async.py [--decisions 10 --seconds 30 --hold 5 --fps 10
+--similarity-atols 1,0]``
 """
 
 from __future__ import annotations
@@ -68,7 +72,9 @@ def direct(decisions: int, tmp: Path) -> float:
     return rate
 
 
-def served(seconds: float, hold: int, fps: int, tmp: Path) -> dict:
+def served(seconds: float, hold: int, fps: int, tmp: Path, atol: float) -> dict:
+    tmp = tmp / f"served_atol{atol:g}"
+    tmp.mkdir()
     os.chdir(tmp)  # LeRobot's async loggers write ./logs/ (the client's on import)
     from lerobot.async_inference.configs import RobotClientConfig
     from lerobot.async_inference.robot_client import RobotClient
@@ -80,7 +86,7 @@ def served(seconds: float, hold: int, fps: int, tmp: Path) -> dict:
         port = s.getsockname()[1]
     log = (tmp / "server.log").open("w+")
     server = subprocess.Popen([sys.executable, "-m", "lerobot_mobilevla.deploy.policy_server", "--host=127.0.0.1",
-                               f"--port={port}", f"--fps={fps}"], stdout=log, stderr=subprocess.STDOUT)
+                               f"--port={port}", f"--fps={fps}", f"--obs_similarity_atol={atol}"], stdout=log, stderr=subprocess.STDOUT)
     try:
         while "PolicyServer started" not in Path(log.name).read_text():
             if server.poll() is not None:
@@ -89,7 +95,8 @@ def served(seconds: float, hold: int, fps: int, tmp: Path) -> dict:
         robot = MobileVLASimRobotConfig(image_size=64, fps=fps, calibration_dir=tmp / "calib_served")
         cfg = RobotClientConfig(policy_type="mobilevla_r1", pretrained_name_or_path=str(held_checkpoint(tmp, hold)),
                                 robot=robot, actions_per_chunk=hold, server_address=f"127.0.0.1:{port}",
-                                policy_device="cpu", chunk_size_threshold=0.5, fps=fps, task="go to the yellow cylinder")
+                                policy_device="cpu", chunk_size_threshold=0.5, fps=fps, task="go to the yellow cylinder",
+                                aggregate_fn_name="latest_only")
         client = RobotClient(cfg)
         assert client.start(), "the robot client could not reach the server"
         receiver = threading.Thread(target=client.receive_actions, daemon=True)
@@ -109,10 +116,11 @@ def served(seconds: float, hold: int, fps: int, tmp: Path) -> dict:
     text = Path(log.name).read_text()
     stamps = [time.mktime(time.strptime(m, "%Y-%m-%d %H:%M:%S"))
               for m in re.findall(r"INFO (\S+ \S+) \S+ Action chunk #\d+ generated", text)]
+    early = len([n for n in re.findall(r"Running inference for observation #(\d+) \(must_go: False\)", text) if int(n)])
     sizes = np.array(client.action_queue_size, dtype=float)  # LeRobot samples it before each action it performs
     rate = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 and stamps[-1] > stamps[0] else float("nan")
     periods = elapsed * fps  # control periods the loop ran (it sleeps to 1 / fps)
-    return {"decisions": len(stamps), "decisions_per_s": rate, "performed": int(sizes.size), "periods": periods,
+    return {"decisions": len(stamps), "early": early, "decisions_per_s": rate, "performed": int(sizes.size), "periods": periods,
             "queue_mean": float(sizes.mean()) if sizes.size else 0.0, "queue_max": int(sizes.max()) if sizes.size else 0,
             "idle_share": max(0.0, 1.0 - sizes.size / periods)}
 
@@ -123,16 +131,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--hold", type=int, default=5)
     parser.add_argument("--fps", type=int, default=10)
+    parser.add_argument("--similarity-atols", default="1,0", help="comma-separated --obs_similarity_atol values")
     args = parser.parse_args(argv)
+    atols = [float(a) for a in args.similarity_atols.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
         rate_direct = direct(args.decisions, Path(tmp))
-        out = served(args.seconds, args.hold, args.fps, Path(tmp))
+        runs = [(atol, served(args.seconds, args.hold, args.fps, Path(tmp), atol)) for atol in atols]
     print(f"direct select_action: {rate_direct:.2f} decisions/s")
-    print(f"through the server ({args.hold}-step chunks, {args.fps} Hz, {args.seconds:.0f} s): "
-          f"{out['decisions_per_s']:.2f} decisions/s ({out['decisions']} decisions); {out['performed']} commands "
-          f"performed in {out['periods']:.0f} control periods ({100 * out['idle_share']:.0f}% of them with an empty "
-          f"queue: no command); queue before each performed command: mean {out['queue_mean']:.2f}, "
-          f"max {out['queue_max']}")
+    for atol, out in runs:
+        print(f"through the server (--obs_similarity_atol={atol:g}; {args.hold}-step chunks, {args.fps} Hz, "
+              f"{args.seconds:.0f} s): "
+              f"{out['decisions_per_s']:.2f} decisions/s ({out['decisions']} decisions, {out['early']} started "
+              f"before the queue was empty); {out['performed']} commands "
+              f"performed in {out['periods']:.0f} control periods ({100 * out['idle_share']:.0f}% of them with an "
+              f"empty queue: no command); queue before each performed command: mean {out['queue_mean']:.2f}, "
+              f"max {out['queue_max']}")
 
 
 if __name__ == "__main__":

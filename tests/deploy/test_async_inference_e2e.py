@@ -2,11 +2,14 @@
 (`python -m lerobot_mobilevla.deploy.policy_server`) serves the shipped checkpoint, and LeRobot's unchanged
 `robot_client` drives `--robot.type=mobilevla_sim` with it over gRPC. The robot receives whole commands
 (the action id included) and walks toward its goal; each chunk is one decision held for the checkpoint's
-`n_action_steps`."""
+`n_action_steps`, and the server starts a decision before the client's queue is empty (the launcher's
+`--obs_similarity_atol` default). How often the queue still runs dry depends on the decision time, i.e. on the
+machine's load: benchmarks/bench_async.py measures it, this test does not."""
 
 from __future__ import annotations
 
 import json
+import re
 import signal
 import socket
 import subprocess
@@ -59,7 +62,7 @@ def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
              f"--robot.command_log={commands_log}", f"--robot.calibration_dir={tmp_path / 'calib'}",
              f"--task={scene_instruction('go_to', 0)}", "--policy_type=mobilevla_r1",
              f"--pretrained_name_or_path={held_checkpoint(tmp_path, HOLD)}", "--policy_device=cpu",
-             f"--actions_per_chunk={HOLD}", "--chunk_size_threshold=0.5", "--fps=10"],
+             f"--actions_per_chunk={HOLD}", "--chunk_size_threshold=0.5", "--aggregate_fn_name=latest_only", "--fps=10"],
             stdout=client_log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path)
         wait_for(lambda: commands_log.is_file() and len(commands_log.read_text().splitlines()) >= 3 * HOLD, 240,
                  "15 commands at the robot", client)
@@ -77,6 +80,10 @@ def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
     assert "Policy type: mobilevla_r1" in server_text
     assert f"action shape: torch.Size([1, {HOLD}, 4])" in server_text  # one decision, held for the chunk
     assert "mobilevla_r1 decision: episode 0 frame - -> " in server_text  # the reasoning, logged by the server
+    # a decision on an observation sent while the queue still held commands (LeRobot's atol=1 would have skipped
+    # it as "similar": a mobile base's state barely moves); timestep 0 excluded (the start races the first decision)
+    early = [int(n) for n in re.findall(r"Running inference for observation #(\d+) \(must_go: False\)", server_text)]
+    assert any(n > 0 for n in early), server_text[-3000:]
     received = [json.loads(line) for line in commands_log.read_text().splitlines()]
     for line in received:
         assert list(line["received"]) == list(ACTION_NAMES)
