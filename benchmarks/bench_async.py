@@ -10,7 +10,8 @@
    client aggregating overlapping chunks with `latest_only`.
    Decisions/s = server decisions over the time from the first to the last; queue occupancy = the client's
    queue length before each command it performs (LeRobot's own `action_queue_size`), and the share of control
-   periods in which its queue was empty (the robot got no command); decisions started before the queue was
+   periods in which its queue was empty (the robot got no command), overall and from the first command on (without
+   the start: the server's warm-up and first decision); decisions started before the queue was
    empty = the server's `must_go: False` decisions (on a timestep > 0).
 
 Usage: ``OMP_NUM_THREADS=1 python benchmarks/bench_async.py [--decisions 10 --seconds 30 --hold 5 --fps 10
@@ -86,7 +87,8 @@ def served(seconds: float, hold: int, fps: int, tmp: Path, atol: float) -> dict:
         port = s.getsockname()[1]
     log = (tmp / "server.log").open("w+")
     server = subprocess.Popen([sys.executable, "-m", "lerobot_mobilevla.deploy.policy_server", "--host=127.0.0.1",
-                               f"--port={port}", f"--fps={fps}", f"--obs_similarity_atol={atol}"], stdout=log, stderr=subprocess.STDOUT)
+                               f"--port={port}", f"--fps={fps}", f"--obs_similarity_atol={atol}"],
+                              stdout=log, stderr=subprocess.STDOUT)
     try:
         while "PolicyServer started" not in Path(log.name).read_text():
             if server.poll() is not None:
@@ -95,14 +97,22 @@ def served(seconds: float, hold: int, fps: int, tmp: Path, atol: float) -> dict:
         robot = MobileVLASimRobotConfig(image_size=64, fps=fps, calibration_dir=tmp / "calib_served")
         cfg = RobotClientConfig(policy_type="mobilevla_r1", pretrained_name_or_path=str(held_checkpoint(tmp, hold)),
                                 robot=robot, actions_per_chunk=hold, server_address=f"127.0.0.1:{port}",
-                                policy_device="cpu", chunk_size_threshold=0.5, fps=fps, task="go to the yellow cylinder",
-                                aggregate_fn_name="latest_only")
+                                policy_device="cpu", chunk_size_threshold=0.5, fps=fps,
+                                task="go to the yellow cylinder", aggregate_fn_name="latest_only")
         client = RobotClient(cfg)
         assert client.start(), "the robot client could not reach the server"
         receiver = threading.Thread(target=client.receive_actions, daemon=True)
         receiver.start()
         threading.Timer(seconds, client.shutdown_event.set).start()
         started = time.perf_counter()
+        first_command = []  # when the first command was performed (the start: server warm-up, first decision)
+
+        def watch() -> None:
+            while not client.action_queue_size and not client.shutdown_event.is_set():
+                time.sleep(0.005)
+            first_command.append(time.perf_counter())
+
+        threading.Thread(target=watch, daemon=True).start()
         client.control_loop(task=cfg.task)  # in this thread, as async_client runs it (the robot's GL context is here)
         elapsed = time.perf_counter() - started
         client.stop()
@@ -120,9 +130,12 @@ def served(seconds: float, hold: int, fps: int, tmp: Path, atol: float) -> dict:
     sizes = np.array(client.action_queue_size, dtype=float)  # LeRobot samples it before each action it performs
     rate = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 and stamps[-1] > stamps[0] else float("nan")
     periods = elapsed * fps  # control periods the loop ran (it sleeps to 1 / fps)
-    return {"decisions": len(stamps), "early": early, "decisions_per_s": rate, "performed": int(sizes.size), "periods": periods,
+    steady = (started + elapsed - first_command[0]) * fps if first_command else 0.0  # periods from the first command
+    return {"decisions": len(stamps), "early": early, "decisions_per_s": rate, "performed": int(sizes.size),
+            "periods": periods,
             "queue_mean": float(sizes.mean()) if sizes.size else 0.0, "queue_max": int(sizes.max()) if sizes.size else 0,
-            "idle_share": max(0.0, 1.0 - sizes.size / periods)}
+            "idle_share": max(0.0, 1.0 - sizes.size / periods),
+            "steady_idle_share": max(0.0, 1.0 - sizes.size / steady) if steady > 0 else float("nan")}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -144,7 +157,7 @@ def main(argv: list[str] | None = None) -> None:
               f"{out['decisions_per_s']:.2f} decisions/s ({out['decisions']} decisions, {out['early']} started "
               f"before the queue was empty); {out['performed']} commands "
               f"performed in {out['periods']:.0f} control periods ({100 * out['idle_share']:.0f}% of them with an "
-              f"empty queue: no command); queue before each performed command: mean {out['queue_mean']:.2f}, "
+              f"empty queue: no command; {100 * out['steady_idle_share']:.0f}% from the first command on); queue before each performed command: mean {out['queue_mean']:.2f}, "
               f"max {out['queue_max']}")
 
 

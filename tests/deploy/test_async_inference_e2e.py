@@ -62,7 +62,8 @@ def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
              f"--robot.command_log={commands_log}", f"--robot.calibration_dir={tmp_path / 'calib'}",
              f"--task={scene_instruction('go_to', 0)}", "--policy_type=mobilevla_r1",
              f"--pretrained_name_or_path={held_checkpoint(tmp_path, HOLD)}", "--policy_device=cpu",
-             f"--actions_per_chunk={HOLD}", "--chunk_size_threshold=0.5", "--aggregate_fn_name=latest_only", "--fps=10"],
+             f"--actions_per_chunk={HOLD}", "--chunk_size_threshold=0.5", "--aggregate_fn_name=latest_only",
+             "--fps=10"],
             stdout=client_log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path)
         wait_for(lambda: commands_log.is_file() and len(commands_log.read_text().splitlines()) >= 3 * HOLD, 240,
                  "15 commands at the robot", client)
