@@ -47,8 +47,9 @@ class IdTokenizer:
     def __init__(self, eos_token_id: int, pad_token_id: int) -> None:
         self.eos_token_id, self.pad_token_id = eos_token_id, pad_token_id
 
-    def batch_decode(self, ids: torch.Tensor, skip_special_tokens: bool = True) -> list[str]:
-        return [" ".join(str(t) for t in row.tolist()) for row in ids]
+    def batch_decode(self, ids: list[list[int]], skip_special_tokens: bool = True) -> list[str]:
+        """Rows of ids (lists, as `decode_completions` passes them to a real tokenizer) -> "12 7 3" strings."""
+        return [" ".join(str(int(t)) for t in row) for row in ids]
 
 
 def build_model(tiny_mode: bool, device: torch.device, dtype: torch.dtype, seed: int = 0) -> MobileVLAModel:
