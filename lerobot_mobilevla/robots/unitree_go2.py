@@ -48,6 +48,8 @@ from .sim_robot import ACTION_NAMES, action_to_vector, vector_to_action
 logger = logging.getLogger(__name__)
 
 STATE_TOPIC = "rt/sportmodestate"
+SDK_TIMEOUT = 3104  # the SDK's RPC_ERR_CLIENT_API_TIMEOUT
+CONNECT_RETRIES = 2  # extra StopMove tries at connect on SDK_TIMEOUT
 SDK_ERRORS = {3102: "send failed: no Go2 matched the request topic", 3104: "no answer before the timeout",
               3203: "the robot does not implement this API"}
 #: The (domain, interface) this process's DDS was initialised with: the SDK's factory takes only the first.
@@ -150,11 +152,15 @@ class UnitreeGo2(CalibrationFreeRobot):
             client.Init()
             self._client = client
             code = self._call("StopMove")
+            for _ in range(CONNECT_RETRIES):  # a first request can be lost before DDS discovery completes
+                if code != SDK_TIMEOUT:
+                    break
+                code = self._call("StopMove")
             if code != 0:
                 self._close_dds()
                 raise ConnectionError(
                     f"no Unitree Go2 answered the sport API on DDS domain {cfg.domain_id}, interface "
-                    f"{cfg.network_interface!r} within --robot.timeout_s={cfg.timeout_s} s (SDK code {code}: "
+                    f"{cfg.network_interface!r} within --robot.timeout_s={cfg.timeout_s} s per try, up to {1 + CONNECT_RETRIES} tries (SDK code {code}: "
                     f"{SDK_ERRORS.get(code, 'see unitree_sdk2py/rpc/internal.py')}). Check that the robot is on and in "
                     "sport mode, that --robot.network_interface is the port wired to it (ip addr) and that "
                     "--robot.domain_id matches (0 on the Go2)")

@@ -32,7 +32,8 @@ def send(robot: UnitreeGo2, vector, times: int = 3, period_s: float = 0.1) -> No
 
 def main(domain: int, scenario: str) -> None:
     cfg = UnitreeGo2Config(domain_id=domain, network_interface="lo", watchdog_s=WATCHDOG_S, control_hz=20.0,
-                           timeout_s=0.5, allowed_gestures=["hello"])
+                           timeout_s=0.5 if scenario == "connect" else 2.0,
+                           allowed_gestures=["hello"])
     robot = UnitreeGo2(cfg)
     if scenario == "connect":
         robot.connect()

@@ -124,7 +124,7 @@ def test_killing_the_client_mid_episode_leaves_the_go2_stopped(standin, parked_c
 
 
 def test_legged_state_front_camera_and_stop_on_exception_in_process(standin, tmp_path):
-    cfg = UnitreeGo2Config(domain_id=DOMAIN, network_interface="lo", timeout_s=0.5, calibration_dir=tmp_path,
+    cfg = UnitreeGo2Config(domain_id=DOMAIN, network_interface="lo", timeout_s=2.0, calibration_dir=tmp_path,
                            front_camera=True, front_camera_width=64, front_camera_height=48)
     robot = make_robot_from_config(cfg)
     assert isinstance(robot, UnitreeGo2)
