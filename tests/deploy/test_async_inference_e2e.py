@@ -68,15 +68,15 @@ def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
         wait_for(lambda: commands_log.is_file() and len(commands_log.read_text().splitlines()) >= 3 * HOLD, 240,
                  "15 commands at the robot", client)
     finally:
-        for proc in (client, server):
+        killed = []
+        for proc in (client, server):  # the client first (its Ctrl-C stops and disconnects the robot), then the server
             if proc is not None and proc.poll() is None:
-                proc.send_signal(signal.SIGINT)  # the client's Ctrl-C: it stops and disconnects the robot
-        for proc in (client, server):
-            if proc is not None:
+                proc.send_signal(signal.SIGINT)
                 try:
-                    proc.wait(timeout=30)
+                    proc.wait(timeout=90)  # a loaded 2-core machine: the client joins its receiver thread
                 except subprocess.TimeoutExpired:
                     proc.kill()
+                    killed.append(proc.args[2])
     server_text = Path(server_log.name).read_text()
     assert "Policy type: mobilevla_r1" in server_text
     assert f"action shape: torch.Size([1, {HOLD}, 4])" in server_text  # one decision, held for the chunk
@@ -90,4 +90,5 @@ def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
         assert list(line["received"]) == list(ACTION_NAMES)
         assert line["received"]["action_id.pos"] in range(len(DEFAULT_ACTIONS))
     assert received[-1]["goal_distance_m"] < received[0]["goal_distance_m"] - 0.2, (received[0], received[-1])
+    assert not killed, f"did not stop within 90 s of Ctrl-C: {killed}"
     assert "Client stopped" in Path(client_log.name).read_text()
