@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install test demo bench clean
+.PHONY: install test lint demo bench clean
 
 install: $(VENV)/.installed
 
@@ -21,6 +21,9 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 
 test: install
 	$(PY) -m pytest -q -p no:cacheprovider -n 2 --dist loadfile --no-loadscope-reorder tests
+
+lint: install
+	$(VENV)/bin/ruff check .
 
 demo: install
 	$(PY) train.py --config policy_configs/tiny.json

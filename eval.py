@@ -70,7 +70,7 @@ def env_flags_from_checkpoint(checkpoint: Path) -> EnvFlags:
     try:
         features = json.loads(path.read_text())["input_features"]
     except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise SystemExit(f"{path}: cannot read the policy's input_features ({exc}); expected a LeRobot pretrained_model folder")
+        raise SystemExit(f"{path}: cannot read the policy's input_features ({exc}); expected a LeRobot pretrained_model folder") from exc
     rgb = [f for k, f in features.items() if k.startswith("observation.images.") and f.get("shape", [0])[0] == 3]
     if not rgb:
         raise SystemExit(f"{path}: no 3-channel camera among the input features {sorted(features)}; our envs give observation.images.rgb")

@@ -62,7 +62,7 @@ def direct(decisions: int, tmp: Path) -> float:
         frame = build_dataset_frame(features, robot.get_observation(), "observation")
         batch = pre(prepare_observation_for_inference(frame, torch.device("cpu"), task, robot.name))
         command = post(policy.select_action(batch))[0]
-        robot.send_action(dict(zip(robot.action_features, command.tolist())))
+        robot.send_action(dict(zip(robot.action_features, command.tolist(), strict=True)))
 
     step()  # warm-up (first Open3D and generation calls)
     start = time.perf_counter()

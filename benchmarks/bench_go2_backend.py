@@ -22,7 +22,14 @@ import numpy as np
 
 from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS
-from lerobot_mobilevla.envs import CameraSpec, Layout, MobileVLAEnv, MobileVLAWorld, WorldConfig, expert_rollout
+from lerobot_mobilevla.envs import (
+    CameraSpec,
+    Layout,
+    MobileVLAEnv,
+    MobileVLAWorld,
+    WorldConfig,
+    expert_rollout,
+)
 from lerobot_mobilevla.envs.quard import QUARD_TASKS
 
 BACKENDS = ("kinematic", "go2")
@@ -58,7 +65,7 @@ def tracking(backend: str, seconds: float) -> dict:
             "yaw_rate_error_radps": {"mean": round(float(np.mean(yaw)), 3), "p90": round(float(np.percentile(yaw, 90)), 3)},
             "bias_linear_mps": {"mean": round(float(np.mean(bias_lin)), 3), "max": round(max(bias_lin), 3)},
             "bias_yaw_rate_radps": {"mean": round(float(np.mean(bias_yaw)), 3), "max": round(max(bias_yaw), 3)},
-            "per_command_bias": [[round(a, 3), round(b, 3)] for a, b in zip(bias_lin, bias_yaw)],
+            "per_command_bias": [[round(a, 3), round(b, 3)] for a, b in zip(bias_lin, bias_yaw, strict=True)],
             "steps_per_s": round(steps / busy, 1), "steps": steps}
 
 

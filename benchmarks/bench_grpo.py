@@ -117,8 +117,7 @@ class StepClock(TrainerCallback):
 
 def trl_step_times(tokenizer, args) -> StepClock:
     from datasets import Dataset
-    from trl import GRPOConfig as TRLGRPOConfig
-    from trl import GRPOTrainer
+    from trl import GRPOConfig as TRLGRPOConfig, GRPOTrainer
 
     n_completions = args.prompts * args.generations
     dataset = Dataset.from_dict({"prompt": prompts(tokenizer, args.prompts) * (args.steps + 1)})

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import PIL.Image
 
-from . import features as F
+from . import features as F  # noqa: N812 (as torch.nn.functional as F)
 from .teachers import OpenAIChatTeacher, Teacher, TeacherError, TransformersTeacher
 from .writer import SOURCE_INFO_FILE
 
@@ -112,7 +112,7 @@ def annotate(root: str | Path, repo_id: str, teacher: Teacher, splits: list[str]
         indices = np.flatnonzero(episode_of == ep)
         cache: dict[int, dict] = {}
 
-        def frame(k: int) -> dict:  # each frame decoded once per episode
+        def frame(k: int, cache: dict = cache, indices: np.ndarray = indices) -> dict:  # each frame decoded once
             if k not in cache:
                 cache[k] = ds[int(indices[k])]
             return cache[k]

@@ -16,7 +16,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import numpy as np
 
-from . import features as F
+from . import features as F  # noqa: N812 (as torch.nn.functional as F)
 from .errors import SourceError
 from .images import read_image
 from .writer import EpisodeData, SourceItem
@@ -107,7 +107,7 @@ def trajectory_item(traj: Trajectory, style: str, image_wh: tuple[int, int] | No
         images = [resolve_image(d.image, traj.images_root, d.where) for d in decisions]
 
         def frames() -> Iterator[dict]:
-            for image, (_, action) in zip(images, parsed):
+            for image, (_, action) in zip(images, parsed, strict=False):
                 yield {F.RGB_KEY: read_image(image, "RGB", image_wh, resize), F.ACTION_KEY: action}
 
         rows = [{"style": style, "frame_index": i, "content": text} for i, (text, _) in enumerate(parsed)]

@@ -23,7 +23,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
-from . import features as F
+from . import features as F  # noqa: N812 (as torch.nn.functional as F)
 from .decisions import Decision, Trajectory, camera_size, trajectory_item
 from .errors import SourceError
 from .jsonio import iter_jsonl

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import features as F
+from . import features as F  # noqa: N812 (as torch.nn.functional as F)
 from .errors import SourceError
 from .images import image_size, read_image
 from .jsonio import read_json, require

@@ -13,6 +13,7 @@ https://huggingface.co whatever `HF_ENDPOINT` says (so a push to another Hub wor
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import tempfile
@@ -76,10 +77,8 @@ def push_dataset(root: str | Path, repo_id: str, ignore_patterns: list[str] | No
     card = str(create_lerobot_dataset_card(dataset_info=meta.info, repo_id=repo_id))
     info = api.upload_file(path_or_fileobj=card.encode(), path_in_repo="README.md", repo_id=repo_id, repo_type="dataset",
                            commit_message="Dataset card")
-    try:
+    with contextlib.suppress(RevisionNotFoundError):
         api.delete_tag(repo_id, tag=CODEBASE_VERSION, repo_type="dataset")
-    except RevisionNotFoundError:
-        pass
     api.create_tag(repo_id, tag=CODEBASE_VERSION, revision=info.oid, repo_type="dataset")
     return str(info)
 

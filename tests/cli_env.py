@@ -6,9 +6,9 @@ home under the test's tmp dir, EGL rendering, no W&B, and a thread count (2 core
 import importlib.util
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
-from typing import Callable
 
 import pytest
 

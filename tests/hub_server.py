@@ -154,7 +154,8 @@ def _handler_for(hub: LocalHub) -> type[BaseHTTPRequestHandler]:
             if action in (None, "revision") and method == "GET":
                 return self.info(kind, repo_id, repo, rest or "main")
             if action == "refs" and method == "GET":
-                refs = lambda names, kind_: [{"name": n, "ref": f"refs/{kind_}/{n}", "targetCommit": s} for n, s in names.items()]
+                def refs(names, kind_):
+                    return [{"name": n, "ref": f"refs/{kind_}/{n}", "targetCommit": s} for n, s in names.items()]
                 return self.reply(200, {"branches": refs(repo.branches, "heads"), "tags": refs(repo.tags, "tags"), "converts": []})
             if action == "tree" and method == "GET":
                 revision, _, folder = rest.partition("/")

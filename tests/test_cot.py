@@ -4,8 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import example, given, settings
-from hypothesis import strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS, DEFAULT_LIMITS, VelocityLimits

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_env import cli_env, load_script, refusal
 
 from lerobot_mobilevla import evaluation, metrics
 from lerobot_mobilevla.envs import MobileVLAEnv
-from cli_env import cli_env, load_script, refusal
 
 ROOT = Path(__file__).resolve().parents[1]
 POOL_EVAL = ROOT / "scripts" / "pool_eval.py"

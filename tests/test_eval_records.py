@@ -7,8 +7,6 @@ import itertools
 import re
 from pathlib import Path
 
-import pytest
-
 from cli_env import load_script, refusal
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -18,9 +18,9 @@ from __future__ import annotations
 import json
 import logging
 import os
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.data.migrate_action_names import is_legacy, legacy_message
@@ -75,7 +75,7 @@ def merge(roots: list[Path], out_root: Path, repo_id: str) -> dict:
         datasets.append(ds)
         sources.append({"root": str(Path(root).resolve()), "episodes": ds.meta.total_episodes, "first_episode": first})
         first += ds.meta.total_episodes
-    for root, ds in zip(roots[1:], datasets[1:]):
+    for root, ds in zip(roots[1:], datasets[1:], strict=True):
         if ds.meta.features != datasets[0].meta.features:
             raise SystemExit(f"--root {root}: its features differ from {roots[0]}'s; only datasets of the same "
                              f"features merge: {sorted(ds.meta.features)} against {sorted(datasets[0].meta.features)}")

@@ -69,9 +69,9 @@ def register_with_lerobot_server(similarity_atol: float = DEFAULT_SIMILARITY_ATO
     """Steps (1)-(4) of the module docstring; idempotent."""
     import functools
 
+    from lerobot.async_inference import constants, helpers, policy_server as lerobot_server
+
     import lerobot_mobilevla  # noqa: F401  (registers the policy, processors, envs and robots)
-    from lerobot.async_inference import constants, helpers
-    from lerobot.async_inference import policy_server as lerobot_server
 
     if POLICY_TYPE not in constants.SUPPORTED_POLICIES:
         constants.SUPPORTED_POLICIES.append(POLICY_TYPE)  # the list policy_server.py imported by name

@@ -12,7 +12,7 @@ from gymnasium.envs.registration import register, registry
 
 from .body import BodyConfig
 from .camera import CameraSpec
-from .configs import MobileVLAQuardEnvConfig, MobileVLAVLNEnvConfig, QUARD_GYM_ID, VLN_GYM_ID
+from .configs import QUARD_GYM_ID, VLN_GYM_ID, MobileVLAQuardEnvConfig, MobileVLAVLNEnvConfig
 from .episode import Episode
 from .expert import ScriptedExpert
 from .gym_env import MobileVLAEnv, make_episode

@@ -20,8 +20,8 @@ from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 
 from .episode import Episode
 from .planning import OccupancyGrid, simplify_path
-from .vln import room_name
 from .scene import occupancy_grid
+from .vln import room_name
 from .world import MobileVLAWorld
 
 PLAN_INFLATION_M = 0.3  # obstacles grown by about the body's half width plus a margin

@@ -34,6 +34,7 @@ from .gym_env import MobileVLAEnv
 from .quard import QUARD_TASKS
 from .rollout import StepRecord, expert_rollout
 from .world import STATE_NAMES
+
 ALL_TASKS = (*QUARD_TASKS, "vln")
 GOAL_KEY = "expert.goal"
 GOAL_NAMES = ["goal_distance_m", "goal_bearing_rad"]
@@ -138,7 +139,7 @@ class EpisodeWriter:
             if not ok:
                 raise RuntimeError(f"{where}: generated CoT fails verification ({reason}): {row['content']}")
         for rec in records:
-            frame = {**expert_frame(rec, task_description), **{k: None for k in self._language_keys}}
+            frame = {**expert_frame(rec, task_description), **dict.fromkeys(self._language_keys)}
             self.dataset.add_frame({k: v for k, v in frame.items()
                                     if k in self.features or k == "task" or k in self._language_keys})
         self.dataset.save_episode()

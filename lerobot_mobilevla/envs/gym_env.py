@@ -31,8 +31,8 @@ from lerobot_mobilevla.cot import safe_command
 from .camera import CameraSpec
 from .episode import Episode, segments_cross
 from .expert import wrap_angle
-from .scene import occupancy_grid
 from .quard import TIME_LIMIT_S, check_task, make_quard_episode, quard_success
+from .scene import occupancy_grid
 from .vln import make_vln_episode
 from .world import STATE_NAMES, MobileVLAWorld, WorldConfig, WorldSnapshot
 

@@ -110,13 +110,17 @@ def _furniture(room: tuple[int, int], kind: str, xs, ys, door_pts, rng) -> list[
         yaw = 0.0 if side in (0, 1) else math.pi / 2  # sides 0/1: along the y walls? (see below)
         for _ in range(20):
             if side == 0:  # against the wall at y = y0
-                c = np.array([rng.uniform(x0 + hx + 0.3, x1 - hx - 0.3), y0 + WALL_T / 2 + hy + 0.02]); front = c + [0, hy + 0.8]
+                c = np.array([rng.uniform(x0 + hx + 0.3, x1 - hx - 0.3), y0 + WALL_T / 2 + hy + 0.02])
+                front = c + [0, hy + 0.8]
             elif side == 1:  # at y = y1
-                c = np.array([rng.uniform(x0 + hx + 0.3, x1 - hx - 0.3), y1 - WALL_T / 2 - hy - 0.02]); front = c - [0, hy + 0.8]
+                c = np.array([rng.uniform(x0 + hx + 0.3, x1 - hx - 0.3), y1 - WALL_T / 2 - hy - 0.02])
+                front = c - [0, hy + 0.8]
             elif side == 2:  # at x = x0 (rotated: the long side along y)
-                c = np.array([x0 + WALL_T / 2 + hy + 0.02, rng.uniform(y0 + hx + 0.3, y1 - hx - 0.3)]); front = c + [hy + 0.8, 0]
+                c = np.array([x0 + WALL_T / 2 + hy + 0.02, rng.uniform(y0 + hx + 0.3, y1 - hx - 0.3)])
+                front = c + [hy + 0.8, 0]
             else:  # at x = x1
-                c = np.array([x1 - WALL_T / 2 - hy - 0.02, rng.uniform(y0 + hx + 0.3, y1 - hx - 0.3)]); front = c - [hy + 0.8, 0]
+                c = np.array([x1 - WALL_T / 2 - hy - 0.02, rng.uniform(y0 + hx + 0.3, y1 - hx - 0.3)])
+                front = c - [hy + 0.8, 0]
             if all(np.linalg.norm(c - d) > max(hx, hy) + 1.0 for d in door_pts):
                 name = f"{noun.replace(' ', '_')}_{room[0]}{room[1]}"
                 out.append((Prop(name, "box", (float(c[0]), float(c[1]), hz), (hx, hy, hz), rgba, yaw=yaw), front))

@@ -8,7 +8,10 @@ config by name (`MobileVLASimRobotConfig` -> `MobileVLASimRobot`), so both are e
 """
 
 from .configs import (
-    MobileVLAKeyboardTeleopConfig, MobileVLAScriptedTeleopConfig, MobileVLASimRobotConfig, UnitreeGo2Config,
+    MobileVLAKeyboardTeleopConfig,
+    MobileVLAScriptedTeleopConfig,
+    MobileVLASimRobotConfig,
+    UnitreeGo2Config,
 )
 from .sim_robot import MobileVLASimRobot, connected_sim_robot
 from .teleop_keyboard import MobileVLAKeyboardTeleop, keys_to_action

@@ -28,7 +28,6 @@ import logging
 import time
 
 import numpy as np
-
 from lerobot.datasets.depth_utils import MM_PER_METRE
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 

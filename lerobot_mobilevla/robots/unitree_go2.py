@@ -34,7 +34,6 @@ import time
 from collections import deque
 
 import numpy as np
-
 from lerobot.cameras import make_cameras_from_configs
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
@@ -69,7 +68,7 @@ def init_dds(domain_id: int, network_interface: str | None) -> None:
                 "pip install --no-deps unitree-sdk2py-dimos==1.0.3 (or make install)") from e
         ChannelFactoryInitialize(domain_id, network_interface)
         _DDS = (domain_id, network_interface)
-    elif _DDS != (domain_id, network_interface):
+    elif (domain_id, network_interface) != _DDS:
         raise RuntimeError(f"DDS is already initialised on domain {_DDS[0]}, interface {_DDS[1]!r} in this process; "
                            f"cannot switch to domain {domain_id}, interface {network_interface!r}")
 

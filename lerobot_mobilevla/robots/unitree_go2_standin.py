@@ -137,9 +137,8 @@ class StandInGo2:
 
     def _legged_loop(self) -> None:
         """The MuJoCo legged Go2 on an empty floor, one policy tick per 0.02 s of wall time; state each tick."""
-        import mujoco
-
         import cv2
+        import mujoco
 
         from lerobot_mobilevla.envs.body import BodyConfig
         from lerobot_mobilevla.envs.camera import CameraSpec, RGBDRenderer

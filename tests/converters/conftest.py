@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
 from converter_helpers import R2R_FIXTURE
 
 

@@ -9,8 +9,8 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pyarrow.parquet as pq
 import pytest
-
 from converter_helpers import R2R_FIXTURE, make_quard_tree, run_cli
+
 from dataset_converters import quard, vlnce
 from dataset_converters.cot_engine import annotate
 from dataset_converters.teachers import OpenAIChatTeacher

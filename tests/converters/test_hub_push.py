@@ -11,9 +11,8 @@ import sys
 
 import pytest
 import torch
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
 from converter_helpers import make_quard_tree, run_cli
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 REPO_ID = "someone/quard_pushed"
 LOAD_BACK = """

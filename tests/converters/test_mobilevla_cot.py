@@ -9,9 +9,9 @@ import numpy as np
 import PIL.Image
 import pyarrow.parquet as pq
 import pytest
+from converter_helpers import run_cli
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from converter_helpers import run_cli
 from dataset_converters import mobilevla_cot
 from dataset_converters.decisions import normalise_path
 from dataset_converters.errors import SourceError

@@ -7,9 +7,9 @@ import math
 
 import numpy as np
 import PIL.Image
+from converter_helpers import run_cli
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from converter_helpers import run_cli
 from lerobot_mobilevla import cot
 
 

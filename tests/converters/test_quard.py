@@ -7,9 +7,9 @@ import json
 import numpy as np
 import PIL.Image
 import pytest
+from converter_helpers import QUARD_REAL_FRAME, make_quard_episode, make_quard_tree, run_cli
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from converter_helpers import QUARD_REAL_FRAME, make_quard_episode, make_quard_tree, run_cli
 from dataset_converters import quard
 from dataset_converters.errors import SourceError
 from dataset_converters.writer import ConversionWriter
@@ -40,7 +40,7 @@ def test_two_episodes_downsampled_with_depth_labels_and_full_command(tmp_path):
         labels = [cot.action_label(int(f["action"][3])) for f in frames]
         expected = "crawl" if task.startswith("crawl") else "move"
         assert labels == [expected] * 5 + ["stop"]
-        for f, step in zip(frames, steps):
+        for f, step in zip(frames, steps, strict=False):
             assert f["observation.images.depth"].mean().item() == pytest.approx(1.0 + 0.1 * step, abs=0.01)
             command = f["quard.command"].numpy()
             assert command[0] == (1.0 if step == 9 else 0.0)  # terminate flag
@@ -106,12 +106,12 @@ def test_bad_items_name_the_file_and_skip_bad_converts_the_rest(tmp_path):
     src = make_quard_tree(tmp_path / "src", [("go_to_red_cube", f"go to the red cube {n}", 6) for n in names]
                           + [("go_to_red_cube", "go to the red cube", 6)])
     episode_dirs = sorted((src / "sim_quadruped_data_v1" / "go_to_red_cube").iterdir())
-    for episode_dir, name in zip(episode_dirs, names):
+    for episode_dir, name in zip(episode_dirs, names, strict=False):
         _damage(episode_dir, name)
 
     # Without --skip-bad: each bad item raises an error naming its file and what was wrong.
     items = list(quard.build(src, fps=50).items)
-    for item, name in zip(items, names):
+    for item, name in zip(items, names, strict=False):
         with pytest.raises(SourceError) as err:
             list(item.load().frames)
         assert f"{item.path}/{DAMAGES[name]}" in str(err.value)

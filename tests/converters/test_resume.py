@@ -12,9 +12,9 @@ import time
 from pathlib import Path
 
 import pytest
+from converter_helpers import make_quard_tree
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from converter_helpers import make_quard_tree
 from dataset_converters import quard
 from dataset_converters.errors import SourceError
 from dataset_converters.writer import ConversionWriter

@@ -11,18 +11,17 @@ from pathlib import Path
 import numpy as np
 import PIL.Image
 import pytest
+from converter_helpers import R2R_FIXTURE, run_cli
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from dataset_converters import vlnce
 from dataset_converters.errors import SourceError
 from dataset_converters.writer import ConversionWriter
 
-from converter_helpers import R2R_FIXTURE, run_cli
-
 
 def _gt(split_dir: Path) -> tuple[list[dict], dict]:
-    episodes = json.load(gzip.open(split_dir / "val_unseen.json.gz"))["episodes"]
-    return episodes, json.load(gzip.open(split_dir / "val_unseen_gt.json.gz"))
+    episodes = json.loads(gzip.decompress((split_dir / "val_unseen.json.gz").read_bytes()))["episodes"]
+    return episodes, json.loads(gzip.decompress((split_dir / "val_unseen_gt.json.gz").read_bytes()))
 
 
 def test_habitat_turns_and_forward_steps():
@@ -119,7 +118,7 @@ def test_truncated_gzip_names_the_file_and_skip_bad_converts_the_rest(tmp_path, 
 
 def test_inconsistent_ground_truth_is_a_bad_item(r2r_copy):
     gt_path = r2r_copy / "val_unseen" / "val_unseen_gt.json.gz"
-    gt = json.load(gzip.open(gt_path))
+    gt = json.loads(gzip.decompress(gt_path.read_bytes()))
     first = next(iter(gt))
     gt[first]["locations"][5][0] += 2.0  # a GT location the actions cannot reach
     with gzip.open(gt_path, "wt") as f:
@@ -133,7 +132,7 @@ def test_rxr_layout_languages_and_roles(tmp_path, r2r_copy):
     """RxR-CE files ({split}_{role}[_gt].json.gz, instructions with language) are found and filtered."""
     src = tmp_path / "rxr" / "val_unseen"
     src.mkdir(parents=True)
-    data = json.load(gzip.open(r2r_copy / "val_unseen" / "val_unseen.json.gz"))
+    data = json.loads(gzip.decompress((r2r_copy / "val_unseen" / "val_unseen.json.gz").read_bytes()))
     for i, ep in enumerate(data["episodes"]):
         ep["instruction"] = {"instruction_text": ep["instruction"]["instruction_text"], "instruction_id": i,
                              "language": "en-US" if i % 2 == 0 else "hi-IN", "annotator_id": 1}

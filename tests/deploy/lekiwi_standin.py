@@ -4,6 +4,7 @@ keys + one JPEG per camera) every 20 ms and records every command it receives, a
 
 from __future__ import annotations
 
+import contextlib
 import json
 import threading
 import time
@@ -29,7 +30,7 @@ class StandInLeKiwiHost:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
-    def __enter__(self) -> "StandInLeKiwiHost":
+    def __enter__(self) -> StandInLeKiwiHost:
         self._thread.start()
         return self
 
@@ -57,8 +58,6 @@ class StandInLeKiwiHost:
             header = {"_cams": list(self.cameras), **dict.fromkeys(STATE_KEYS, 0.0)}
             frames = [cv2.imencode(".jpg", rng.integers(0, 255, (h, w, 3), dtype=np.uint8))[1].tobytes()
                       for h, w in self.cameras.values()]
-            try:
+            with contextlib.suppress(zmq.Again):
                 self._obs.send_multipart([json.dumps(header).encode(), *frames], flags=zmq.NOBLOCK)
-            except zmq.Again:
-                pass
             time.sleep(0.02)

@@ -18,9 +18,9 @@ import time
 from pathlib import Path
 
 import pytest
-
 from cli_env import cli_env
 from deploy_helpers import held_checkpoint
+
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 from lerobot_mobilevla.robots.instruction import scene_instruction
 from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES

@@ -58,7 +58,7 @@ def test_commands_reach_lekiwi_base_converted_limited_and_stopped(tmp_path, capl
         finally:
             robot.disconnect()
     assert len(host.received) == len(sent)
-    for got, (_, expected) in zip(host.received, sent):
+    for got, (_, expected) in zip(host.received, sent, strict=False):
         assert set(got) == {"x.vel", "y.vel", "theta.vel"}  # the base keys only: the arm is not commanded
         assert got == pytest.approx(expected, abs=1e-6)
     assert "LeKiwi has no 'hello': its base stops for it" in caplog.messages

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from cli_env import cli_env
+
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 from lerobot_mobilevla.robots.instruction import scene_instruction
 from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES

@@ -64,7 +64,7 @@ def test_one_video_file_per_episode_and_every_depth_frame_decodes(tmp_path):
     ds = LeRobotDataset("local/sim_files", root=root)
     assert get_safe_default_video_backend() == "torchcodec", "FFmpeg shared libraries missing: run scripts/install_system_deps.sh"
     for key in ("observation.images.rgb", "observation.images.depth"):
-        files = list(zip(ds.meta.episodes[f"videos/{key}/chunk_index"], ds.meta.episodes[f"videos/{key}/file_index"]))
+        files = list(zip(ds.meta.episodes[f"videos/{key}/chunk_index"], ds.meta.episodes[f"videos/{key}/file_index"], strict=True))
         assert len(set(files)) == ds.num_episodes == 2, key
         assert all(t == 0.0 for t in ds.meta.episodes[f"videos/{key}/from_timestamp"]), key
     assert all(ds[i]["observation.images.depth"].shape == (1, 32, 32) for i in range(ds.num_frames))

@@ -4,12 +4,11 @@ stops at a wall (and records the touch), restores snapshots exactly, and runs as
 
 import numpy as np
 import pytest
-
 from lerobot.envs.factory import make_env
 
+from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 from lerobot_mobilevla.envs import CameraSpec, Layout, MobileVLAWorld, Prop, WorldConfig
 from lerobot_mobilevla.envs.configs import MobileVLAQuardEnvConfig
-from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 
 MOVE, STOP, UNLOAD, CRAWL = (DEFAULT_ACTIONS.index(a) for a in ("move", "stop", "unload", "crawl"))
 

@@ -73,7 +73,7 @@ def test_expert_solves_task_and_writes_valid_cot(task):
 def test_time_limit_truncates_without_success():
     env = MobileVLAEnv(task="go_to", image_size=32, episode_steps=5)
     env.reset(seed=0)
-    for k in range(5):
+    for _ in range(5):
         _, reward, terminated, truncated, info = env.step(np.array([0.0, 0.0, 0.3, 0.0]))
     assert truncated and not terminated and not info["is_success"] and reward == 0.0
     env.close()

@@ -19,11 +19,11 @@ import time
 from pathlib import Path
 
 import pytest
-
 from cli_env import cli_env
+from rgb_checkpoint import rgb_only_checkpoint
+
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits, action_label, safe_command
 from lerobot_mobilevla.robots import UnitreeGo2Config
-from rgb_checkpoint import rgb_only_checkpoint
 
 pytest.importorskip("unitree_sdk2py", reason="the [go2] extra (unitree-sdk2py-dimos) is not installed")
 
@@ -60,7 +60,7 @@ def test_lerobot_rollout_drives_the_go2_standin_over_dds(tmp_path):
             if line.startswith("stand-in Go2 ready"):
                 break
         else:
-            assert False, standin.communicate(timeout=30)[1][-3000:]
+            raise AssertionError(standin.communicate(timeout=30)[1][-3000:])
         started = time.monotonic()
         done = subprocess.run(
             [str(BIN / "lerobot-rollout"), "--strategy.type=base", f"--policy.path={checkpoint}",

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_env import cli_env
 
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 from lerobot_mobilevla.envs.world import STATE_NAMES
 from lerobot_mobilevla.robots.instruction import scene_instruction
-from cli_env import cli_env
 
 BIN = Path(sys.executable).parent
 SIZE, FPS, EPISODE_S = 32, 10, 1.5

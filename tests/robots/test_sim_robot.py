@@ -8,7 +8,6 @@ import time
 
 import numpy as np
 import pytest
-
 from lerobot.robots.utils import make_robot_from_config
 from lerobot.teleoperators.utils import make_teleoperator_from_config
 from lerobot.utils.feature_utils import hw_to_dataset_features
@@ -32,7 +31,7 @@ MOVE, STOP = DEFAULT_ACTIONS.index("move"), DEFAULT_ACTIONS.index("stop")
 
 
 def command(vx=0.0, vy=0.0, wz=0.0, action=MOVE) -> dict:
-    return dict(zip(ACTION_NAMES, (vx, vy, wz, action)))
+    return dict(zip(ACTION_NAMES, (vx, vy, wz, action), strict=True))
 
 
 @pytest.fixture
@@ -69,7 +68,7 @@ def test_observation_and_real_steps_move_the_body(robot):
     assert set(obs) == {*STATE_NAMES, "rgb", "depth"}
     assert obs["rgb"].shape == (32, 32, 3) and obs["rgb"].dtype == np.uint8
     assert obs["depth"].shape == (32, 32, 1) and obs["depth"].dtype == np.uint16  # millimetres, as RealSense
-    assert 0 < obs["depth"].min() and obs["depth"].max() <= 10_000
+    assert obs["depth"].min() > 0 and obs["depth"].max() <= 10_000
     world_depth_m = robot.world.last_observation["depth"]
     assert np.abs(obs["depth"][..., 0] / 1000.0 - world_depth_m).max() <= 0.0006
     start = robot.world.pose.copy()

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from lerobot.robots.utils import make_robot_from_config
 from lerobot.utils.feature_utils import hw_to_dataset_features
 
@@ -111,7 +110,7 @@ def test_killing_the_client_mid_episode_leaves_the_go2_stopped(standin, parked_c
     while not line.startswith('{"mark": "connected"'):  # other stdout lines: the SDK's prints
         line = proc.stdout.readline()
         if not line:  # the client ended before connecting
-            assert False, proc.communicate(timeout=30)[1][-3000:]
+            raise AssertionError(proc.communicate(timeout=30)[1][-3000:])
     time.sleep(0.5)
     assert standin.velocity == pytest.approx((0.4, 0.0, 0.0))
     t_kill = time.time()
