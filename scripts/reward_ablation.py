@@ -71,7 +71,9 @@ def main() -> None:
             if size == len(REWARDS) and args.grpo_steps is None and train.finished(run_dir / "grpo" / "stage"):
                 policies[name] = run_dir / "grpo" / "pretrained_model"  # the run's own GRPO stage
                 continue
-            config = {**preset["grpo"], "rewards": list(subset), **({"max_steps": args.grpo_steps} if args.grpo_steps else {})}
+            grpo = preset["grpo"]  # the stage's config (offline mode): the variant's rewards, its step budget
+            config = {**grpo, "offline": {**grpo.get("offline", {}), "rewards": list(subset)},
+                      "grpo": {**grpo.get("grpo", {}), **({"max_steps": args.grpo_steps} if args.grpo_steps else {})}}
             variant = "_".join(subset)
             policies[name] = train.run_grpo(config, sft, data, repo_id, run_dir / "ablation" / variant,
                                             run_dir / "logs" / f"ablation_{variant}.log")

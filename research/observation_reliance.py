@@ -1,6 +1,6 @@
 """Does a mobilevla_r1 checkpoint act on what it sees? Its commands on dataset frames, with real and shuffled observations.
 
-    python scripts/observation_reliance.py --policy-path outputs/tiny_results/sft/step/checkpoints/last/pretrained_model \\
+    python research/observation_reliance.py --policy-path outputs/tiny_results/sft/step/checkpoints/last/pretrained_model \\
         --dataset-root outputs/tiny_results/data --repo-id local/tiny_results_sim [--frames 128] [--seed 0] [--json out.json]
 
 Picks `--frames` random frames of the dataset (held-out episodes: generate some with `--seed 10000`), runs the

@@ -5,7 +5,7 @@ A change that kept one direction grows linearly in the steps, noise as their squ
 share a part S have cos = |S|^2 / |Delta|^2 (LoRA runs with different adapter inits can share at most about r / d,
 the overlap of their random subspaces). Used for the weight-average section of docs/EXPERIMENTS.md:
 
-    python scripts/run_change_similarity.py --sft checkpoints/tiny_scenes_memory_sft \\
+    python research/run_change_similarity.py --sft checkpoints/tiny_scenes_memory_sft \\
       --run outputs/soup/keeplast_s0/pretrained_model --run outputs/soup/keeplast_s4000/pretrained_model
 """
 

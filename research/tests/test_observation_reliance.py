@@ -1,4 +1,4 @@
-"""scripts/observation_reliance.py on a real checkpoint and a real expert dataset: the figures it prints
+"""research/observation_reliance.py on a real checkpoint and a real expert dataset: the figures it prints
 are the ones its JSON holds, the constant row is the dataset-mean command's error computed here again."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 from cli_env import cli_env, load_script, refusal
 from grpo_stage_helpers import REPO_ID, expert_dataset, sft_checkpoint  # noqa: F401
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "observation_reliance.py"
+SCRIPT = Path(__file__).resolve().parents[1] / "observation_reliance.py"
 
 
 def test_observation_reliance_compares_real_shuffled_and_constant(sft_checkpoint, expert_dataset, tmp_path):
