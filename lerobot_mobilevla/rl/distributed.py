@@ -123,8 +123,7 @@ def launched() -> bool:
 
 def processes_from_environment(device: str | None = None) -> SingleProcess:
     """`AcceleratedProcesses` when launched on several processes, else `SingleProcess`. As lerobot-train does:
-    `device="cpu"` (or no CUDA) keeps Accelerate on the CPU (gloo), and its DDP is told `find_unused_parameters=True`
-    (GRPO with `trainable="all"` trains every tower, some of which a policy may not feed)."""
+    `device="cpu"` (or no CUDA) keeps Accelerate on the CPU (gloo), and its DDP is told `find_unused_parameters=True`."""
     if not launched():
         return SingleProcess()
     from accelerate import Accelerator

@@ -1,14 +1,14 @@
 """Whole-episode GRPO (ours, beyond the paper): each group is N sampled episodes from the same seeded start in
 the MuJoCo world, rewarded by how the EPISODE ended, with the paper's format reward kept.
 
-Why: the offline, visited and mixed modes reward agreement with the expert one decision at a time, and the
-online mode a half-second of progress; none of them turned into closed-loop success here. This mode rewards
-the outcome itself, with every decision of an episode sharing its episode's advantage (REINFORCE with the
+Why: the offline mode rewards agreement with the expert one decision at a time, which did not turn into
+closed-loop success here (nor did the online, visited and mixed modes, now on the git tag
+`grpo-research-options`, docs/EXPERIMENTS.md). This mode rewards the outcome itself, with every decision of an episode sharing its episode's advantage (REINFORCE with the
 group's mean as baseline, as GRPO for multi-turn agents does).
 
 One GRPO step (B = `samples_per_step` starts, N = `num_generations` episodes per start):
 
-1. Start i (the step's b-th: i = step index * B + b) is episode `seed + i` of task `tasks[i mod len(tasks)]`;
+1. Start i (the step's b-th: i = step index * B + b) is episode `seed + i` (the run's seed) of task `tasks[i mod len(tasks)]`;
    its N copies are reset with that seed (the same scene, the same body pose), each in an env of its own, also
    when the step holds several starts of one task (`EpisodeWorld.step_envs`).
 2. The B*N episodes run in lockstep: at each decision, one SAMPLED completion per live episode (one
@@ -16,28 +16,19 @@ One GRPO step (B = `samples_per_step` starts, N = `num_generations` episodes per
    `stop`, as on the robot) and held for `hold_steps` control steps, until the episode ends (`stop`, the time
    limit) or `max_decisions`. A policy with past frames reads them as `select_action` keeps them
    (`FrameHistory`: every control step's frame, the stride's picks at a decision).
-3. Per episode: `success` (1.0 when it ended with `info["is_success"]`, else 0.0), `progress`
-   ((d_0 - d_end) / d_0, d the body's distance to the episode's goal in m, clipped to [-1, 1]) and
-   `failed_stop` (1.0 when it ended with the policy's stop away from the goal, else 0.0: a time-out is not one).
-   Per decision, `stop_choice` (1.0 when the decision's stop-or-go was the one the task's check calls for: a stop
-   where stopping succeeds, going on where it would not; else 0.0), from `MobileVLAEnv.success_if_stopped` read
-   at the decision's state: the one reward that credits a single decision (the stop or the missed stop) rather
-   than every decision of its episode. `near_stop` (exp(-d_end / `near_stop_scale_m`) for an episode that ended
-   with the policy's stop, 0.0 for a time-out): graded by how near the goal the stop was, where success is 0/1.
+3. Per episode: `success` (1.0 when it ended with `info["is_success"]`, else 0.0) and `progress`
+   ((d_0 - d_end) / d_0, d the body's distance to the episode's goal in m, clipped to [-1, 1]).
 4. `decisions_per_episode` (D) decisions of every episode are drawn (with replacement when it made fewer;
    with `keep_last_decision`, draw 0 of an episode that ended with a stop is that stop) and become the
    step's rows, ordered (start b, draw d, copy n): the N rows of (b, d) are start b's N episodes, contiguous,
    so `train_grpo`'s group advantage over N rows is the episode-relative one,
    A_n = (r_n - mean(r)) / (std(r) + eps),
-   r_n = w_s * success_n + w_p * progress_n - w_fs * failed_stop_n + w_sc * stop_choice(row) + w_ns * near_stop_n
-         + w_f * format(row).
+   r_n = w_s * success_n + w_p * progress_n + w_f * format(row).
    A row's tokens are the ids `generate` sampled there; its prompt is rebuilt from the kept observation.
 
-`EpisodeWorld(policy, preprocessor, settings)`: `start_source(samples_per_step)` is the `PromptSource` (the
-starts only) and `generate_fn` the hook for `train_grpo(..., generate_fn=...)`; the reward functions are
-`EPISODE_REWARD_FUNCTIONS`: the online mode's (`rollouts.ONLINE_REWARD_FUNCTIONS`) and `failed_stop_reward`,
-the cost of stopping away from the goal, `stop_choice_reward` and `near_stop_reward` (all three opt-in: on only
-when the config's `rewards` names them). Each step appends one JSON line to `log_path`: its episodes, decisions,
+`EpisodeWorld(policy, preprocessor, settings, seed)`: `start_source(samples_per_step)` is the `PromptSource`
+(the starts only) and `generate_fn` the hook for `train_grpo(..., generate_fn=...)`; the reward functions are
+`EPISODE_REWARD_FUNCTIONS` (success, progress and the paper's format). Each step appends one JSON line to `log_path`: its episodes, decisions,
 stops, successes, `missed_stops` (decisions that went on where stopping would have succeeded),
 `failed_stop_distance_m` (the mean d_end of its failed stops, null without one), `unparsable_stops` (episodes
 ended by the safe stop of an answer that did not parse), starts ([task, seed] each) and
@@ -59,29 +50,12 @@ import torch
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.evaluation import episode_ending
 
+from lerobot_mobilevla.rewards import format_reward
+
 from .grpo import GRPOConfig, Groups, PromptBatch, generate_groups, pad_token_id
 from .policy_bridge import observation_prompt_batch
-from .rollouts import ONLINE_REWARD_FUNCTIONS, ClosedLoopSettings, EnvPool, EpisodeFrames, env_observations_to_batch
-
-
-@dataclass
-class EpisodeSettings(ClosedLoopSettings):
-    """The closed-loop world's settings (`suite`, `task`, `hold_steps`, `seed`, `image_size`, `max_decisions`)
-    plus how many decisions of an episode become rows of the loss."""
-
-    decisions_per_episode: int = 4
-    # True: an episode that ended with the policy's stop always gives its last decision (that stop) as draw 0,
-    # so every stop is credited with its episode's advantage; the other D - 1 draws come from its other decisions
-    keep_last_decision: bool = False
-    # the length scale of `near_stop` (m): a stop d m from the goal scores exp(-d / near_stop_scale_m)
-    near_stop_scale_m: float = 1.0
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.decisions_per_episode < 1:
-            raise ValueError(f"online decisions_per_episode={self.decisions_per_episode}: expected >= 1")
-        if not self.near_stop_scale_m > 0:
-            raise ValueError(f"online near_stop_scale_m={self.near_stop_scale_m}: expected a length > 0 (m)")
+from .rollouts import EnvPool, EpisodeFrames, env_observations_to_batch
+from .stage_config import EpisodesConfig
 
 
 @dataclass
@@ -126,16 +100,6 @@ class SampledEpisode:
         """Whether decision `index` was the policy's stop (the last decision of an episode that ended with one)."""
         return self.stopped and index == len(self.decisions) - 1
 
-    def stop_choice(self, index: int) -> float:
-        """1.0 when decision `index` chose as the task's check calls for (stopped exactly where stopping
-        succeeds), else 0.0."""
-        return float(self.stopped_at(index) == self.decisions[index].stop_would_succeed)
-
-    def near_stop(self, scale_m: float) -> float:
-        """exp(-d_end / scale_m) when the episode ended with the policy's stop (1.0 at the goal point, 0.37 a
-        scale away), 0.0 for a time-out: how near the goal the stop was, graded where `success` is 0 or 1."""
-        return float(np.exp(-self.end_distance / scale_m)) if self.stopped else 0.0
-
     @property
     def unparsable_stop(self) -> bool:
         """Whether the episode ended with the safe stop of an answer that did not parse (a failed stop that the
@@ -148,27 +112,18 @@ class SampledEpisode:
         return sum(d.stop_would_succeed and not self.stopped_at(k) for k, d in enumerate(self.decisions))
 
 
-def failed_stop_reward(prompts, completions, failed_stop, **_) -> list[float]:
-    """-1.0 where the row's episode ended with a stop away from the goal, else 0.0: with weight w_fs a failed stop
-    scores -w_fs, below a time-out's 0 (success 1), so stopping early costs more than walking on."""
-    return [-float(f) for f in failed_stop]
+def success_reward(prompts, completions, success, **_) -> list[float]:
+    """1.0 where the row's episode ended successfully (`info["is_success"]`), else 0.0."""
+    return [float(v) for v in success]
 
 
-def stop_choice_reward(prompts, completions, stop_choice, **_) -> list[float]:
-    """The row's own decision: 1.0 for a stop where stopping succeeds or going on where it would not, 0.0 for a
-    stop away from the goal or a missed stop (`SampledEpisode.stop_choice`)."""
-    return [float(c) for c in stop_choice]
+def progress_reward(prompts, completions, progress, **_) -> list[float]:
+    """The row's episode's progress towards its goal in [-1, 1] (module docstring, 3)."""
+    return [float(p) for p in progress]
 
 
-def near_stop_reward(prompts, completions, near_stop, **_) -> list[float]:
-    """The row's episode's `SampledEpisode.near_stop`: exp(-d_end / scale) after a stop, 0.0 after a time-out."""
-    return [float(v) for v in near_stop]
-
-
-#: The episodes mode's reward functions by name, in log order; `failed_stop`, `stop_choice` and `near_stop` are
-#: opt-in (`stage.OPT_IN_REWARDS`).
-EPISODE_REWARD_FUNCTIONS = {**ONLINE_REWARD_FUNCTIONS, "failed_stop": failed_stop_reward, "stop_choice": stop_choice_reward,
-                            "near_stop": near_stop_reward}
+#: The episodes mode's reward functions by name, in log order.
+EPISODE_REWARD_FUNCTIONS = {"success": success_reward, "progress": progress_reward, "format": format_reward}
 
 
 def decision_picks(length: int, count: int, keep_last: bool, rng: np.random.Generator) -> np.ndarray:
@@ -185,9 +140,9 @@ def decision_picks(length: int, count: int, keep_last: bool, rng: np.random.Gene
 class EpisodeWorld:
     """The envs, the starts and the sampled episodes of the episodes mode for one policy."""
 
-    def __init__(self, policy: Any, preprocessor: Any, settings: EpisodeSettings, log_path: str | Path | None = None,
-                 first_step: int = 1) -> None:
-        self.policy, self.preprocessor, self.settings = policy, preprocessor, settings
+    def __init__(self, policy: Any, preprocessor: Any, settings: EpisodesConfig, seed: int = 0,
+                 log_path: str | Path | None = None, first_step: int = 1) -> None:
+        self.policy, self.preprocessor, self.settings, self.seed = policy, preprocessor, settings, seed
         self.use_points = policy.config.has_points_input
         self.env_pool = EnvPool(policy.config, settings.suite, settings.image_size)
         self.log_path = Path(log_path) if log_path is not None else None
@@ -204,7 +159,7 @@ class EpisodeWorld:
         tasks = self.settings.tasks
         i = first_start
         while True:
-            starts = [EpisodeStart(tasks[(i + b) % len(tasks)], self.settings.seed + i + b) for b in range(samples_per_step)]
+            starts = [EpisodeStart(tasks[(i + b) % len(tasks)], self.seed + i + b) for b in range(samples_per_step)]
             i += samples_per_step
             yield PromptBatch({}, [f"{s.task} seed {s.seed}" for s in starts], {"start": starts})
 
@@ -265,19 +220,15 @@ class EpisodeWorld:
         docstring, 4). The draws come from a stream of their own per (seed, step), so a resumed run draws what
         the uninterrupted one would."""
         d_count = self.settings.decisions_per_episode
-        rng = np.random.default_rng((self.settings.seed, step))
+        rng = np.random.default_rng((self.seed, step))
         picks = [decision_picks(len(e.decisions), d_count, self.settings.keep_last_decision and e.stopped, rng) for e in episodes]
         chosen: list[tuple[SampledEpisode, Decision]] = []
-        stop_choice: list[float] = []
         for b in range(len(episodes) // n):
             for d in range(d_count):
                 for copy in range(n):
-                    episode, index = episodes[b * n + copy], int(picks[b * n + copy][d])
-                    chosen.append((episode, episode.decisions[index]))
-                    stop_choice.append(episode.stop_choice(index))
+                    episode = episodes[b * n + copy]
+                    chosen.append((episode, episode.decisions[int(picks[b * n + copy][d])]))
         columns = {"success": [e.success for e, _ in chosen], "progress": [e.progress for e, _ in chosen],
-                   "failed_stop": [e.failed_stop for e, _ in chosen], "stop_choice": stop_choice,
-                   "near_stop": [e.near_stop(self.settings.near_stop_scale_m) for e, _ in chosen],
                    "start": [e.start for e, _ in chosen]}
         batch = self.observation_batch([dec.observation for _, dec in chosen], [e.instruction for e, _ in chosen],
                                        [dec.past_rgb for _, dec in chosen], columns)

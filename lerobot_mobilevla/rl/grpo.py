@@ -1,9 +1,9 @@
 """GRPO, the second training stage of MobileVLA-R1 (paper section "Reinforcement Learning").
 
 The whole algorithm in one file, readable top to bottom (cleanrl / nanoGPT style), with TRL 1.16's names
-(`num_generations`, `beta`, `epsilon`, `max_completion_length`, `temperature`, `num_iterations`,
-`scale_rewards`, `loss_type`) and TRL's reward signature `f(prompts, completions, completion_ids, **columns)
--> list[float | None]`. It works for any model with the transformers causal-LM call signature:
+(`num_generations`, `beta`, `epsilon`, `max_completion_length`, `temperature`, `scale_rewards`,
+`loss_type`; one optimiser update per generation batch, TRL's default `num_iterations=1`) and TRL's reward
+signature `f(prompts, completions, completion_ids, **columns) -> list[float | None]`. It works for any model with the transformers causal-LM call signature:
 `model(input_ids, attention_mask, **extras) -> .logits` and `model.generate(input_ids, attention_mask,
 **extras, ...)`, where `extras` are the multimodal tensors (`pixel_values`, `depth_values`, `point_values`,
 leading dim = batch) that TRL's `GRPOTrainer` cannot pass through (REFERENCE section 6).
@@ -13,13 +13,12 @@ One step, for `samples_per_step` prompts (B) and `num_generations` responses eac
 1. `generate_groups`: the B prompts repeated N times, sampled as ONE batch with `temperature`.
 2. `score_completions`: every reward function on the B*N completions -> (B*N, K); weighted sum -> rewards.
 3. `group_advantages`: `advantages = (rewards - group mean) / (group std + 1e-4)` (TRL: unbiased std).
-4. `old_logps` (policy at generation time) and `ref_logps` (the frozen reference: with LoRA the same model
-   with the adapter disabled, no second copy; otherwise a deep-copied frozen model).
-5. `num_iterations` times: `ratio = exp(logps - old_logps)` per completion token, the clipped objective
-   `min(ratio * A, clip(ratio, 1 - epsilon, 1 + epsilon) * A)`, the k3 KL
-   `exp(ref - logps) - (ref - logps) - 1`, `per_token_loss = -(objective - beta * kl)`, reduced by
-   `loss_type` over the completion tokens (`loss_tokens="answer"`: only each completion's answer span),
-   backward, gradient clipping, one AdamW step.
+4. `ref_logps` (the frozen reference: with LoRA the same model with the adapter disabled, no second copy;
+   otherwise a deep-copied frozen model).
+5. One update (TRL's `num_iterations=1`: `old_logps` are the detached `logps`, so `ratio = 1` and the clipped
+   objective's gradient is the policy gradient): `min(ratio * A, clip(ratio, 1 - epsilon, 1 + epsilon) * A)`,
+   the k3 KL `exp(ref - logps) - (ref - logps) - 1`, `per_token_loss = -(objective - beta * kl)`, reduced by
+   `loss_type` over the completion tokens, backward, gradient clipping, one AdamW step.
 
 Loss reduction (`loss_type`, TRL's definitions, single process):
 - "dapo" (TRL's default, ours too): sum of `per_token_loss` over every completion token of the generation
@@ -29,10 +28,9 @@ Under several processes (`distributed.py`, `accelerate launch`) both reduce over
 
 Modes. Offline (the paper's): a `PromptSource` yields `PromptBatch`es (model inputs + prompt texts + ground
 truth columns for the rewards), e.g. `FramePromptSource` over a LeRobotDataset with the policy's
-`frames -> PromptBatch` function, or `visited.VisitedStateSource` (the states the policy itself reaches,
-labelled by the expert). Online (MuJoCo rollouts, `rollouts.py`): pass another `generate_fn` to
+`frames -> PromptBatch` function. Episodes (MuJoCo, `episodes.py`): pass another `generate_fn` to
 `train_grpo` that returns `Groups` whose `reward_columns` carry what the episodes measured (success,
-progress, ...) per completion; the reward functions then read those columns. Nothing else changes.
+progress) per completion; the reward functions then read those columns. Nothing else changes.
 """
 
 from __future__ import annotations
@@ -59,61 +57,47 @@ from .distributed import SingleProcess
 RewardFunc = Callable[..., list]
 
 LOSS_TYPES = ("dapo", "grpo")
-LOSS_TOKENS = ("all", "answer")
 SCALE_REWARDS = ("group", "batch", "none")
 STD_EPS = 1e-4  # TRL's epsilon in the advantage denominator
 
 
 @dataclass
 class GRPOConfig:
-    """Hyper-parameters of the GRPO stage; defaults follow the paper (section "Implementation details")."""
+    """Hyper-parameters of the GRPO loop; defaults follow the paper (section "Implementation details": "the model
+    generates 8 responses per sample, and 5 samples are used for each optimization step", "1K steps",
+    "beta = 0.04, clip_param = 0.2", "AdamW, learning rate 1e-6"). Each field's comment is its `--help` line."""
 
-    # Sampling: "the model generates 8 responses per sample, and 5 samples are used for each optimization step"
-    num_generations: int = 8
-    samples_per_step: int = 5
-    max_steps: int = 1000  # "Training runs for 1K steps"
+    num_generations: int = 8  # responses sampled per prompt (a group; >= 2)
+    samples_per_step: int = 5  # prompts (offline: frames; episodes: starts) per optimisation step
+    max_steps: int = 1000  # optimisation steps of a run
     max_completion_length: int = 256  # new tokens per response
-    temperature: float = 1.0
-    top_p: float = 1.0
-    top_k: int = 0  # 0 = off (TRL's default)
+    temperature: float = 1.0  # sampling temperature of the responses (> 0)
+    top_p: float = 1.0  # nucleus sampling (1 = off)
+    top_k: int = 0  # top-k sampling (0 = off, TRL's default)
     generation_kwargs: dict[str, Any] = field(default_factory=dict)  # extra `generate` kwargs (TRL's name)
-
-    # Objective: "beta = 0.04, clip_param = 0.2"
-    beta: float = 0.04
-    epsilon: float = 0.2
-    loss_type: str = "dapo"  # see the module docstring
-    scale_rewards: str = "group"  # "group": divide by the group's std; "batch": by the batch std; "none"
-    num_iterations: int = 1  # optimiser steps per generation batch (TRL's mu)
-    # which completion tokens the loss (objective and KL) is taken over: "all" (TRL's, the paper's), or "answer"
-    # (ours, opt-in): from each completion's first `<answer>` token on (`answer_spans`), the reasoning left out
-    loss_tokens: str = "all"
-
-    # Rewards: weights (default 1 each) and switches (False = logged but left out of the total: the ablation)
-    reward_weights: Sequence[float] | None = None
-    reward_switches: Sequence[bool] | None = None
-
-    # Optimiser: "AdamW, learning rate 1e-6"
-    learning_rate: float = 1e-6
-    weight_decay: float = 0.0
-    adam_betas: tuple[float, float] = (0.9, 0.999)
-    max_grad_norm: float = 1.0
-    micro_batch_size: int | None = None  # sequences per forward/backward; None = the whole generation batch
-
-    # Bookkeeping
-    seed: int = 0
-    log_path: str | Path | None = None  # JSONL, one line per step
-    log_every: int = 1  # steps between lines printed to stdout
-    save_steps: int = 0  # call save_fn every this many steps (0 = only at the end)
-    progress: bool = True  # tqdm bar
+    beta: float = 0.04  # weight of the k3 KL to the reference (0 = no reference pass)
+    epsilon: float = 0.2  # clip range of the ratio
+    loss_type: str = "dapo"  # "dapo": token-level mean over the batch; "grpo": mean of per-completion means
+    scale_rewards: str = "group"  # advantage scale: "group" std, "batch" std or "none"
+    reward_weights: Sequence[float] | None = None  # one weight per reward function (set by the stage from its mode's reward_weights)
+    reward_switches: Sequence[bool] | None = None  # one on/off per reward function (set by the stage from its mode's rewards)
+    learning_rate: float = 1e-6  # AdamW learning rate (constant)
+    weight_decay: float = 0.0  # AdamW weight decay
+    adam_betas: tuple[float, float] = (0.9, 0.999)  # AdamW betas
+    max_grad_norm: float = 1.0  # gradient clipping norm (> 0)
+    micro_batch_size: int | None = None  # sequences per forward/backward (None: the whole generation batch)
+    seed: int = 0  # torch's seed for sampling; the stage's world starts and frame order follow it too
+    log_path: str | Path | None = None  # JSONL, one line per step (set by the stage: grpo_log.jsonl)
+    log_every: int = 1  # steps between lines printed to stdout (0 = none)
+    save_steps: int = 0  # save every this many steps, for resuming (0 = only at the end)
+    progress: bool = True  # show a tqdm bar
 
     def __post_init__(self) -> None:
         if self.loss_type not in LOSS_TYPES:
             raise ValueError(f"GRPOConfig.loss_type={self.loss_type!r}: expected one of {LOSS_TYPES}")
-        if self.loss_tokens not in LOSS_TOKENS:
-            raise ValueError(f"GRPOConfig.loss_tokens={self.loss_tokens!r}: expected one of {LOSS_TOKENS}")
         if self.scale_rewards not in SCALE_REWARDS:
             raise ValueError(f"GRPOConfig.scale_rewards={self.scale_rewards!r}: expected one of {SCALE_REWARDS}")
-        for name in ("num_generations", "samples_per_step", "max_completion_length", "num_iterations"):
+        for name in ("num_generations", "samples_per_step", "max_completion_length"):
             if getattr(self, name) < 1:
                 raise ValueError(f"GRPOConfig.{name}={getattr(self, name)!r}: expected an integer >= 1")
         if self.num_generations < 2:
@@ -186,23 +170,6 @@ class FramePromptSource:
                 order += [self.indices[i] for i in torch.randperm(len(self.indices), generator=self.generator)]
             picked, order = order[: self.samples_per_step], order[self.samples_per_step :]
             yield self.to_batch([self.dataset[i] for i in picked])
-
-
-class InterleavedSource:
-    """Endless `PromptBatch`es taken from several `PromptSource`s in turn (step 1 from the first, step 2 from
-    the second, ...): e.g. the offline frames and the visited states, so that every other GRPO step is
-    anchored on the expert's own frames."""
-
-    def __init__(self, *sources: PromptSource) -> None:
-        if len(sources) < 2:
-            raise ValueError(f"InterleavedSource: expected at least 2 sources, got {len(sources)}")
-        self.sources = sources
-
-    def __iter__(self) -> Iterator[PromptBatch]:
-        iterators = [iter(source) for source in self.sources]
-        while True:
-            for iterator in iterators:
-                yield next(iterator)
 
 
 def text_prompt_batcher(
@@ -333,30 +300,6 @@ def completion_mask(completion_ids: Tensor, eos_token_ids: Sequence[int]) -> Ten
     first_eos = torch.where(is_eos.any(dim=1), is_eos.int().argmax(dim=1), completion_ids.shape[1])
     positions = torch.arange(completion_ids.shape[1], device=completion_ids.device)
     return (positions.unsqueeze(0) <= first_eos.unsqueeze(1)).long()
-
-
-def answer_token_id(tokenizer: Any) -> int:
-    """The id of the CoT contract's `<answer>` token (error if the tokenizer does not have it as one token)."""
-    from lerobot_mobilevla import cot
-
-    token_id = tokenizer.convert_tokens_to_ids(cot.ANSWER_OPEN)
-    if token_id is None or token_id == tokenizer.unk_token_id:
-        raise ValueError(
-            f"{type(tokenizer).__name__} has no {cot.ANSWER_OPEN!r} token: the answer span cannot be found "
-            "(loss_tokens='answer' and the think / answer split need the CoT tokenizer)"
-        )
-    return int(token_id)
-
-
-def answer_spans(completion_ids: Tensor, completion_mask: Tensor, answer_id: int) -> dict[str, Tensor]:
-    """(B, C) masks that split each completion's tokens (`completion_mask`) in two: "answer" from its first
-    `answer_id` token on (EOS included), "think" the tokens before it (all of a row without one)."""
-    is_open = completion_ids == answer_id
-    width = completion_ids.shape[1]
-    first = torch.where(is_open.any(dim=1), is_open.int().argmax(dim=1), torch.full_like(is_open[:, 0], width, dtype=torch.long))
-    after = torch.arange(width, device=completion_ids.device)[None, :] >= first[:, None]
-    mask = completion_mask.bool()
-    return {"think": (mask & ~after).to(completion_mask.dtype), "answer": (mask & after).to(completion_mask.dtype)}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -613,7 +556,6 @@ def train_grpo(
     reference = Reference(model, reference_model) if cfg.beta != 0.0 else None
     train_model, optimizer = processes.prepare(model, optimizer)  # the reference and generation stay unwrapped
     keep_logits = _accepts_logits_to_keep(model)
-    answer_id = answer_token_id(tokenizer) if cfg.loss_tokens == "answer" else None
     log_file = _open_log(cfg.log_path if processes.is_main else None)
     batches = iter(prompt_source)
     history: list[dict[str, float]] = []
@@ -634,12 +576,10 @@ def train_grpo(
         advantages, reward_std = group_advantages(rewards, cfg.num_generations, cfg.scale_rewards)
         advantages = advantages[rows_here]
 
-        # 4. old (generation-time) and reference log-probs, no gradient
+        # 4. reference log-probs, no gradient
         input_ids = torch.cat([groups.prompt_ids, groups.completion_ids], dim=1)
         attention_mask = torch.cat([groups.prompt_mask, groups.completion_mask], dim=1)
         mask = groups.completion_mask
-        if answer_id is not None:  # loss_tokens="answer": the loss's tokens are each completion's answer span
-            mask = answer_spans(groups.completion_ids, mask, answer_id)["answer"]
         n_tokens = groups.completion_ids.shape[1]
         chunks = _chunks(input_ids.shape[0], cfg.micro_batch_size)
 
@@ -650,38 +590,32 @@ def train_grpo(
             )
 
         with torch.no_grad():
-            old_logps = torch.cat([logps_of(model, r) for r in chunks]) if cfg.num_iterations > 1 else None
             ref_logps = None
             if reference is not None:
                 ref_module, ref_context = reference.context(model)
                 with ref_context:
                     ref_logps = torch.cat([logps_of(ref_module, r) for r in chunks])
 
-        # 5. num_iterations clipped-objective updates on this generation batch
+        # 5. one clipped-objective update on this generation batch (old_logps = the detached logps: ratio 1)
         normalizer = processes.denominator(float(mask.sum().clamp(min=1)) if cfg.loss_type == "dapo" else float(mask.shape[0]))
-        totals = {"loss": 0.0, "kl": 0.0, "clipped": 0.0, "grad_norm": 0.0}
-        for _ in range(cfg.num_iterations):
-            optimizer.zero_grad(set_to_none=True)
-            sums = {"loss": 0.0, "kl": 0.0, "clipped": 0.0, "tokens": 0.0}
-            for rows in chunks:
-                with processes.no_sync(train_model) if rows != chunks[-1] else contextlib.nullcontext():
-                    logps = logps_of(train_model, rows)  # the last micro-batch's backward reduces the gradients
-                    old = logps.detach() if old_logps is None else old_logps[rows]
-                    ref = None if ref_logps is None else ref_logps[rows]
-                    loss, stats = grpo_loss(
-                        logps, old, ref, advantages[rows], mask[rows], cfg.epsilon, cfg.beta, cfg.loss_type, normalizer
-                    )
-                    processes.backward(loss)
-                sums["loss"] += loss.item()
-                for key in ("kl", "clipped", "tokens"):
-                    sums[key] += stats[key].item()
-            sums = {key: processes.mean(value) if key == "loss" else processes.total(value) for key, value in sums.items()}
-            totals["loss"] += sums["loss"] / cfg.num_iterations
-            grad_norm = processes.clip_grad_norm_(params, cfg.max_grad_norm)
-            optimizer.step()
-            totals["kl"] += sums["kl"] / max(sums["tokens"], 1.0) / cfg.num_iterations
-            totals["clipped"] += sums["clipped"] / max(sums["tokens"], 1.0) / cfg.num_iterations
-            totals["grad_norm"] += float(grad_norm) / cfg.num_iterations
+        optimizer.zero_grad(set_to_none=True)
+        sums = {"loss": 0.0, "kl": 0.0, "clipped": 0.0, "tokens": 0.0}
+        for rows in chunks:
+            with processes.no_sync(train_model) if rows != chunks[-1] else contextlib.nullcontext():
+                logps = logps_of(train_model, rows)  # the last micro-batch's backward reduces the gradients
+                ref = None if ref_logps is None else ref_logps[rows]
+                loss, stats = grpo_loss(
+                    logps, logps.detach(), ref, advantages[rows], mask[rows], cfg.epsilon, cfg.beta, cfg.loss_type, normalizer
+                )
+                processes.backward(loss)
+            sums["loss"] += loss.item()
+            for key in ("kl", "clipped", "tokens"):
+                sums[key] += stats[key].item()
+        sums = {key: processes.mean(value) if key == "loss" else processes.total(value) for key, value in sums.items()}
+        grad_norm = processes.clip_grad_norm_(params, cfg.max_grad_norm)
+        optimizer.step()
+        totals = {"loss": sums["loss"], "kl": sums["kl"] / max(sums["tokens"], 1.0),
+                  "clipped": sums["clipped"] / max(sums["tokens"], 1.0), "grad_norm": float(grad_norm)}
 
         # logs
         record = {"step": step}

@@ -6,14 +6,12 @@
 - `load_for_grpo(path, lora)`: the SFT checkpoint with a NEW LoRA adapter on its LLM (an adapter it already
   had is merged into the base weights first), only the adapter trainable, so that "adapter disabled" is
   exactly the SFT model (the GRPO reference, no second copy). The policy config records `use_lora` and the
-  LoRA fields, so the saved checkpoint rebuilds with the adapter. `trainable="all"` instead: no adapter,
-  every weight trainable (the RGB / depth / point towers and the projector too; the reference is then a
-  frozen copy, `grpo.Reference`).
+  LoRA fields, so the saved checkpoint rebuilds with the adapter.
 - `frames_to_prompt_batch(policy, preprocessor)`: the offline mode's `to_batch`: LeRobotDataset frames ->
   the checkpoint's preprocessor -> `PromptBatch` (model inputs, chat prompts, ground-truth `velocity` and
   `action` columns from the frames' `action` = `[vx, vy, wz, action_id]`, CONTRACTS.md section 2).
 - `observation_prompt_batch(policy, preprocessor, batch)`: the same for an already collated batch (the
-  online mode builds one from env observations).
+  episodes mode builds one from env observations).
 - `bound_rewards(names, policy)`: the reward functions of `lerobot_mobilevla.rewards` with the policy's
   action vocabulary and velocity limits bound, keeping their names for the logs.
 - `save_checkpoint(policy, pre, post, directory)`: LeRobot's `pretrained_model` layout (config, weights,
@@ -35,7 +33,6 @@ from lerobot_mobilevla.model.lora import apply_lora
 from .grpo import PromptBatch, RewardFunc, freeze_all_but_adapters
 
 DEFAULT_LORA = {"r": 16, "alpha": 32, "dropout": 0.05}  # the paper's LoRA (section 4.1)
-TRAINABLE = ("adapter", "all")  # what GRPO updates: a new LoRA adapter on the LLM (the paper's), or every weight
 LORA_KEYS = ("r", "alpha", "dropout", "target_modules", "init_seed")
 
 
@@ -74,7 +71,6 @@ def merge_adapter(policy: Any) -> None:
 
 def load_for_grpo(
     policy_path: str | Path, lora: dict | None = None, device: str | None = None, fresh_adapter: bool = True,
-    trainable: str = "adapter",
 ) -> tuple[Any, Any, Any]:
     """-> `(policy, preprocessor, postprocessor)` of the checkpoint at `policy_path`, ready for `train_grpo`.
 
@@ -83,12 +79,9 @@ def load_for_grpo(
     `lora_A`; `lora_B` starts at zero) without touching the global torch stream (default: unseeded, as torch).
     fresh_adapter=False keeps the checkpoint's adapter as it is (to resume a GRPO run from its own checkpoint).
     The policy is in train mode with only the adapter trainable.
-    trainable="all": no new adapter (one the checkpoint had is merged), every weight trainable; `lora` unused.
     """
     from peft import PeftModel
 
-    if trainable not in TRAINABLE:
-        raise ValueError(f"grpo trainable={trainable!r}: expected one of {list(TRAINABLE)}")
     settings = dict(DEFAULT_LORA, **(lora or {}))
     unknown = sorted(set(settings) - set(LORA_KEYS))
     if unknown:
@@ -97,12 +90,6 @@ def load_for_grpo(
     if init_seed is not None and (not isinstance(init_seed, int) or isinstance(init_seed, bool)):
         raise ValueError(f"grpo 'lora' init_seed={init_seed!r}: expected an integer (the new adapter's init seed)")
     policy, preprocessor, postprocessor = load_checkpoint(policy_path, device)
-    if trainable == "all":
-        merge_adapter(policy)
-        policy.model.unfreeze()
-        policy.config.freeze_vision_tower = policy.config.freeze_depth_tower = False  # what the checkpoint records
-        policy.train()
-        return policy, preprocessor, postprocessor
     if not fresh_adapter:
         if not isinstance(policy.model.llm, PeftModel):
             raise ValueError(f"{policy_path}: has no LoRA adapter to resume from (config use_lora={policy.config.use_lora})")

@@ -8,10 +8,7 @@ weights, so the soup's weight is the SFT weight plus the mean of the runs' `scal
 
     W_soup = sum_k w_k * (W_0 + scaling_k * B_k @ A_k)        with sum_k w_k = 1 (uniform by default)
 
-With `--base` (the SFT checkpoint the runs started from) and `--scale S`, the soup's change to the base is
-scaled: `W = W_base + S * (W_soup - W_base)`. S > 1 extrapolates along the runs' mean change (as ExPO, Zheng
-et al. 2024, does from an SFT to an aligned model): averaging shrinks the runs' noise but also the norm of the
-change, and S puts the step back at a run's length with the noise of the soup.
+The GRPO stage's `rounds` / `runs_per_round` run this after each round of same-init runs (`rl.stage`).
 
 The soup is written in LeRobot's `pretrained_model` layout without an adapter (`use_lora: false`, as the SFT
 checkpoint), with the first checkpoint's tokenizer and processors, and a `weight_average.json` naming its
@@ -21,8 +18,6 @@ normalisation statistics differ, and an output directory that already holds file
 
     python -m lerobot_mobilevla.rl.weight_average --checkpoint outputs/grpo_s0/pretrained_model \\
       --checkpoint outputs/grpo_s2000/pretrained_model --out outputs/soup/pretrained_model
-    python -m lerobot_mobilevla.rl.weight_average --checkpoint ... --checkpoint ... \\
-      --base checkpoints/tiny_scenes_memory_sft --scale 1.5 --out outputs/soup_x1.5/pretrained_model
 """
 
 from __future__ import annotations
@@ -112,13 +107,10 @@ def average_state_dicts(state_dicts: Sequence[dict[str, torch.Tensor]], weights:
     return averaged
 
 
-def average_checkpoints(checkpoints: Sequence[str | Path], out: str | Path, weights: Sequence[float] | None = None,
-                        base: str | Path | None = None, scale: float = 1.0) -> Path:
+def average_checkpoints(checkpoints: Sequence[str | Path], out: str | Path, weights: Sequence[float] | None = None) -> Path:
     """Write the weighted average of `checkpoints` (`pretrained_model` dirs of one model, >= 2) at `out` -> `out`.
 
-    weights: one per checkpoint, >= 0, normalised to sum 1 (default uniform). base, scale: the checkpoint the runs
-    started from and the factor on the soup's change to it, `W_base + scale * (W_soup - W_base)` (scale > 0;
-    a scale other than 1 needs a base). `out` must not hold files yet."""
+    weights: one per checkpoint, >= 0, normalised to sum 1 (default uniform). `out` must not hold files yet."""
     paths = [Path(c) for c in checkpoints]
     out = Path(out)
     if len(paths) < 2:
@@ -128,15 +120,7 @@ def average_checkpoints(checkpoints: Sequence[str | Path], out: str | Path, weig
         raise ValueError(f"weight average: {len(weights)} weights for {len(paths)} checkpoints; expected one each")
     if any(not (math.isfinite(w) and w >= 0) for w in weights) or sum(weights) <= 0:
         raise ValueError(f"weight average: weights {weights}; expected finite values >= 0, not all zero")
-    if not (math.isfinite(scale) and scale > 0):
-        raise ValueError(f"weight average: scale {scale}; expected a finite value > 0")
-    if base is None and scale != 1.0:
-        raise ValueError(f"weight average: scale {scale} needs --base, the checkpoint whose change is scaled")
     weights = [w / sum(weights) for w in weights]
-    # W_base + scale * (sum_k w_k W_k - W_base) = sum_k (scale * w_k) W_k + (1 - scale) W_base
-    coefficients = [scale * w for w in weights]
-    if base is not None:
-        paths, coefficients = [*paths, Path(base)], [*coefficients, 1.0 - scale]
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out}: already holds files; give an empty or new directory (nothing is overwritten)")
     for path in paths:
@@ -146,15 +130,12 @@ def average_checkpoints(checkpoints: Sequence[str | Path], out: str | Path, weig
     _check_same_setup(paths)
     loaded = [load_checkpoint(path, device="cpu") for path in paths]
     states = [merged_state_dict(policy) for policy, _, _ in loaded]
-    averaged = average_state_dicts(states, coefficients, [str(p) for p in paths])
+    averaged = average_state_dicts(states, weights, [str(p) for p in paths])
     policy, preprocessor, postprocessor = loaded[0]
     policy.load_state_dict(averaged)
     save_checkpoint(policy, preprocessor, postprocessor, out)
-    runs = paths[:len(weights)]
     record = {"method": "uniform average of merged weights" if len(set(weights)) == 1 else "weighted average of merged weights",
-              "checkpoints": [str(p) for p in runs], "weights": weights}
-    if base is not None:
-        record |= {"base": str(base), "scale": scale}
+              "checkpoints": [str(p) for p in paths], "weights": weights}
     (out / RECORD).write_text(json.dumps(record, indent=2) + "\n")
     return out
 
@@ -165,17 +146,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="a pretrained_model directory; give it once per checkpoint (at least two)")
     parser.add_argument("--weight", action="append", type=float, metavar="W",
                         help="one weight per --checkpoint, in the same order (default: uniform)")
-    parser.add_argument("--base", metavar="DIR", help="the checkpoint the runs started from (their SFT); with --scale")
-    parser.add_argument("--scale", type=float, default=1.0, metavar="S",
-                        help="write W_base + S * (W_soup - W_base): S > 1 extrapolates the runs' mean change (default 1)")
     parser.add_argument("--out", required=True, metavar="DIR", help="where the averaged pretrained_model is written (new or empty)")
     args = parser.parse_args(argv)
     try:
-        out = average_checkpoints(args.checkpoint, args.out, args.weight, base=args.base, scale=args.scale)
+        out = average_checkpoints(args.checkpoint, args.out, args.weight)
     except (ValueError, FileNotFoundError, FileExistsError) as error:
         parser.error(str(error))
-    scaled = f", its change to {args.base} scaled by {args.scale:g}" if args.base else ""
-    print(f"averaged {len(args.checkpoint)} checkpoints{scaled} -> {out}")
+    print(f"averaged {len(args.checkpoint)} checkpoints -> {out}")
     return 0
 
 

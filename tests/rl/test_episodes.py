@@ -11,10 +11,9 @@ import torch
 from grpo_stage_helpers import WORLD_SMALL, expert_dataset, reward_parts, run_world_mode, sft_checkpoint, train_sft  # noqa: F401
 
 from lerobot_mobilevla import cot
-from lerobot_mobilevla.rl.episodes import (EPISODE_REWARD_FUNCTIONS, Decision, EpisodeSettings, EpisodeStart, EpisodeWorld, SampledEpisode,
-                                           decision_picks)
-from lerobot_mobilevla.rl.grpo import GRPOConfig, effective_reward_weights, group_advantages
-from lerobot_mobilevla.rl.stage import parse_stage_config
+from lerobot_mobilevla.rl.episodes import Decision, EpisodeStart, EpisodeWorld, SampledEpisode, decision_picks
+from lerobot_mobilevla.rl.grpo import GRPOConfig, group_advantages
+from lerobot_mobilevla.rl.stage_config import EpisodesConfig
 
 
 def assert_past_frames_as_select_action_keeps_them(episode: SampledEpisode) -> None:
@@ -34,8 +33,8 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
     n, d_count, max_decisions = 3, 3, 4
 
     def world_of(seed: int) -> EpisodeWorld:
-        return EpisodeWorld(policy, pre, EpisodeSettings(task="go_to,crawl", hold_steps=3, seed=seed, max_decisions=max_decisions,
-                                                         decisions_per_episode=d_count))
+        return EpisodeWorld(policy, pre, EpisodesConfig(task="go_to,crawl", hold_steps=3, max_decisions=max_decisions,
+                                                        decisions_per_episode=d_count), seed=seed)
 
     world = world_of(7)
     cfg = GRPOConfig(num_generations=n, samples_per_step=2, max_completion_length=40)
@@ -90,9 +89,6 @@ def test_a_step_samples_n_episodes_per_start_and_groups_the_rows_by_start(sft_ch
                 assert groups.reward_columns["start"][row] == starts[b]
                 assert groups.reward_columns["success"][row] == episode.success
                 assert groups.reward_columns["progress"][row] == episode.progress
-                assert groups.reward_columns["failed_stop"][row] == episode.failed_stop
-                assert groups.reward_columns["stop_choice"][row] in (0.0, 1.0)
-                assert groups.reward_columns["near_stop"][row] == episode.near_stop(1.0)
                 ids = groups.completion_ids[row][groups.completion_mask[row].bool()]
                 matches = [dec for dec in episode.decisions if torch.equal(dec.completion_ids, ids)]
                 assert matches and groups.completions[row] == matches[0].completion  # the ids generate sampled there
@@ -132,7 +128,7 @@ def test_starts_of_one_task_in_one_step_each_get_their_own_envs(sft_checkpoint):
 
     policy, pre, _ = load_for_grpo(sft_checkpoint)
     n = 2
-    world = EpisodeWorld(policy, pre, EpisodeSettings(task="crawl", hold_steps=3, seed=11, max_decisions=3))
+    world = EpisodeWorld(policy, pre, EpisodesConfig(task="crawl", hold_steps=3, max_decisions=3), seed=11)
     starts = next(world.start_source(2)).reward_columns["start"]
     assert [(s.task, s.seed) for s in starts] == [("crawl", 11), ("crawl", 12)]
     envs = world.step_envs(starts, n)
@@ -165,73 +161,39 @@ def test_decision_picks_draw_uniformly_or_keep_the_last_decision_first():
     assert decision_picks(5, 1, True, rng).tolist() == [4]
 
 
-def test_a_failed_stop_costs_its_weight_below_a_time_out_and_is_opt_in():
-    start = EpisodeStart("go_to", 0)
-    success, failed, timed_out = (SampledEpisode(start, "", success=1.0, stopped=True), SampledEpisode(start, "", stopped=True),
-                                  SampledEpisode(start, "", stopped=False))
-    assert [e.failed_stop for e in (success, failed, timed_out)] == [0.0, 1.0, 0.0]
-    assert EPISODE_REWARD_FUNCTIONS["failed_stop"]([""] * 3, [""] * 3, failed_stop=[0.0, 1.0, 0.0]) == [0.0, -1.0, 0.0]
-    default = parse_stage_config({}, mode="episodes")  # computed and logged, off unless named
-    assert default.reward_names == ("success", "progress", "format", "failed_stop", "stop_choice", "near_stop")
-    assert list(default.grpo.reward_switches) == [True, True, True, False, False, False]
-    named = parse_stage_config({"rewards": ["success", "failed_stop"], "reward_weights": {"failed_stop": 0.5}}, mode="episodes")
-    weights = effective_reward_weights(named.grpo, 6)
-    scores = torch.tensor([[1.0, 0.0, 1.0, 0.0, 1.0, 0.6], [0.0, 0.0, 1.0, -1.0, 0.0, 0.1], [0.0, 0.0, 1.0, 0.0, 1.0, 0.0]])  # success, failed stop, time-out
-    assert (scores * weights).sum(dim=1).tolist() == [1.0, -0.5, 0.0]  # stop_choice, near_stop not named: they do not count
-    with pytest.raises(ValueError, match="failed_stop"):  # no such column online: the name is refused there
-        parse_stage_config({"rewards": ["failed_stop"]}, mode="online")
-
-
-def test_stop_choice_credits_the_one_decision_that_stopped_wrongly_or_missed_the_stop():
+def test_missed_and_unparsable_stops_are_counted_per_episode():
     def episode(would_succeed: list[bool], stopped: bool, success: float = 0.0) -> SampledEpisode:
         decisions = [Decision({}, None, torch.zeros(1, dtype=torch.long), "", w) for w in would_succeed]
         return SampledEpisode(EpisodeStart("go_to", 0), "", decisions, success=success, stopped=stopped)
 
     good = episode([False, False, True], stopped=True, success=1.0)  # walked on, then stopped where it succeeds
-    early = episode([False, False, False], stopped=True)  # a stop away from the goal: only that decision is wrong
+    early = episode([False, False, False], stopped=True)  # a stop away from the goal
     missed = episode([False, True, True], stopped=False)  # went on twice where stopping would have succeeded
-    assert [good.stop_choice(k) for k in range(3)] == [1.0, 1.0, 1.0] and good.missed_stops == 0
-    assert [early.stop_choice(k) for k in range(3)] == [1.0, 1.0, 0.0] and early.missed_stops == 0
-    assert [missed.stop_choice(k) for k in range(3)] == [1.0, 0.0, 0.0] and missed.missed_stops == 2
+    assert (good.missed_stops, early.missed_stops, missed.missed_stops) == (0, 0, 2)
+    assert [e.failed_stop for e in (good, early, missed)] == [0.0, 1.0, 0.0]  # a time-out is not a failed stop
     assert not (good.unparsable_stop or early.unparsable_stop or missed.unparsable_stop)
     garbled = episode([False, False], stopped=True)
     garbled.decisions[-1].answer_parsed = False  # its last answer did not parse: the contract's safe stop ended it
     assert garbled.unparsable_stop and garbled.failed_stop == 1.0
     garbled.stopped = False  # an unparsable answer before a time-out ended nothing
     assert not garbled.unparsable_stop
-    assert EPISODE_REWARD_FUNCTIONS["stop_choice"]([""] * 2, [""] * 2, stop_choice=[1.0, 0.0]) == [1.0, 0.0]
-    named = parse_stage_config({"rewards": ["success", "stop_choice"]}, mode="episodes")
-    assert list(named.grpo.reward_switches) == [True, False, False, False, True, False]
-
-
-def test_near_stop_grades_a_stop_by_its_distance_to_the_goal_and_a_time_out_gets_nothing():
-    start = EpisodeStart("go_to", 0)
-    at_goal, one_m, two_m = (SampledEpisode(start, "", stopped=True, end_distance=d, success=float(d < 1.0)) for d in (0.0, 1.0, 2.0))
-    timed_out = SampledEpisode(start, "", stopped=False, end_distance=0.5)  # near, but it never stopped
-    assert at_goal.near_stop(1.0) == 1.0 and timed_out.near_stop(1.0) == 0.0
-    assert one_m.near_stop(1.0) == pytest.approx(np.exp(-1.0)) and two_m.near_stop(2.0) == pytest.approx(np.exp(-1.0))
-    assert at_goal.near_stop(1.0) > one_m.near_stop(1.0) > two_m.near_stop(1.0) > timed_out.near_stop(1.0)  # nearer scores more
-    columns = [e.near_stop(1.0) for e in (at_goal, two_m, timed_out)]
-    assert EPISODE_REWARD_FUNCTIONS["near_stop"]([""] * 3, [""] * 3, near_stop=columns) == columns
-    named = parse_stage_config({"rewards": ["success", "near_stop"], "reward_weights": {"near_stop": 0.5}}, mode="episodes")
-    assert list(named.grpo.reward_switches) == [True, False, False, False, False, True]
-    assert effective_reward_weights(named.grpo, 6)[-1] == 0.5
 
 
 def test_settings_are_checked():
-    with pytest.raises(ValueError, match="decisions_per_episode=0"):
-        EpisodeSettings(decisions_per_episode=0)
-    with pytest.raises(ValueError, match="max_decisions=0"):
-        EpisodeSettings(max_decisions=0)
-    with pytest.raises(ValueError, match="near_stop_scale_m=0"):
-        EpisodeSettings(near_stop_scale_m=0)
+    with pytest.raises(ValueError, match="episodes.decisions_per_episode=0"):
+        EpisodesConfig(decisions_per_episode=0)
+    with pytest.raises(ValueError, match="episodes.max_decisions=0"):
+        EpisodesConfig(max_decisions=0)
+    with pytest.raises(ValueError, match="episodes.task='fly'"):
+        EpisodesConfig(task="fly")
 
 
 @pytest.mark.e2e
 def test_stage_cli_episodes_mode_with_past_frames_runs_and_saves(expert_dataset, tmp_path):
     checkpoint = train_sft(expert_dataset, tmp_path / "sft", steps=2, num_frames=2, frame_stride=3)
-    config = {**WORLD_SMALL, "samples_per_step": 1, "online": {"task": "go_to", "hold_steps": 3, "max_decisions": 3, "decisions_per_episode": 2}}
-    out, records = run_world_mode(checkpoint, "episodes", config, tmp_path)
+    config = {"grpo": {**WORLD_SMALL, "samples_per_step": 1},
+              "episodes": {"task": "go_to", "hold_steps": 3, "max_decisions": 3, "decisions_per_episode": 2}}
+    out, records = run_world_mode(checkpoint, config, tmp_path)
     assert len(records) == 2
     for success, progress, format_ in reward_parts(records, ("success", "progress", "format")):
         assert 0.0 <= success <= 1.0 and -1.0 <= progress <= 1.0 and 0.0 <= format_ <= 1.0
@@ -253,6 +215,6 @@ def test_stage_cli_episodes_mode_with_past_frames_runs_and_saves(expert_dataset,
     # a run that died after saving step 1 resumes on the start the uninterrupted run drew for step 2
     progress = json.loads((out / "grpo_progress.json").read_text())
     (out / "grpo_progress.json").write_text(json.dumps({**progress, "step": 1}))
-    run_world_mode(checkpoint, "episodes", config, tmp_path)
+    run_world_mode(checkpoint, config, tmp_path)
     resumed = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert [(s["step"], s["starts"]) for s in resumed[2:]] == [(2, [["go_to", 1]])]

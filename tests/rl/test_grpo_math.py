@@ -9,7 +9,6 @@ from trl.trainer.utils import nanstd as trl_nanstd
 from lerobot_mobilevla.rl.grpo import (
     GRPOConfig,
     Groups,
-    answer_spans,
     clipped_objective,
     completion_mask,
     effective_reward_weights,
@@ -128,15 +127,6 @@ def test_completion_mask_stops_after_the_first_eos():
     assert completion_mask(ids, [2]).tolist() == [[1, 1, 0, 0], [1, 1, 1, 1], [1, 0, 0, 0]]
 
 
-def test_answer_spans_split_at_the_first_answer_token():
-    answer = 9
-    ids = torch.tensor([[5, answer, 7, 2, 0], [5, 6, 7, 8, 6], [answer, 6, answer, 2, 0]])
-    mask = torch.tensor([[1, 1, 1, 1, 0], [1, 1, 1, 1, 1], [1, 1, 1, 1, 0]])
-    spans = answer_spans(ids, mask, answer)
-    assert spans["answer"].tolist() == [[0, 1, 1, 1, 0], [0, 0, 0, 0, 0], [1, 1, 1, 1, 0]]
-    assert spans["think"].tolist() == [[1, 0, 0, 0, 0], [1, 1, 1, 1, 1], [0, 0, 0, 0, 0]]
-
-
 def _groups(completions):
     n = len(completions)
     ids = torch.ones(n, 3, dtype=torch.long)
@@ -182,8 +172,7 @@ def test_reward_weights_and_switches():
 @pytest.mark.parametrize(
     ("field", "value", "match"),
     [("loss_type", "ppo", "loss_type='ppo'"), ("scale_rewards", "mean", "scale_rewards"), ("num_generations", 1, "at least 2"),
-     ("temperature", 0.0, "temperature"), ("epsilon", 1.5, "epsilon"), ("max_grad_norm", 0.0, "max_grad_norm"),
-     ("loss_tokens", "think", "loss_tokens='think'.*'answer'")],
+     ("temperature", 0.0, "temperature"), ("epsilon", 1.5, "epsilon"), ("max_grad_norm", 0.0, "max_grad_norm")],
 )
 def test_config_rejects_bad_values(field, value, match):
     with pytest.raises(ValueError, match=match):

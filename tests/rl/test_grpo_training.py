@@ -120,11 +120,6 @@ def test_micro_batches_give_the_same_update(tokenizer, tiny_llama, with_lora):
         torch.testing.assert_close(micro[name], whole[name], atol=1e-6, rtol=1e-5)
 
 
-def test_several_iterations_per_generation_batch_clip_the_ratio(tokenizer, tiny_llama, with_lora):
-    _, history = _final_lora_weights(tokenizer, tiny_llama, with_lora, num_iterations=4, learning_rate=0.1)
-    assert max(h["clip_ratio"] for h in history) > 0  # later iterations see ratio != 1 against old_logps
-
-
 def _scripted_groups(tokenizer, completions_per_prompt):
     """A `generate_fn` (the online-mode hook) that returns fixed completions instead of sampling."""
 
@@ -139,46 +134,6 @@ def _scripted_groups(tokenizer, completions_per_prompt):
         return Groups(ids, mask, enc["input_ids"], enc["attention_mask"], {}, prompts, texts, columns)
 
     return generate_fn
-
-
-ANSWER = "<answer>[0.5, 0.0, 0.0, move]</answer>"
-
-
-def _answer_only_run(tokenizer, tiny_llama, with_lora, completions):
-    """Two scripted steps with `loss_tokens="answer"` (beta 0); -> (LoRA weights changed?, the step logs)."""
-    model = with_lora(tiny_llama())
-    before = {k: v.detach().clone() for k, v in model.named_parameters() if v.requires_grad}
-    cfg = GRPOConfig(num_generations=len(completions), samples_per_step=2, max_steps=2, learning_rate=1e-2, beta=0.0,
-                     loss_tokens="answer", progress=False, log_every=0)
-    history = train_grpo(model, tokenizer, _source(tokenizer, samples_per_step=2), [small_id_reward], cfg,
-                         generate_fn=_scripted_groups(tokenizer, completions))
-    changed = any(not torch.equal(v, before[k]) for k, v in model.named_parameters() if v.requires_grad)
-    return changed, history
-
-
-def test_answer_only_loss_reads_the_answer_span_alone(tokenizer, tiny_llama, with_lora):
-    # completions whose rewards differ only in the think: no answer, no gradient, nothing learned
-    unanswered = ["<think>a a a</think>", "<think>bcd efg</think>"]
-    changed, history = _answer_only_run(tokenizer, tiny_llama, with_lora, unanswered)
-    assert not changed and history[0]["loss_length"] == 0 and history[0]["completion_length"] > 0
-    # the same reward spread, and both completions answer: the answer span's tokens train
-    changed, history = _answer_only_run(tokenizer, tiny_llama, with_lora, 
-                                        ["<think>the cube is ahead</think>" + ANSWER, "<think>bcd</think>" + ANSWER])
-    answer_tokens = len(tokenizer(ANSWER + tokenizer.eos_token, add_special_tokens=False)["input_ids"])
-    assert changed and history[0]["loss_length"] == pytest.approx(answer_tokens)
-    assert history[0]["loss_length"] < history[0]["completion_length"]
-
-
-def test_answer_only_loss_needs_the_answer_token():
-    from tokenizers import Tokenizer, models, pre_tokenizers
-    from transformers import PreTrainedTokenizerFast
-
-    plain = Tokenizer(models.WordLevel({"<unk>": 0, "</s>": 1, "go": 2}, unk_token="<unk>"))
-    plain.pre_tokenizer = pre_tokenizers.Whitespace()
-    tok = PreTrainedTokenizerFast(tokenizer_object=plain, unk_token="<unk>", eos_token="</s>")
-    cfg = GRPOConfig(num_generations=2, samples_per_step=1, max_steps=1, loss_tokens="answer", beta=0.0, progress=False)
-    with pytest.raises(ValueError, match="has no '<answer>' token.*loss_tokens='answer'"):
-        train_grpo(torch.nn.Linear(1, 1), tok, [], [small_id_reward], cfg)
 
 
 def _tiny_lerobot_dataset(root):

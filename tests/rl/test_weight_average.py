@@ -92,30 +92,20 @@ def test_the_soup_is_the_sft_weight_plus_the_mean_of_the_runs_lora_changes(check
                                rtol=1e-5, atol=1e-6)
 
 
-def test_a_scaled_soup_is_the_base_plus_scale_times_the_soups_change(checkpoints, tmp_path):
+def test_a_checkpoint_saved_before_a_config_field_was_added_averages_with_the_fields_default(checkpoints, tmp_path):
     from lerobot_mobilevla.rl.weight_average import RECORD, average_checkpoints
 
-    _, sft, (first, second) = checkpoints
-    soup = load_file(average_checkpoints([first, second], tmp_path / "soup") / "model.safetensors")
-    base = load_file(sft / "model.safetensors")
-    scaled_dir = average_checkpoints([first, second], tmp_path / "scaled", base=sft, scale=2.5)
-    scaled = load_file(scaled_dir / "model.safetensors")
-    torch.testing.assert_close(scaled[Q_PROJ], base[Q_PROJ] + 2.5 * (soup[Q_PROJ] - base[Q_PROJ]), rtol=1e-5, atol=1e-6)
-    change, soup_change = scaled[Q_PROJ] - base[Q_PROJ], soup[Q_PROJ] - base[Q_PROJ]
-    assert float(change.norm()) == pytest.approx(2.5 * float(soup_change.norm()), rel=1e-4)
-    for name in base:  # what the runs did not change stays the base's
-        if not name.startswith("model.llm."):
-            torch.testing.assert_close(scaled[name], base[name])
-    record = json.loads((scaled_dir / RECORD).read_text())
+    _, _, (first, second) = checkpoints
+    soup_dir = average_checkpoints([first, second], tmp_path / "soup")
+    record = json.loads((soup_dir / RECORD).read_text())
     assert record["checkpoints"] == [str(first), str(second)] and record["weights"] == [0.5, 0.5]
-    assert record["base"] == str(sft) and record["scale"] == 2.5
-    older_sft = tmp_path / "older_sft"  # saved before a config field was added: it takes the field's default
-    shutil.copytree(sft, older_sft)
-    config = json.loads((older_sft / "config.json").read_text())
+    older = tmp_path / "older"  # saved before a config field was added: it takes the field's default
+    shutil.copytree(second, older)
+    config = json.loads((older / "config.json").read_text())
     del config["answer_retries"]
-    (older_sft / "config.json").write_text(json.dumps(config))
-    unscaled = load_file(average_checkpoints([first, second], tmp_path / "unscaled", base=older_sft) / "model.safetensors")
-    torch.testing.assert_close(unscaled[Q_PROJ], soup[Q_PROJ], rtol=1e-5, atol=1e-6)
+    (older / "config.json").write_text(json.dumps(config))
+    again = load_file(average_checkpoints([first, older], tmp_path / "again") / "model.safetensors")
+    torch.testing.assert_close(again[Q_PROJ], load_file(soup_dir / "model.safetensors")[Q_PROJ], rtol=1e-5, atol=1e-6)
 
 
 def test_cli_soup_of_a_checkpoint_with_itself_keeps_its_loss_and_reloads(checkpoints, tmp_path):
@@ -160,10 +150,4 @@ def test_cli_refuses_other_models_and_a_used_output_directory_naming_them(checkp
     error = refused(["--checkpoint", str(first), "--checkpoint", str(sft), "--weight", "1", "--weight", "nan",
                      "--out", str(tmp_path / "d")], capsys)
     assert "expected finite values >= 0" in error
-    error = refused(["--checkpoint", str(first), "--checkpoint", str(second), "--scale", "1.5", "--out", str(tmp_path / "e")],
-                    capsys)
-    assert "scale 1.5 needs --base" in error
-    error = refused(["--checkpoint", str(first), "--checkpoint", str(second), "--base", str(sft), "--scale", "0",
-                     "--out", str(tmp_path / "f")], capsys)
-    assert "scale 0.0; expected a finite value > 0" in error
-    assert not any((tmp_path / name).exists() for name in "abcdef")
+    assert not any((tmp_path / name).exists() for name in "abcd")

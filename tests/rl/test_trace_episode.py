@@ -1,0 +1,28 @@
+"""scripts/trace_episode.py follows a checkpoint through a real MuJoCo episode, printing its decisions and the
+distance to the goal."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from cli_env import cli_env
+from grpo_stage_helpers import expert_dataset, sft_checkpoint  # noqa: F401 (fixtures)
+
+
+def test_trace_episode_script_follows_a_checkpoint_through_an_episode(sft_checkpoint, tmp_path):
+    script = Path(__file__).resolve().parents[2] / "scripts" / "trace_episode.py"
+    done = subprocess.run([sys.executable, str(script), f"--policy-path={sft_checkpoint}", "--task=go_to", "--seeds=10000",
+                           "--every=20", "--n-action-steps=10"], capture_output=True, text=True, timeout=240,
+                          env=cli_env(tmp_path))
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "seed 10000: 'go to the" in done.stdout
+    distances = [float(d) for d in re.findall(r"d=\s*([0-9.]+) m", done.stdout)]
+    end = re.search(r"end after (\d+) steps: closest ([0-9.]+) m, final ([0-9.]+) m, called stop: (True|False)", done.stdout)
+    assert end and distances, done.stdout[-2000:]
+    steps, closest, final = int(end[1]), float(end[2]), float(end[3])
+    assert 1 <= steps <= 200 and closest <= min(distances) + 1e-2 and final == pytest.approx(distances[-1], abs=1e-2)
+    assert (end[4] == "True") == (steps < 200)  # only a stop ends go_to before its 20 s limit
