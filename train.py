@@ -12,8 +12,9 @@ last checkpoint) and each checkpoint kept under `<output-dir>/`:
 2. `sft/<phase>/`: the paper's cold start through the real `lerobot-train` CLI: first episode- and
    navigation-level CoT (`mobilevla_cot_reasoning` recipe), then the step-level subset
    (`mobilevla_cot_step`), the second phase starting from the first one's checkpoint.
-3. `grpo/`: GRPO on step-level frames with the movement, action and format rewards
-   (`lerobot_mobilevla.rl`), started from the SFT checkpoint.
+3. `grpo/`: the GRPO stage (`lerobot_mobilevla.rl.stage`, the preset's "grpo" section: its typed config as JSON,
+   `python -m lerobot_mobilevla.rl.stage --help`) from the SFT checkpoint: the paper's offline GRPO on
+   step-level frames, or episodes GRPO; one run, or rounds of same-init runs and their weight averages.
 4. `baselines/<name>/`: LeRobot policies (ACT) trained on the RGB-only copy of the same data with the
    same number of steps and batch size (or the steps a preset gives the baseline, to match CPU time).
 5. `eval/`: `eval.py` over the task suite on held-out seeds: the paper's tables for our world
@@ -55,6 +56,13 @@ def load_preset(path: Path) -> dict:
     for key in ("data", "policy", "sft"):
         if key not in preset:
             raise SystemExit(f"--config {path}: missing the '{key}' section")
+    if preset.get("grpo"):  # checked now, not after hours of SFT
+        from lerobot_mobilevla.rl.stage_config import load_stage_config
+
+        try:
+            load_stage_config(preset["grpo"])
+        except ValueError as exc:
+            raise SystemExit(f"--config {path}: grpo section: {exc}") from exc
     return preset
 
 
@@ -198,17 +206,21 @@ def stage_grpo(preset: dict, sft_checkpoint: Path, data_root: Path, repo_id: str
 
 def run_grpo(grpo: dict, sft_checkpoint: Path, data_root: Path, repo_id: str, grpo_dir: Path, log: Path,
              launch: list[str] = (), wandb: str | None = None) -> Path:
-    """One GRPO run (`grpo` = the preset's section) into `grpo_dir`, skipped when finished (`launch`: the
-    `launcher` prefix; `wandb`: a W&B project). -> its pretrained_model."""
+    """The GRPO stage (`grpo` = the preset's section, `stage_config.StageConfig` as JSON: one run, or rounds of runs
+    and their weight averages) into `grpo_dir`, skipped when finished (`launch`: the `launcher` prefix; `wandb`: a
+    W&B project). -> its pretrained_model."""
     checkpoint = grpo_dir / "pretrained_model"
     if finished(grpo_dir / "stage"):
         return checkpoint
+    grpo_dir.mkdir(parents=True, exist_ok=True)
+    config = grpo_dir / "stage_config.json"  # the section as the stage reads it (--config_path); the paths below
+    config.write_text(json.dumps(grpo, indent=2))
     script = ["-m", "lerobot_mobilevla.rl.stage"]
     cmd = [*launch, *script] if launch else [sys.executable, *script]
-    cmd += [f"--policy-path={sft_checkpoint}", f"--dataset-root={data_root}", f"--repo-id={repo_id}", f"--output-dir={grpo_dir}",
-            f"--config-json={json.dumps(grpo)}"]
+    cmd += [f"--config_path={config}", f"--policy_path={sft_checkpoint}", f"--output_dir={grpo_dir}",
+            f"--offline.dataset_root={data_root}", f"--offline.repo_id={repo_id}"]
     if wandb is not None:
-        cmd += ["--wandb", f"--wandb-project={wandb}"]
+        cmd += ["--wandb=true", f"--wandb_project={wandb}"]
     usage = run(cmd, log)
     mark_finished(grpo_dir / "stage", {"checkpoint": str(checkpoint), **usage})
     return checkpoint

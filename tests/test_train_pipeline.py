@@ -24,8 +24,8 @@ MICRO_PRESET = {
         {"name": "reasoning", "recipe": "mobilevla_cot_reasoning", "steps": 2},
         {"name": "step", "recipe": "mobilevla_cot_step", "steps": 2},
     ]},
-    "grpo": {"mode": "offline", "max_steps": 2, "num_generations": 2, "samples_per_step": 1,
-             "max_completion_length": 12, "save_steps": 1, "learning_rate": 1e-4},
+    "grpo": {"mode": "offline", "grpo": {"max_steps": 2, "num_generations": 2, "samples_per_step": 1,
+                                         "max_completion_length": 12, "save_steps": 1, "learning_rate": 1e-4}},
     # the baseline's own step count (a preset matching CPU time rather than steps) overrides SFT's 2 + 2
     "baselines": {"act": {"type": "act", "device": "cpu", "pretrained_backbone_weights": "null", "chunk_size": 5,
                           "n_action_steps": 5, "steps": 1}},

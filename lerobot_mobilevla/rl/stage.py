@@ -1,59 +1,37 @@
 """The GRPO stage as a command: SFT checkpoint in, GRPO checkpoint (LeRobot `pretrained_model`) out.
 
-    python -m lerobot_mobilevla.rl.stage --policy-path=outputs/tiny/sft/step/checkpoints/last/pretrained_model \\
-        --dataset-root=outputs/tiny/data --repo-id=local/tiny_sim --output-dir=outputs/tiny/grpo \\
-        --config-json='{"max_steps": 50, "num_generations": 4, "samples_per_step": 2, "rewards": ["movement", "format"]}'
+    python -m lerobot_mobilevla.rl.stage --policy_path=outputs/tiny/sft/step/checkpoints/last/pretrained_model \\
+        --output_dir=outputs/tiny/grpo --offline.dataset_root=outputs/tiny/data --offline.repo_id=local/tiny_sim \\
+        --grpo.max_steps=50 --grpo.num_generations=4 --grpo.samples_per_step=2 --offline.rewards='[movement, format]'
+    python -m lerobot_mobilevla.rl.stage --config_path=grpo.json --policy_path=... --output_dir=...
 
-`--config-json` is the preset's "grpo" section: any `GRPOConfig` field (`num_generations`,
-`samples_per_step`, `max_steps`, `max_completion_length`, `temperature`, `beta`, `epsilon`,
-`learning_rate`, `num_iterations`, `save_steps`, `seed`, ...) plus these stage keys:
+Settings: `stage_config.StageConfig` (`--help` lists every field with its default; `--config_path` reads them from
+a JSON file, a preset's "grpo" section, and the command line overrides it). Two modes: "offline" (the paper's:
+prompts and ground truth from the dataset's step-level frames, rewards movement, action, format) and "episodes"
+(each group N whole sampled episodes from one seeded start in the MuJoCo world, rewards success, progress,
+format: `lerobot_mobilevla.rl.episodes`). Every reward function of the mode is computed and logged; the mode's
+`rewards` say which count (the ablation switch), its `reward_weights` their weights.
 
-- `mode`: "offline" (the paper's: prompts and ground truth from the dataset's step-level frames),
-  "online" (rollouts in the MuJoCo world, `lerobot_mobilevla.rl.rollouts`), "visited" (the states the
-  current policy visits in the MuJoCo world, labelled by the scripted expert: `lerobot_mobilevla.rl.visited`)
-  "mixed" (offline and visited steps in turn: odd steps the dataset's frames, even steps the visited
-  states; needs the dataset as offline does) or "episodes" (each group N whole sampled episodes from one
-  seeded start, rewarded by the episode's success and progress: `lerobot_mobilevla.rl.episodes`); `--mode`
-  overrides it.
-- `rewards`: the reward functions that count (the ablation switch). Every function of the mode is still
-  computed and logged; the others are switched off. Offline, visited and mixed: "movement", "action",
-  "format" (default all); online: "success", "progress", "format" (default all); episodes: those (default
-  all three) and the opt-in "failed_stop" (-1 for an episode that ended with a stop away from the goal; with
-  `reward_weights` {"failed_stop": 0.5} a failed stop scores -0.5, a time-out 0, a success 1) and
-  "stop_choice" (per decision: 1 for a stop where stopping succeeds or going on where it would not, 0 for a
-  stop away from the goal or a missed stop) and "near_stop" (exp(-d / near_stop_scale_m) for an episode that
-  ended with a stop d m from the goal, 0 for a time-out); visited: the paper's three (default) and the opt-in
-  "stated_distance" (exp(-|error| / 1 m) of the goal distance the reasoning states against the true one) and
-  "stated_bearing" (exp(-|error| / 30 degrees) of its stated bearing), see `visited`.
-- `reward_weights`: `{name: weight}` (default 1 each).
-- `lora`: `{"r", "alpha", "dropout", "target_modules", "init_seed"}` of the NEW adapter (default r=16, alpha=32,
-  0.05; `init_seed`, the seed of its random init, default the run's `seed`: give runs of other seeds one
-  `init_seed` to start them from one adapter, as averaging their weights wants, `weight_average`).
-- `trainable`: "adapter" (default, the paper's: only a new LoRA adapter on the LLM; the reference is the model
-  with it disabled) or "all" (every weight, the RGB / depth / point towers and the projector too; the
-  reference is a frozen copy of the SFT model, also on resume).
-- `online`: `rollouts.OnlineSettings` fields (`suite`, `task`: a QUARD task, a comma-separated list or "all", `hold_steps`, `seed`);
-  in visited and mixed mode also `max_decisions`, `starts_per_episode`, `only_target_in_view`,
-  `deciding_states_first` and `rollout_temperature` (`visited.VisitedSettings`);
-  in episodes mode `max_decisions`, `decisions_per_episode`, `keep_last_decision` and `near_stop_scale_m`
-  (`episodes.EpisodeSettings`).
-- `device`: where to train (default: the checkpoint's).
+One run (`rounds=1`, `runs_per_round=[1]`), written in `output_dir`: `pretrained_model/` (loadable by
+`lerobot-eval --policy.path` and `MobileVLAR1Policy.from_pretrained`), `grpo_log.jsonl` (one line per step),
+`grpo_progress.json` (the last saved step), `grpo_summary.json` (steps, first/last mean of each reward component,
+wall time, peak RSS); episodes mode also `episodes.jsonl` (per step: its sampled episodes, decisions, stops,
+successes, mean progress). Resume: with `grpo.save_steps`, an interrupted run restarts from its last saved step
+(same config), the adapter reloaded from `pretrained_model/`, the optimiser's moments restarted. A finished run
+is not rerun; given a larger `grpo.max_steps` (the one key outside a run's identity) it continues after its
+last step.
 
-Several processes: `accelerate launch --multi_gpu --num_processes N -m lerobot_mobilevla.rl.stage ...` (the same
-arguments; `--multi_gpu` also on CPU, where it runs gloo): each rank generates its share of every step's
-`samples_per_step` groups (a multiple of N), Accelerate reduces the gradients, rank 0 writes what follows
-(`lerobot_mobilevla.rl.distributed`). `--wandb` also logs each step to Weights & Biases (`wandb_logger`).
+Rounds (the soup recipe, docs/EXPERIMENTS.md): round r runs `runs_per_round` GRPO runs from one adapter init
+(`lora.init_seed`, default `grpo.seed`) with the seeds grpo.seed + (r - 1) * round_seed_step + k * run_seed_step
+(k = 0, 1, ...), each in `output_dir/round_<r>/seed_<seed>/`, starting from round r - 1's weight average
+(round 1: `policy_path`); their average (`weight_average`) is `output_dir/round_<r>/soup/`, the last round's
+`output_dir/pretrained_model/`. `rounds.json` records the runs and averages. Resumable: a finished run or average
+is not redone, an interrupted run resumes as above.
 
-Outputs in `--output-dir`: `pretrained_model/` (loadable by `lerobot-eval --policy.path` and
-`MobileVLAR1Policy.from_pretrained`), `grpo_log.jsonl` (one line per step), `grpo_progress.json` (the last
-saved step), `grpo_summary.json` (steps, first/last mean of each reward component, wall time, peak RSS);
-visited and mixed mode also `visited_rounds.jsonl` (per round of the policy's own episodes: decisions, stops,
-successes, states with the target out of view); episodes mode `episodes.jsonl` (per step: its sampled
-episodes, decisions, stops, successes, mean progress).
-Resume: with `save_steps`, an interrupted run restarts from its last saved step (same config), the adapter
-(with `"trainable": "all"`, every weight) reloaded from `pretrained_model/`, the optimiser's moments
-restarted. A finished run is not rerun; given a larger `max_steps` (the one key outside a run's identity) it
-continues after its last step.
+Several processes (one run only): `accelerate launch --multi_gpu --num_processes N -m lerobot_mobilevla.rl.stage
+...` (the same arguments; `--multi_gpu` also on CPU, where it runs gloo): each rank generates its share of every
+step's `samples_per_step` groups (a multiple of N), Accelerate reduces the gradients, rank 0 writes
+(`lerobot_mobilevla.rl.distributed`). `--wandb=true` also logs each step to Weights & Biases (`wandb_logger`).
 """
 
 from __future__ import annotations
@@ -63,121 +41,40 @@ import hashlib
 import json
 import os
 import resource
+import shutil
 import sys
 import time
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
-from lerobot_mobilevla.cli import docstring_parser
+from .grpo import config_to_dict
+from .stage_config import StageConfig, check_arguments, config_error, load_stage_file
 
-from .grpo import GRPOConfig, config_to_dict
-
-MODES = ("offline", "online", "visited", "mixed", "episodes")
-STAGE_KEYS = ("mode", "rewards", "reward_weights", "lora", "trainable", "online", "device")
 LOG_NAME, PROGRESS_NAME, SUMMARY_NAME, CHECKPOINT_NAME = "grpo_log.jsonl", "grpo_progress.json", "grpo_summary.json", "pretrained_model"
-VISITED_LOG_NAME = "visited_rounds.jsonl"  # visited mode: one line per round of the policy's own episodes
 EPISODES_LOG_NAME = "episodes.jsonl"  # episodes mode: one line per step's sampled episodes
-
-
-#: Rewards computed and logged but enabled only when the config's "rewards" names them.
-OPT_IN_REWARDS = ("failed_stop", "stop_choice", "near_stop", "stated_distance", "stated_bearing")
+ROUNDS_NAME = "rounds.json"  # rounds: the runs and weight averages made
 
 
 def reward_functions_for(mode: str) -> dict:
-    """The reward functions a mode computes, by name in log order: the paper's three where the ground truth is
-    an expert command (offline and mixed: the dataset's frames; visited: the states the policy reaches, plus
-    stated_distance and stated_bearing); success, progress and format online; those, failed_stop,
-    stop_choice and near_stop in episodes mode."""
+    """The reward functions a mode computes, by name in log order: the paper's three offline (the dataset's
+    frames), success, progress and format in episodes mode."""
     if mode == "episodes":
         from .episodes import EPISODE_REWARD_FUNCTIONS
 
         return EPISODE_REWARD_FUNCTIONS
-    if mode == "online":
-        from .rollouts import ONLINE_REWARD_FUNCTIONS
-
-        return ONLINE_REWARD_FUNCTIONS
-    if mode == "visited":
-        from .visited import VISITED_REWARD_FUNCTIONS
-
-        return VISITED_REWARD_FUNCTIONS
     from lerobot_mobilevla.rewards import REWARD_FUNCTIONS
 
     return REWARD_FUNCTIONS
 
 
-def reward_names_for(mode: str) -> tuple[str, ...]:
-    """Every reward function a mode computes, in log order."""
-    return tuple(reward_functions_for(mode))
-
-
-@dataclasses.dataclass
-class StageSettings:
-    """The parsed `--config-json`: the loop's `GRPOConfig` and what the stage itself reads."""
-
-    mode: str
-    grpo: GRPOConfig
-    reward_names: tuple[str, ...]
-    lora: dict
-    online: dict
-    device: str | None
-    trainable: str = "adapter"
-
-
-def parse_stage_config(raw: dict[str, Any], mode: str | None = None) -> StageSettings:
-    """Validate the "grpo" section; errors name the key, the value and what was expected."""
-    if not isinstance(raw, dict):
-        raise ValueError(f"--config-json: expected a JSON object, got {type(raw).__name__}")
-    grpo_fields = {f.name for f in dataclasses.fields(GRPOConfig)}
-    unknown = sorted(set(raw) - grpo_fields - set(STAGE_KEYS))
-    if unknown:
-        raise ValueError(f"--config-json: unknown keys {unknown}; expected GRPOConfig fields {sorted(grpo_fields)} or {list(STAGE_KEYS)}")
-    mode = mode or raw.get("mode", "offline")
-    if mode not in MODES:
-        raise ValueError(f"--config-json mode={mode!r}: expected one of {list(MODES)}")
-    names = reward_names_for(mode)
-    enabled = raw.get("rewards", [name for name in names if name not in OPT_IN_REWARDS])
-    if not isinstance(enabled, list) or not enabled or any(name not in names for name in enabled):
-        raise ValueError(f"--config-json rewards={enabled!r}: expected a non-empty list of {list(names)} ({mode} mode)")
-    weights = raw.get("reward_weights", {})
-    if not isinstance(weights, dict) or any(name not in names or not isinstance(w, (int, float)) for name, w in weights.items()):
-        raise ValueError(f"--config-json reward_weights={weights!r}: expected {{name: number}} with names from {list(names)}")
-    for key in ("lora", "online"):
-        if not isinstance(raw.get(key, {}), dict):
-            raise ValueError(f"--config-json {key}={raw[key]!r}: expected a JSON object")
-    from .policy_bridge import TRAINABLE
-
-    trainable = raw.get("trainable", "adapter")
-    if trainable not in TRAINABLE:
-        raise ValueError(f"--config-json trainable={trainable!r}: expected one of {list(TRAINABLE)}")
-    if "reward_switches" in raw:
-        raise ValueError("--config-json reward_switches: give the enabled rewards by name in 'rewards' instead")
-    fields = {k: v for k, v in raw.items() if k in grpo_fields and k not in STAGE_KEYS}
-    if isinstance(fields.get("adam_betas"), list):
-        fields["adam_betas"] = tuple(fields["adam_betas"])
-    grpo = GRPOConfig(
-        **fields,
-        reward_weights=[float(weights.get(name, 1.0)) for name in names],
-        reward_switches=[name in enabled for name in names],
-    )
-    return StageSettings(mode, grpo, names, dict(raw.get("lora", {})), dict(raw.get("online", {})), raw.get("device"), trainable)
-
-
-def adapter_settings(settings: StageSettings) -> dict:
-    """The new adapter's `load_for_grpo` settings: the `lora` section, its init seeded by the run's seed unless
-    `lora.init_seed` says otherwise (before, the init drew from torch's unseeded stream: no run repeated)."""
-    return {"init_seed": settings.grpo.seed, **settings.lora}
-
-
-def fingerprint(settings: StageSettings, policy_path: str, dataset_root: str | None) -> str:
+def fingerprint(cfg: StageConfig) -> str:
     """Identity of a run (config + inputs) so that a resume never mixes two different runs. `max_steps` is not part
     of it: a finished run given more steps continues."""
     ignored = ("log_path", "progress", "log_every", "max_steps")
-    payload = {"grpo": {k: v for k, v in config_to_dict(settings.grpo).items() if k not in ignored},
-               "mode": settings.mode, "lora": settings.lora, "online": settings.online,
-               "policy": str(Path(policy_path).resolve()), "dataset": dataset_root}
-    if settings.trainable != "adapter":  # keeps the identity of the runs made before the key existed
-        payload["trainable"] = settings.trainable
+    payload = {"grpo": {k: v for k, v in config_to_dict(cfg.loop_config()).items() if k not in ignored},
+               "mode": cfg.mode, cfg.mode: dataclasses.asdict(cfg.mode_settings),
+               "lora": cfg.lora.settings(cfg.grpo.seed), "policy": str(Path(cfg.policy_path).resolve())}
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -233,155 +130,174 @@ def wandb_logger(project: str, run_id: str, out: Path, config: dict[str, Any]) -
     return log
 
 
-def run_stage(policy_path: str, output_dir: str, settings: StageSettings, dataset_root: str | None = None,
-              repo_id: str | None = None, wandb_project: str | None = None) -> dict[str, Any]:
-    """Train, save and summarise one GRPO stage (`wandb_project`: also log each step to W&B). -> the summary dict
-    (also `grpo_summary.json`; {} on the ranks other than 0 under `accelerate launch`)."""
+def run_stage(cfg: StageConfig) -> dict[str, Any]:
+    """Train, save and summarise one GRPO run of `cfg` in `cfg.output_dir` -> the summary dict (also
+    `grpo_summary.json`; {} on the ranks other than 0 under `accelerate launch`)."""
     import torch
 
     from .distributed import processes_from_environment, share_bounds, shared_frames, shared_source
-    from .grpo import FramePromptSource, InterleavedSource, train_grpo
-    from .policy_bridge import (
-        bound_rewards,
-        frames_to_prompt_batch,
-        load_checkpoint,
-        load_for_grpo,
-        save_checkpoint,
-    )
+    from .grpo import FramePromptSource, train_grpo
+    from .policy_bridge import bound_rewards, frames_to_prompt_batch, load_for_grpo, save_checkpoint
 
     start = time.perf_counter()
-    processes = processes_from_environment(settings.device)  # several under `accelerate launch`; rank 0 writes
-    device = settings.device if processes.device is None else str(processes.device)  # cuda:<local rank>, or cpu
+    processes = processes_from_environment(cfg.device)  # several under `accelerate launch`; rank 0 writes
+    device = cfg.device if processes.device is None else str(processes.device)  # cuda:<local rank>, or cpu
     if device is not None and device.startswith("cpu"):
         device = "cpu"
     main_only = (lambda path: path) if processes.is_main else (lambda path: None)
+    loop = cfg.loop_config()
     try:
-        share_bounds(settings.grpo.samples_per_step, processes)
+        share_bounds(loop.samples_per_step, processes)
     except ValueError as exc:  # e.g. the paper's 5 groups per step on 8 processes
-        raise SystemExit(f"{exc}: launch a number of processes that divides it, or change samples_per_step") from exc
-    out = Path(output_dir)
+        raise SystemExit(f"{exc}: launch a number of processes that divides it, or change grpo.samples_per_step") from exc
+    out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / CHECKPOINT_NAME
     progress_path = out / PROGRESS_NAME
-    run_id = fingerprint(settings, policy_path, dataset_root)
+    run_id = fingerprint(cfg)
     done = json.loads(progress_path.read_text()) if progress_path.is_file() else None
     if done is not None and done.get("run") != run_id:
         raise SystemExit(
             f"{progress_path}: written by another run (config or inputs differ: {done.get('run')} != {run_id}); "
-            "use a fresh --output-dir or delete it"
+            "use a fresh --output_dir or delete it"
         )
-    cfg = settings.grpo
     last_step = int(done["step"]) if done is not None and checkpoint.is_dir() else 0
-    if last_step >= cfg.max_steps:
+    if last_step >= loop.max_steps:
         print(f"GRPO stage already finished ({last_step} steps) in {out}; nothing to do")
         return json.loads((out / SUMMARY_NAME).read_text())
     if last_step == 0 and processes.is_main:  # a run that never saved starts over
-        for name in (LOG_NAME, VISITED_LOG_NAME, EPISODES_LOG_NAME):
+        for name in (LOG_NAME, EPISODES_LOG_NAME):
             (out / name).unlink(missing_ok=True)
-    reference_model = None  # trainable "adapter": the adapter disabled; "all": a frozen copy made by train_grpo
     if last_step:
         print(f"resuming GRPO after step {last_step} from {checkpoint}")
-        policy, pre, post = load_for_grpo(checkpoint, settings.lora, device, fresh_adapter=False,
-                                          trainable=settings.trainable)
-        if settings.trainable == "all":  # pi_ref stays the SFT model, not the checkpoint resumed from
-            reference_model = load_checkpoint(policy_path, device)[0].model
+        policy, pre, post = load_for_grpo(checkpoint, None, device, fresh_adapter=False)
     else:
-        policy, pre, post = load_for_grpo(policy_path, adapter_settings(settings), device, trainable=settings.trainable)
+        policy, pre, post = load_for_grpo(cfg.policy_path, cfg.lora.settings(cfg.grpo.seed), device)
     # the world keeps the run's seed (start i is episode seed + i, and a resumed run's sources begin at start
     # last_step * samples_per_step: the starts an uninterrupted run would draw); sampling gets a fresh stream
-    world_fields = {"seed": cfg.seed, **settings.online}  # the MuJoCo world's settings (online, visited, episodes)
-    cfg = dataclasses.replace(cfg, log_path=out / LOG_NAME, seed=cfg.seed + last_step)
-
-    def offline_source() -> FramePromptSource:
-        if dataset_root is None or repo_id is None:
-            raise SystemExit(f"--mode {settings.mode} needs --dataset-root and --repo-id (the LeRobotDataset of step-level frames)")
-        dataset = policy_dataset(policy.config, repo_id, dataset_root)
-        policy.read_history_from(dataset.meta)
-        # every rank draws the run's global batch of frames and preprocesses its own share
-        return FramePromptSource(dataset, shared_frames(frames_to_prompt_batch(policy, pre), processes), cfg.samples_per_step,
-                                 seed=cfg.seed)
-
-    def visited_source() -> Any:
-        from .visited import VisitedSettings, VisitedStateSource
-
-        share = share_bounds(cfg.samples_per_step, processes)  # each rank its own rounds of the policy's episodes
-        own = {**world_fields, "seed": processes.seed_for(world_fields["seed"])}
-        return VisitedStateSource(policy, pre, VisitedSettings(**own), share.stop - share.start, first_round=last_step,
-                                  log_path=main_only(out / VISITED_LOG_NAME))
+    loop = dataclasses.replace(loop, log_path=out / LOG_NAME, seed=cfg.grpo.seed + last_step)
 
     generate_fn = None
-    if settings.mode == "offline":
-        source = offline_source()
-    elif settings.mode == "visited":
-        source = visited_source()
-    elif settings.mode == "mixed":
-        source = InterleavedSource(offline_source(), visited_source())
-    elif settings.mode == "episodes":
-        from .episodes import EpisodeSettings, EpisodeWorld
-
-        world = EpisodeWorld(policy, pre, EpisodeSettings(**world_fields), log_path=main_only(out / EPISODES_LOG_NAME),
-                             first_step=last_step + 1)  # under several processes the log holds rank 0's share
-        source = shared_source(world.start_source(cfg.samples_per_step, first_start=last_step * cfg.samples_per_step), processes)
-        generate_fn = world.generate_fn
+    if cfg.mode == "offline":
+        if cfg.offline.dataset_root is None or cfg.offline.repo_id is None:
+            raise SystemExit("--mode offline needs --offline.dataset_root and --offline.repo_id (the LeRobotDataset of "
+                             "step-level frames)")
+        dataset = policy_dataset(policy.config, cfg.offline.repo_id, cfg.offline.dataset_root)
+        policy.read_history_from(dataset.meta)
+        # every rank draws the run's global batch of frames and preprocesses its own share
+        source = FramePromptSource(dataset, shared_frames(frames_to_prompt_batch(policy, pre), processes),
+                                   loop.samples_per_step, seed=loop.seed)
     else:
-        from .rollouts import OnlineSettings, RolloutWorld
+        from .episodes import EpisodeWorld
 
-        try:  # settings the world refuses (e.g. a policy with past frames) end the CLI with their message
-            world = RolloutWorld(policy, pre, OnlineSettings(**world_fields))
-        except ValueError as exc:
-            raise SystemExit(f"--mode online, {policy_path}: {exc}") from exc
-        source = shared_source(world.start_source(cfg.samples_per_step, first_start=last_step * cfg.samples_per_step), processes)
+        world = EpisodeWorld(policy, pre, cfg.episodes, seed=cfg.grpo.seed, log_path=main_only(out / EPISODES_LOG_NAME),
+                             first_step=last_step + 1)  # under several processes the log holds rank 0's share
+        source = shared_source(world.start_source(loop.samples_per_step, first_start=last_step * loop.samples_per_step),
+                               processes)
         generate_fn = world.generate_fn
-    rewards = bound_rewards(reward_functions_for(settings.mode), settings.reward_names, policy)
+    rewards = bound_rewards(reward_functions_for(cfg.mode), cfg.reward_names, policy)
 
     def save(step: int) -> None:
         run_device = policy.config.device  # cuda:<rank> during the run; the checkpoint records the device type
         policy.config.device = run_device if run_device is None else str(torch.device(run_device).type)
         save_checkpoint(policy, pre, post, checkpoint)
         policy.config.device = run_device
-        progress_path.write_text(json.dumps({"run": run_id, "step": step, "max_steps": cfg.max_steps}))
+        progress_path.write_text(json.dumps({"run": run_id, "step": step, "max_steps": loop.max_steps}))
 
     kwargs = {} if generate_fn is None else {"generate_fn": generate_fn}
-    if wandb_project and processes.is_main:
-        kwargs["on_log"] = wandb_logger(wandb_project, run_id, out, {"mode": settings.mode, "grpo": config_to_dict(cfg),
-                                                                      "world_size": processes.world_size})
-    train_grpo(policy.model, policy.tokenizer, source, rewards, cfg, save_fn=save, first_step=last_step + 1,
-               reference_model=reference_model, processes=processes, **kwargs)
+    if cfg.wandb and processes.is_main:
+        kwargs["on_log"] = wandb_logger(cfg.wandb_project, run_id, out, {"mode": cfg.mode, "grpo": config_to_dict(loop),
+                                                                         "world_size": processes.world_size})
+    train_grpo(policy.model, policy.tokenizer, source, rewards, loop, save_fn=save, first_step=last_step + 1,
+               processes=processes, **kwargs)
     if not processes.is_main:
         return {}
     if "on_log" in kwargs:
         import wandb
 
         wandb.finish()
-    summary = summarize(out / LOG_NAME, settings.reward_names, time.perf_counter() - start)
-    summary.update(mode=settings.mode, checkpoint=str(checkpoint), config=config_to_dict(settings.grpo),
-                   rewards_enabled=[n for n, on in zip(settings.reward_names, settings.grpo.reward_switches) if on])
+    summary = summarize(out / LOG_NAME, cfg.reward_names, time.perf_counter() - start)
+    summary.update(mode=cfg.mode, checkpoint=str(checkpoint), config=config_to_dict(loop),
+                   rewards_enabled=[n for n, on in zip(cfg.reward_names, loop.reward_switches) if on])
     (out / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str))
     return summary
 
 
+def round_runs(cfg: StageConfig, round_index: int, policy_path: str) -> list[StageConfig]:
+    """The runs of round `round_index` (1-based) from `policy_path`: one adapter init, seeds grpo.seed +
+    (round_index - 1) * round_seed_step + k * run_seed_step, each in `output_dir/round_<r>/seed_<seed>`."""
+    init_seed = cfg.grpo.seed if cfg.lora.init_seed is None else cfg.lora.init_seed
+    runs = []
+    for k in range(cfg.runs_in_round(round_index)):
+        seed = cfg.grpo.seed + (round_index - 1) * cfg.round_seed_step + k * cfg.run_seed_step
+        runs.append(dataclasses.replace(
+            cfg, policy_path=str(policy_path), output_dir=str(Path(cfg.output_dir) / f"round_{round_index}" / f"seed_{seed}"),
+            grpo=dataclasses.replace(cfg.grpo, seed=seed), lora=dataclasses.replace(cfg.lora, init_seed=init_seed),
+            rounds=1, runs_per_round=[1]))
+    return runs
+
+
+def run_rounds(cfg: StageConfig) -> Path:
+    """`cfg.rounds` rounds of same-init runs, each round's runs averaged (`weight_average`) and the average the
+    next round's start (module docstring) -> the last round's average, `output_dir/pretrained_model`. A finished
+    run or average is skipped, an interrupted run resumes."""
+    from .distributed import launched
+    from .weight_average import RECORD, average_checkpoints
+
+    if launched():
+        raise SystemExit(f"rounds={cfg.rounds}, runs_per_round={cfg.runs_per_round}: rounds run in one process; "
+                         "launch one run (rounds=1, runs_per_round=[1]) per accelerate launch instead")
+    out = Path(cfg.output_dir)
+    start, record = cfg.policy_path, {"policy_path": str(cfg.policy_path), "rounds": []}
+    for r in range(1, cfg.rounds + 1):
+        runs = round_runs(cfg, r, start)
+        for run in runs:
+            print(f"round {r}/{cfg.rounds}: GRPO run seed {run.grpo.seed} from {start} -> {run.output_dir}")
+            run_stage(run)
+        checkpoints = [Path(run.output_dir) / CHECKPOINT_NAME for run in runs]
+        soup = out / CHECKPOINT_NAME if r == cfg.rounds else out / f"round_{r}" / "soup"
+        if not (soup / RECORD).is_file():
+            shutil.rmtree(soup, ignore_errors=True)  # an average interrupted while writing is made again
+            if len(checkpoints) == 1:
+                shutil.copytree(checkpoints[0], soup)
+                (soup / RECORD).write_text(json.dumps({"method": "one run, no average",
+                                                       "checkpoints": [str(checkpoints[0])], "weights": [1.0]}, indent=2) + "\n")
+            else:
+                average_checkpoints(checkpoints, soup)
+            print(f"round {r}/{cfg.rounds}: averaged {len(checkpoints)} runs -> {soup}")
+        record["rounds"].append({"round": r, "start": str(start), "runs": [run.output_dir for run in runs],
+                                 "seeds": [run.grpo.seed for run in runs], "average": str(soup)})
+        start = soup
+    (out / ROUNDS_NAME).write_text(json.dumps(record, indent=2) + "\n")
+    return out / CHECKPOINT_NAME
+
+
+def parse_arguments(argv: list[str]) -> StageConfig:
+    """The command line (draccus; `--config_path` a JSON file of fields) -> `StageConfig`. SystemExit naming the
+    field, the file or the removed option (with the git tag that keeps it) on bad input."""
+    import draccus
+
+    try:
+        check_arguments(argv)
+        for arg in argv:
+            if arg.startswith("--config_path="):
+                load_stage_file(arg.partition("=")[2])
+        cfg = draccus.parse(StageConfig, args=argv)
+    except (ValueError, draccus.utils.DecodingError, draccus.utils.ParsingError) as exc:
+        raise SystemExit(f"lerobot_mobilevla.rl.stage: {config_error(exc)}") from exc
+    for name in ("policy_path", "output_dir"):
+        if getattr(cfg, name) is None:
+            raise SystemExit(f"lerobot_mobilevla.rl.stage: --{name} is required")
+    return cfg
+
+
 def main(argv: list[str] | None = None) -> None:
-    parser = docstring_parser(__doc__)
-    parser.add_argument("--policy-path", required=True, help="the SFT checkpoint (a pretrained_model directory)")
-    parser.add_argument("--dataset-root", default=None, help="the LeRobotDataset root (offline mode)")
-    parser.add_argument("--repo-id", default=None, help="its repo id (offline mode)")
-    parser.add_argument("--output-dir", required=True)
-    parser.add_argument("--config-json", default="{}", help="the preset's 'grpo' section as JSON (see above)")
-    parser.add_argument("--mode", choices=MODES, default=None, help="overrides the config's mode")
-    parser.add_argument("--wandb", action="store_true", help="also log each step to Weights & Biases (WANDB_MODE: online, offline)")
-    parser.add_argument("--wandb-project", default="mobilevla-r1", help="the W&B project (with --wandb)")
-    args = parser.parse_args(argv)
+    cfg = parse_arguments(sys.argv[1:] if argv is None else list(argv))
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    try:
-        raw = json.loads(args.config_json)
-    except json.JSONDecodeError as exc:
-        raise SystemExit(f"--config-json is not valid JSON ({exc}): {args.config_json[:200]!r}") from exc
-    try:
-        settings = parse_stage_config(raw, args.mode)
-    except ValueError as exc:
-        raise SystemExit(str(exc)) from exc
-    summary = run_stage(args.policy_path, args.output_dir, settings, args.dataset_root, args.repo_id,
-                        args.wandb_project if args.wandb else None)
+    if not cfg.single_run:
+        print(f"GRPO rounds done; final checkpoint {run_rounds(cfg)}")
+        return
+    summary = run_stage(cfg)
     if not summary:  # a rank other than 0 under `accelerate launch`: rank 0 reports
         return
     first, last = summary["first"], summary["last"]

@@ -61,8 +61,9 @@ def test_paper_preset_trains_grpo_reloads_and_evaluates_on_a_mini_navila(mini_ch
     grpo = tmp_path / "grpo"
     settings = {"max_steps": 1, "num_generations": 2, "samples_per_step": 1, "max_completion_length": 6,
                 "micro_batch_size": 1, "progress": False, "log_every": 0}
-    run([sys.executable, "-m", "lerobot_mobilevla.rl.stage", f"--policy-path={checkpoint}", f"--dataset-root={data}",
-         f"--repo-id={REPO_ID}", f"--output-dir={grpo}", f"--config-json={json.dumps(settings)}"], tmp_path)
+    run([sys.executable, "-m", "lerobot_mobilevla.rl.stage", f"--policy_path={checkpoint}", f"--offline.dataset_root={data}",
+         f"--offline.repo_id={REPO_ID}", f"--output_dir={grpo}", *(f"--grpo.{key}={value}" for key, value in settings.items())],
+        tmp_path)
     records = [json.loads(line) for line in (grpo / "grpo_log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == [1] and (grpo / "pretrained_model" / "model.safetensors").is_file()
 

@@ -1,9 +1,10 @@
-"""Shared by the GRPO stage tests (test_stage.py, test_online.py, test_visited.py, test_episodes.py): a tiny expert LeRobotDataset from the MuJoCo world (real
+"""Shared by the GRPO stage tests (test_stage.py, test_episodes.py, ...): a tiny expert LeRobotDataset from the MuJoCo world (real
 frames, the generator's features, no CoT rows so SFT targets are the short canonical answers) and a tiny
 SFT checkpoint trained on it in process (LeRobot's factories, the policy's own forward, LeRobot's layout)."""
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -75,19 +76,28 @@ def run_stage_cli(args: list[str], tmp_path: Path, timeout: int = 240) -> subpro
                           timeout=timeout, env=env)
 
 
+def stage_args(checkpoint: Path, out: Path, config: dict, dataset: Path | None = None) -> list[str]:
+    """The stage CLI's arguments: `config` (`StageConfig` fields, nested as in a preset's "grpo" section) in a JSON
+    file beside `out` (`--config_path`), the paths on the command line (the dataset's for the offline mode)."""
+    path = Path(out).parent / f"{Path(out).name}_stage.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(config))
+    args = [f"--config_path={path}", f"--policy_path={checkpoint}", f"--output_dir={out}"]
+    if dataset is not None:
+        args += [f"--offline.dataset_root={dataset}", f"--offline.repo_id={REPO_ID}"]
+    return args
+
+
 #: The world-mode CLI tests' GRPO settings: 3 responses, 2 steps, short completions, quiet.
 WORLD_SMALL = {"num_generations": 3, "max_steps": 2, "max_completion_length": 40, "learning_rate": 1e-3, "log_every": 0,
                "progress": False}
 
 
-def run_world_mode(checkpoint: Path, mode: str, config: dict, tmp_path: Path) -> tuple[Path, list[dict]]:
-    """The stage CLI in a MuJoCo-world mode (online, visited, episodes) on `checkpoint`, into `tmp_path / mode`.
+def run_world_mode(checkpoint: Path, config: dict, tmp_path: Path) -> tuple[Path, list[dict]]:
+    """The stage CLI in the episodes mode on `checkpoint` (`config`: StageConfig fields), into `tmp_path / "episodes"`.
     -> (its output dir, its grpo_log.jsonl records); fails the test with the CLI's stderr when it fails."""
-    import json
-
-    out = tmp_path / mode
-    done = run_stage_cli([f"--policy-path={checkpoint}", f"--output-dir={out}", f"--mode={mode}",
-                          f"--config-json={json.dumps(config)}"], tmp_path)
+    out = tmp_path / "episodes"
+    done = run_stage_cli(stage_args(checkpoint, out, {"mode": "episodes", **config}), tmp_path)
     assert done.returncode == 0, done.stderr[-4000:]
     return out, [json.loads(line) for line in (out / "grpo_log.jsonl").read_text().splitlines()]
 

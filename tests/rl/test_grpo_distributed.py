@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 from cli_env import accelerate_launch, cli_env
-from grpo_stage_helpers import REPO_ID, expert_dataset, sft_checkpoint  # noqa: F401 (fixtures)
+from grpo_stage_helpers import expert_dataset, sft_checkpoint, stage_args  # noqa: F401 (fixtures)
 from safetensors.torch import load_file
 
 HERE = Path(__file__).resolve().parent
@@ -53,9 +53,9 @@ def test_stage_under_two_processes_resumes_and_rank_0_alone_writes_and_logs_to_w
               "save_steps": 1, "log_every": 0, "max_steps": 1}
 
     def stage(max_steps: int) -> subprocess.CompletedProcess:
-        return launch(["-m", "lerobot_mobilevla.rl.stage", f"--policy-path={sft_checkpoint}", f"--dataset-root={expert_dataset}",
-                       f"--repo-id={REPO_ID}", f"--output-dir={out}", f"--config-json={json.dumps({**config, 'max_steps': max_steps})}",
-                       "--wandb"], tmp_path, env={"WANDB_MODE": "offline"})
+        return launch(["-m", "lerobot_mobilevla.rl.stage", *stage_args(sft_checkpoint, out, {"grpo": {**config, "max_steps": max_steps}},
+                                                                         expert_dataset), "--wandb=true"],
+                      tmp_path, env={"WANDB_MODE": "offline"})
 
     stage(1)
     resumed = stage(2)  # a finished run given more steps continues after its last saved step

@@ -1,6 +1,7 @@
 """The GRPO stage (`python -m lerobot_mobilevla.rl.stage`) on a tiny SFT checkpoint of our MuJoCo expert data:
 the checkpoint it writes reloads with its new adapter and acts; the SFT (base) weights stay as they were;
-the reward ablation is a flag; an interrupted run resumes; the format reward rises."""
+the reward ablation is a flag; an interrupted run resumes; the format reward rises; rounds of same-init runs are
+averaged and the next round starts from the average; removed options are refused with the tag that keeps them."""
 
 from __future__ import annotations
 
@@ -19,19 +20,20 @@ from grpo_stage_helpers import (  # noqa: F401 (fixtures)
     run_stage_cli,
     sft_checkpoint,
 )
+from grpo_stage_helpers import stage_args as stage_cli_args
 from safetensors.torch import load_file
 
 from lerobot_mobilevla.rl.stage import main as stage_main
-from lerobot_mobilevla.rl.stage import parse_stage_config
+from lerobot_mobilevla.rl.stage_config import REMOVED_TAG, load_stage_config
 from cli_env import cli_env, refusal
 
 GRPO_SMALL = {"num_generations": 4, "samples_per_step": 2, "max_completion_length": 40, "learning_rate": 1e-2,
               "log_every": 0, "progress": False}
 
 
-def stage_args(checkpoint, dataset, out, config: dict) -> list[str]:
-    return [f"--policy-path={checkpoint}", f"--dataset-root={dataset}", f"--repo-id={REPO_ID}", f"--output-dir={out}",
-            f"--config-json={json.dumps(config)}"]
+def stage_args(checkpoint, dataset, out, grpo: dict, **fields) -> list[str]:
+    """The offline stage's CLI arguments: `grpo` the loop's fields, `fields` other StageConfig fields."""
+    return stage_cli_args(checkpoint, out, {"grpo": grpo, **fields}, dataset)
 
 
 def log_records(out) -> list[dict]:
@@ -64,7 +66,8 @@ def format_rate(checkpoint, dataset_root, fresh_adapter: bool) -> float:
 def ablation_run(sft_checkpoint, expert_dataset, tmp_path_factory):
     """3 GRPO steps through the CLI with the action reward switched off. -> the output dir."""
     tmp = tmp_path_factory.mktemp("grpo_run")
-    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, tmp / "grpo", {**GRPO_SMALL, "max_steps": 3, "rewards": ["movement", "format"]}), tmp)
+    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, tmp / "grpo", {**GRPO_SMALL, "max_steps": 3},
+                                    offline={"rewards": ["movement", "format"]}), tmp)
     assert done.returncode == 0, done.stderr[-4000:]
     return tmp / "grpo"
 
@@ -157,7 +160,6 @@ def test_saved_checkpoint_reloads_with_the_same_logits(sft_checkpoint, expert_da
 
 def test_the_new_adapters_init_follows_its_init_seed_and_leaves_the_global_stream_alone(sft_checkpoint):
     from lerobot_mobilevla.rl.policy_bridge import load_for_grpo
-    from lerobot_mobilevla.rl.stage import adapter_settings, parse_stage_config
 
     def lora_a(lora: dict) -> dict[str, torch.Tensor]:
         policy, _, _ = load_for_grpo(sft_checkpoint, lora)
@@ -173,8 +175,8 @@ def test_the_new_adapters_init_follows_its_init_seed_and_leaves_the_global_strea
     other = lora_a({"init_seed": 8})
     assert all(not torch.equal(first[n], other[n]) for n in first)
     # the stage seeds the adapter with the run's seed unless the lora section names one
-    assert adapter_settings(parse_stage_config({"seed": 5}))["init_seed"] == 5
-    assert adapter_settings(parse_stage_config({"seed": 5, "lora": {"init_seed": 7}}))["init_seed"] == 7
+    assert load_stage_config({"grpo": {"seed": 5}}).lora.settings(5)["init_seed"] == 5
+    assert load_stage_config({"grpo": {"seed": 5}, "lora": {"init_seed": 7}}).lora.settings(5)["init_seed"] == 7
     with pytest.raises(ValueError, match="init_seed='7': expected an integer"):
         load_for_grpo(sft_checkpoint, {"init_seed": "7"})
 
@@ -234,36 +236,61 @@ def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is
 @pytest.mark.parametrize(
     "config, message",
     [
-        ({"num_generation": 4}, "unknown keys ['num_generation']"),
-        ({"rewards": ["movement", "speed"]}, "rewards=['movement', 'speed']"),
-        ({"rewards": ["success"]}, "offline mode"),
-        ({"reward_weights": {"format": "high"}}, "reward_weights"),
-        ({"mode": "simulated"}, "mode='simulated'"),
-        ({"num_generations": 1}, "num_generations=1"),
-        ({"trainable": "towers"}, "trainable='towers'"),
+        ({"grpo": {"num_generation": 4}}, "grpo.num_generation: unknown field of GRPOConfig"),
+        ({"num_generations": 4}, "num_generations: a GRPO hyper-parameter now lives under 'grpo' (grpo.num_generations)"),
+        ({"rewards": ["movement"]}, "'offline.rewards' or 'episodes.rewards'"),
+        ({"offline": {"rewards": ["movement", "speed"]}}, "offline.rewards=['movement', 'speed']"),
+        ({"offline": {"rewards": ["success"]}}, "expected a non-empty list of ['movement', 'action', 'format']"),
+        ({"offline": {"reward_weights": {"speed": 2.0}}}, "offline.reward_weights"),
+        ({"mode": "simulated"}, "mode='simulated': expected one of ['offline', 'episodes']"),
+        ({"grpo": {"num_generations": 1}}, "num_generations=1"),
+        ({"runs_per_round": [2, 2, 2], "rounds": 2}, "runs_per_round=[2, 2, 2]"),
+        # removed options: named, with the tag that keeps them
+        ({"mode": "visited"}, f"visited mode (GRPO at the policy's own states, labelled by the expert) was removed from the package (measured null or harmful, docs/EXPERIMENTS.md); its code is on the git tag {REMOVED_TAG}"),
+        ({"grpo": {"num_iterations": 3}}, f"grpo.num_iterations: num_iterations > 1"),
+        ({"trainable": "all"}, f"trainable: trainable 'all'"),
+        ({"online": {"task": "all"}}, "online: the online mode"),
+        ({"episodes": {"near_stop_scale_m": 1.0}}, "episodes.near_stop_scale_m: the near_stop reward's length scale"),
+        ({"mode": "episodes", "episodes": {"rewards": ["success", "failed_stop"]}}, "episodes.rewards: the failed_stop reward was removed"),
     ],
 )
 def test_bad_config_is_refused_naming_the_key(config, message):
     with pytest.raises(ValueError) as info:
-        parse_stage_config(config)
+        load_stage_config(config)
     assert message in str(info.value)
+    if "was removed" in message or "num_iterations" in message or "trainable" in message or "online:" in message:
+        assert REMOVED_TAG in str(info.value)
+
+
+def test_the_command_line_and_its_config_file_are_checked_naming_the_option(tmp_path, capsys):
+    refused = refusal(stage_main, ["--policy_path=x", "--output_dir=y", "--grpo.num_iterations=3"], capsys)
+    assert "--grpo.num_iterations" in refused and REMOVED_TAG in refused
+    refused = refusal(stage_main, ["--policy_path=x", "--output_dir=y", "--mode=mixed"], capsys)
+    assert "mixed mode" in refused and REMOVED_TAG in refused
+    config = tmp_path / "grpo.json"
+    config.write_text(json.dumps({"grpo": {"loss_tokens": "answer"}}))
+    refused = refusal(stage_main, [f"--config_path={config}", "--policy_path=x", "--output_dir=y"], capsys)
+    assert str(config) in refused and "grpo.loss_tokens" in refused and REMOVED_TAG in refused
+    assert "--output_dir is required" in refusal(stage_main, ["--policy_path=x"], capsys)
 
 
 def test_ablation_switches_follow_the_reward_names():
-    settings = parse_stage_config({"rewards": ["action"], "reward_weights": {"format": 0.5}})
+    settings = load_stage_config({"offline": {"rewards": ["action"], "reward_weights": {"format": 0.5}}})
+    loop = settings.loop_config()
     assert settings.reward_names == ("movement", "action", "format")
-    assert list(settings.grpo.reward_switches) == [False, True, False]
-    assert list(settings.grpo.reward_weights) == [1.0, 1.0, 0.5]
-    online = parse_stage_config({}, mode="online")
-    assert online.reward_names == ("success", "progress", "format") and all(online.grpo.reward_switches)
+    assert list(loop.reward_switches) == [False, True, False]
+    assert list(loop.reward_weights) == [1.0, 1.0, 0.5]
+    episodes = load_stage_config({"mode": "episodes", "episodes": {"rewards": ["success", "format"]}})
+    assert episodes.reward_names == ("success", "progress", "format")
+    assert list(episodes.loop_config().reward_switches) == [True, False, True]
 
 
 @pytest.mark.e2e
 def test_format_reward_rises_on_a_little_sft_trained_checkpoint(sft_checkpoint, expert_dataset, tmp_path):
     out = tmp_path / "grpo"
     config = {"num_generations": 8, "samples_per_step": 4, "max_completion_length": 40, "learning_rate": 2e-3,
-              "max_steps": 40, "rewards": ["format"], "log_every": 0, "progress": False}
-    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path)
+              "max_steps": 40, "log_every": 0, "progress": False}
+    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config, offline={"rewards": ["format"]}), tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     before = format_rate(sft_checkpoint, expert_dataset, fresh_adapter=True)  # zero-initialised adapter = SFT
     after = format_rate(out / "pretrained_model", expert_dataset, fresh_adapter=False)
@@ -271,35 +298,7 @@ def test_format_reward_rises_on_a_little_sft_trained_checkpoint(sft_checkpoint, 
     assert after > before + 0.05, (before, after)
 
 
-def test_trainable_all_updates_the_towers_too_and_resumes_against_the_sft_reference(sft_checkpoint, expert_dataset, tmp_path):
-    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint, load_for_grpo
-
-    out = tmp_path / "grpo_all"
-    config = {**GRPO_SMALL, "max_steps": 2, "save_steps": 1, "trainable": "all", "learning_rate": 1e-3}
-    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path)
-    assert done.returncode == 0, done.stderr[-3000:]
-    sft = load_file(sft_checkpoint / "model.safetensors")
-    grpo = load_file(out / "pretrained_model" / "model.safetensors")
-    assert set(grpo) == set(sft)  # no adapter: the SFT layout, so it reloads as the SFT policy does
-    changed = {key.split(".")[1] for key in sft if key.startswith("model.") and not torch.equal(sft[key], grpo[key])}
-    assert {"vision_tower", "llm"} <= changed, changed  # the RGB tower is trained, not only the LLM
-    policy, _, _ = load_checkpoint(out / "pretrained_model")
-    assert not policy.config.use_lora
-    resumed, _, _ = load_for_grpo(out / "pretrained_model", trainable="all")
-    assert all(p.requires_grad for p in resumed.model.parameters())
-    # resuming through the CLI: the checkpoint trains on, the SFT model stays the reference. At step 1 the
-    # policy is the SFT model (KL exactly 0); the resumed step starts from the trained weights, so its KL
-    # against the SFT reference is > 0 (against the checkpoint itself it would be 0)
-    assert log_records(out)[0]["kl"] == 0.0
-    progress = json.loads((out / "grpo_progress.json").read_text())
-    (out / "grpo_progress.json").write_text(json.dumps({**progress, "step": 1}))
-    again = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path)
-    assert again.returncode == 0 and "resuming GRPO after step 1" in again.stdout, again.stderr[-3000:]
-    assert log_records(out)[-1]["step"] == 2 and log_records(out)[-1]["kl"] > 1e-6
-
-
-def test_a_policy_with_past_frames_gets_the_datasets_history_offline_and_is_refused_online(expert_dataset, tmp_path, capsys,
-                                                                                           monkeypatch):
+def test_a_policy_with_past_frames_gets_the_datasets_history_offline(expert_dataset, tmp_path):
     from grpo_stage_helpers import train_sft
 
     from lerobot_mobilevla.rl.policy_bridge import frames_to_prompt_batch, load_for_grpo
@@ -319,6 +318,41 @@ def test_a_policy_with_past_frames_gets_the_datasets_history_offline_and_is_refu
     assert done.returncode == 0, done.stderr[-3000:]
     saved = json.loads((out / "pretrained_model" / "config.json").read_text())
     assert (saved["num_frames"], saved["frame_stride"]) == (2, 3)
+
+
+@pytest.mark.e2e
+def test_rounds_average_same_init_runs_and_the_next_round_starts_from_the_average(sft_checkpoint, expert_dataset, tmp_path,
+                                                                                   capsys, monkeypatch):
+    out = tmp_path / "soup"
+    args = stage_args(sft_checkpoint, expert_dataset, out, {**GRPO_SMALL, "max_steps": 1, "seed": 3},
+                      rounds=2, runs_per_round=[2], run_seed_step=10, round_seed_step=100)
+    done = run_stage_cli(args, tmp_path, timeout=600)
+    assert done.returncode == 0, done.stderr[-4000:]
+    record = json.loads((out / "rounds.json").read_text())
+    first, second = record["rounds"]
+    assert (first["seeds"], second["seeds"]) == ([3, 13], [103, 113])
+    assert first["start"] == str(sft_checkpoint) and second["start"] == first["average"] == str(out / "round_1" / "soup")
+    assert second["average"] == str(out / "pretrained_model")
+    runs = {seed: load_file(out / f"round_{1 + seed // 100}" / f"seed_{seed}" / "pretrained_model" / "model.safetensors")
+            for seed in (3, 13, 103, 113)}
+    # one adapter init for every run (lora.init_seed defaults to grpo.seed): lora_A starts alike and one step leaves
+    # it as it was (lora_B = 0 gives it no gradient); lora_B moved apart (each run samples its own groups)
+    lora_a = [key for key in runs[3] if "lora_A" in key]
+    assert lora_a and all(torch.equal(runs[3][key], runs[seed][key]) for seed in (13, 103, 113) for key in lora_a)
+    assert any(not torch.equal(runs[3][key], runs[13][key]) for key in runs[3] if "lora_B" in key)
+    # round 2's runs start from round 1's average: their base weights are the soup's
+    soup = load_file(out / "round_1" / "soup" / "model.safetensors")
+    for seed in (103, 113):
+        base = {base_key(k): v for k, v in runs[seed].items() if "lora_" not in k}
+        assert base.keys() == soup.keys() and all(torch.equal(base[k], soup[k]) for k in soup)
+    assert not all(torch.equal(soup[k], v) for k, v in load_file(sft_checkpoint / "model.safetensors").items())
+    final = json.loads((out / "pretrained_model" / "weight_average.json").read_text())
+    assert final["checkpoints"] == [str(out / "round_2" / f"seed_{s}" / "pretrained_model") for s in (103, 113)]
+    # resumable: nothing finished is redone; an average interrupted before its record is made again
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    refused = refusal(stage_main, [*stage_args(checkpoint, expert_dataset, tmp_path / "online", GRPO_SMALL), "--mode=online"], capsys)
-    assert "--mode online" in refused and "reads 2 past frames" in refused and "use --mode offline, visited, mixed or episodes" in refused
+    (out / "pretrained_model" / "weight_average.json").unlink()
+    capsys.readouterr()
+    stage_main(args)
+    said = capsys.readouterr().out
+    assert said.count("already finished") == 4 and "averaged 2 runs" in said and said.count("averaged") == 1, said
+    assert (out / "pretrained_model" / "weight_average.json").is_file()
