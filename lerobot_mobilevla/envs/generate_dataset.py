@@ -105,7 +105,7 @@ def _check_resume(root: Path, settings: dict) -> None:
 class EpisodeWriter:
     """A generator dataset opened for writing (created, or resumed when `root` has one made with the same
     `settings`): whole episodes in, each with its CoT rows; `close` finalizes it and writes the language
-    columns. Shared by this expert generator and the policy-driven one (`rl.visited_dataset`)."""
+    columns."""
 
     def __init__(self, root: Path, repo_id: str, settings: dict, env: MobileVLAEnv, use_depth: bool = True,
                  use_points: bool = True) -> None:
