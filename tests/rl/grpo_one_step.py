@@ -60,7 +60,7 @@ def one_step(processes) -> tuple[dict[str, torch.Tensor], dict]:
     encoded = [tokenizer(p, add_special_tokens=False)["input_ids"] for p in PROMPTS]
     assert len({len(ids) for ids in encoded}) == 1, encoded
     cfg = GRPOConfig(num_generations=3, samples_per_step=len(PROMPTS), max_steps=1, max_completion_length=COMPLETION_TOKENS,
-                     num_iterations=2, micro_batch_size=2, beta=0.1, learning_rate=5e-2, progress=False, log_every=0)
+                     micro_batch_size=2, beta=0.1, learning_rate=5e-2, progress=False, log_every=0)
     batch = text_prompt_batcher(tokenizer)([{"prompt": p} for p in PROMPTS])
     history = train_grpo(model, tokenizer, shared_source(iter(lambda: batch, None), processes), [even_tokens], cfg,
                          generate_fn=fixed_groups, processes=processes)
