@@ -91,23 +91,23 @@ class MobileVLAModel(nn.Module):
     # ----------------------------------------------------------------------------------------- building
     @classmethod
     def from_navila(cls, config: MobileVLAModelConfig, navila_path: str, depth_path: str, dtype: torch.dtype | None = None,
-                    allow_partial: bool = False) -> tuple[MobileVLAModel, Any]:
-        """NaVILA's checkpoint (hub id or local dir in its layout) + Depth Anything V2 -> (model, `navila.LoadReport`).
+                    allow_partial: bool = False, llm_gguf: str | None = None) -> tuple[MobileVLAModel, Any]:
+        """The pretrained base -> (model, `navila.LoadReport`): NaVILA's checkpoint (hub id or local dir in its
+        layout) + Depth Anything V2, or with `llm_gguf` the Llama LLM of that GGUF file alone (`navila.gguf_file`;
+        the towers and projectors are then the network's own, new).
 
-        The sizes come from the checkpoints' configs (`navila.navila_network`; `config` gives ours: point
-        encoder, depth tokens); the LLM, SigLIP and Depth Anything's backbone load in `dtype` (None: as
+        The sizes come from the checkpoints' configs (`navila.navila_network` / `gguf_network`; `config` gives
+        ours: towers, tokens); the LLM, SigLIP and Depth Anything's backbone load in `dtype` (None: as
         saved), the projector loads NaVILA's `mm_projector/` tensors into float32 (trained), our depth / point
         towers are new. Missing or shape-mismatched tensors raise a ValueError naming them unless
         `allow_partial`. `MobileVLAModel(model.config)` rebuilds the same architecture offline."""
         from . import navila
 
-        navila_dir = navila.local_checkpoint(navila_path, "navila_path")
-        depth_dir = navila.local_checkpoint(depth_path, "depth_model_path")
-        network = navila.navila_network(config, navila_dir, depth_dir)
-        parts = navila.load_pretrained_parts(network, navila_dir, depth_dir, dtype)
+        network, parts = navila.load_base(config, navila_path, depth_path, llm_gguf, dtype)
         model = cls(network, llm=parts.llm, vision_model=parts.vision, depth_backbone=parts.depth_backbone)
-        navila.load_projector(model.mm_projector, parts.projector, navila_dir / "mm_projector", parts.report)
-        parts.report.new = navila.new_modules(model)
+        if parts.projector_dir is not None:
+            navila.load_projector(model.mm_projector, parts.projector, parts.projector_dir, parts.report)
+        parts.report.new = navila.new_modules(model, parts.new)
         navila.log_report(parts.report)
         parts.report.check(allow_partial)
         return model, parts.report

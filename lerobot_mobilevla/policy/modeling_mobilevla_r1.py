@@ -101,12 +101,12 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         if from_base:
             self.model, self.load_report = MobileVLAModel.from_navila(
                 model_config, config.navila_path, config.depth_model_path, dtype=config.torch_dtype,
-                allow_partial=config.allow_partial_init)
+                allow_partial=config.allow_partial_init, llm_gguf=config.llm_gguf)
         else:
             self.model = MobileVLAModel(model_config)
             for part in (self.model.llm, self.model.vision_tower, self.model.depth_tower):  # the base's precision
                 part.to(config.torch_dtype)
-        self.tokenizer = self._load_tokenizer(config.tokenizer_name_or_path, self.model.config.pretrained.get("navila") if from_base else None)
+        self.tokenizer = self._load_tokenizer(config.tokenizer_name_or_path, self.model.config if from_base else None)
         self.model.adopt_tokenizer(self.tokenizer)  # placeholders and tags as real ids; a no-op for the tiny one
         config.model = self.model.config.to_dict()
         if config.gradient_checkpointing:
@@ -157,17 +157,18 @@ class MobileVLAR1Policy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------------------------ save / load
     @staticmethod
-    def _load_tokenizer(name_or_path: str | None, navila_dir: str | None = None):
-        """The checkpoint's own tokenizer (`name_or_path`), else NaVILA's `llm/` one (a base loaded from
-        `navila_dir`), else the shipped tiny one."""
+    def _load_tokenizer(name_or_path: str | None, base: MobileVLAModelConfig | None = None):
+        """The checkpoint's own tokenizer (`name_or_path`), else the pretrained base's (`navila.base_tokenizer`
+        of the network `base` loaded: NaVILA's `llm/` one or the GGUF file's), else the shipped tiny one."""
         from transformers import AutoTokenizer
 
+        from lerobot_mobilevla.model.navila import base_tokenizer
         from lerobot_mobilevla.model.tokenizer import load_tiny_tokenizer
 
         if name_or_path is not None:
             return AutoTokenizer.from_pretrained(name_or_path, trust_remote_code=False)
-        if navila_dir is not None:
-            return AutoTokenizer.from_pretrained(navila_dir, subfolder="llm", trust_remote_code=False)
+        if base is not None:
+            return base_tokenizer(base)
         return load_tiny_tokenizer()
 
     def trainable_state_dict(self) -> dict[str, Tensor]:
