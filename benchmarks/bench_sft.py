@@ -46,9 +46,9 @@ def run_with_peak_rss(cmd: list[str], log: Path) -> tuple[int, float, float]:
     return proc.returncode, time.perf_counter() - start, peak / 2**20
 
 
-def generate(root: Path, episodes: int, rgb_only: bool) -> None:
+def generate(root: Path, episodes: int, rgb_only: bool, image_size: int = 64) -> None:
     cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", "all", "--episodes", str(episodes),
-           "--root", str(root), "--repo-id", f"local/{root.name}", "--seed", "0", "--image-size", "64"]
+           "--root", str(root), "--repo-id", f"local/{root.name}", "--seed", "0", "--image-size", str(image_size)]
     if rgb_only:
         cmd += ["--no-depth", "--no-points"]
     subprocess.run(cmd, check=True, env=ENV, capture_output=True)
