@@ -78,6 +78,9 @@ def test_small_preset_trains_with_lerobot_train_reloads_base_plus_adapter_and_ac
         torch.testing.assert_close(policy.state_dict()[name], f.get_tensor(name))
     llm = policy.model.llm.get_base_model()
     assert (llm.config.num_hidden_layers, llm.config.hidden_size, llm.config.tie_word_embeddings) == (30, 576, True)
+    sentence = policy.tokenizer("The capital of France is Paris.", return_tensors="pt")
+    with torch.no_grad():  # the real SmolLM2 weights came back: a random 49K-vocabulary LM scores about 10.8 nats
+        assert policy.model.llm(**sentence, labels=sentence.input_ids).loss < 5.0
     pc = policy.model.llm.peft_config["default"]
     assert (pc.r, pc.lora_alpha) == (16, 32)
     assert isinstance(policy.model.vision_tower, EfficientNetLiteTower)
