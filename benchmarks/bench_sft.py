@@ -87,12 +87,17 @@ for _ in range(5):
 """
 
 
-def main() -> None:
-    parser = docstring_parser(__doc__)
-    parser.add_argument("--steps", type=int, default=60)
-    parser.add_argument("--batch-size", type=int, default=8)
+def run_arguments(doc: str, steps: int, batch_size: int):
+    """The SFT benchmarks' flags (`--steps`, `--batch-size`, `--episodes`) parsed, with these defaults."""
+    parser = docstring_parser(doc)
+    parser.add_argument("--steps", type=int, default=steps)
+    parser.add_argument("--batch-size", type=int, default=batch_size)
     parser.add_argument("--episodes", type=int, default=1, help="expert episodes per task (7 tasks)")
-    args = parser.parse_args()
+    return parser.parse_args()
+
+
+def main() -> None:
+    args = run_arguments(__doc__, steps=60, batch_size=8)
     with tempfile.TemporaryDirectory(prefix="bench_sft_") as tmp:
         tmp = Path(tmp)
         generate(tmp / "sim_rgbd", args.episodes, rgb_only=False)

@@ -19,20 +19,14 @@ import tempfile
 from pathlib import Path
 
 import psutil
-from bench_sft import ENV, generate, train
-
-from lerobot_mobilevla.cli import docstring_parser
+from bench_sft import ENV, generate, run_arguments, train
 
 PRESETS = {"tiny": ["--policy.type=mobilevla_r1"],
            "small": ["--policy.type=mobilevla_r1", "--policy.preset=small", "--policy.use_amp=false"]}
 
 
 def main() -> None:
-    parser = docstring_parser(__doc__)
-    parser.add_argument("--steps", type=int, default=30)
-    parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--episodes", type=int, default=1, help="expert episodes per task (7 tasks)")
-    args = parser.parse_args()
+    args = run_arguments(__doc__, steps=30, batch_size=4)
     ENV["OMP_NUM_THREADS"] = "1"
     result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                          f"{psutil.virtual_memory().total / 2**30:.0f} GiB",
