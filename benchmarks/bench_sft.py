@@ -46,9 +46,9 @@ def run_with_peak_rss(cmd: list[str], log: Path) -> tuple[int, float, float]:
     return proc.returncode, time.perf_counter() - start, peak / 2**20
 
 
-def generate(root: Path, episodes: int, rgb_only: bool) -> None:
+def generate(root: Path, episodes: int, rgb_only: bool, image_size: int = 64) -> None:
     cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", "all", "--episodes", str(episodes),
-           "--root", str(root), "--repo-id", f"local/{root.name}", "--seed", "0", "--image-size", "64"]
+           "--root", str(root), "--repo-id", f"local/{root.name}", "--seed", "0", "--image-size", str(image_size)]
     if rgb_only:
         cmd += ["--no-depth", "--no-points"]
     subprocess.run(cmd, check=True, env=ENV, capture_output=True)
@@ -87,12 +87,17 @@ for _ in range(5):
 """
 
 
-def main() -> None:
-    parser = docstring_parser(__doc__)
-    parser.add_argument("--steps", type=int, default=60)
-    parser.add_argument("--batch-size", type=int, default=8)
+def run_arguments(doc: str, steps: int, batch_size: int):
+    """The SFT benchmarks' flags (`--steps`, `--batch-size`, `--episodes`) parsed, with these defaults."""
+    parser = docstring_parser(doc)
+    parser.add_argument("--steps", type=int, default=steps)
+    parser.add_argument("--batch-size", type=int, default=batch_size)
     parser.add_argument("--episodes", type=int, default=1, help="expert episodes per task (7 tasks)")
-    args = parser.parse_args()
+    return parser.parse_args()
+
+
+def main() -> None:
+    args = run_arguments(__doc__, steps=60, batch_size=8)
     with tempfile.TemporaryDirectory(prefix="bench_sft_") as tmp:
         tmp = Path(tmp)
         generate(tmp / "sim_rgbd", args.episodes, rgb_only=False)
