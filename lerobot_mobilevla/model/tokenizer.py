@@ -21,8 +21,9 @@ from __future__ import annotations
 
 import itertools
 import random
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 from transformers import PreTrainedTokenizerFast
 
@@ -184,6 +185,21 @@ def load_tiny_tokenizer(path: str | Path = TINY_TOKENIZER_DIR) -> PreTrainedToke
         if tok.convert_tokens_to_ids(name) != i:
             raise ValueError(f"{path}: special token {name!r} must have id {i}, got {tok.convert_tokens_to_ids(name)}")
     return tok
+
+
+def encode_texts(tokenizer, texts: Sequence[str]) -> list[list[int]]:
+    """Texts -> token ids, no special token added (a chat-formatted prompt has its own; a CoT target gets EOS
+    appended by the caller): the one tokenisation rule of prompts and targets in the policy and GRPO."""
+    return tokenizer(list(texts), add_special_tokens=False)["input_ids"]
+
+
+def encode_prompts(tokenizer, texts: Sequence[str], device: Any = None) -> tuple[Any, Any]:
+    """Chat-formatted prompt texts -> `(input_ids, attention_mask)`, each `(B, P)` long, LEFT-padded with the
+    tokenizer's pad token (every prompt ends at column P - 1, where generation and the CoT target start):
+    `encode_texts`' ids, padded. The one prompt batch of the policy (training and `select_action`) and GRPO."""
+    encoded = tokenizer(list(texts), padding=True, padding_side="left", add_special_tokens=False, return_tensors="pt")
+    ids, mask = encoded["input_ids"], encoded["attention_mask"]
+    return (ids, mask) if device is None else (ids.to(device), mask.to(device))
 
 
 def decode_completions(tokenizer, completion_ids, completion_mask=None) -> list[str]:

@@ -11,6 +11,9 @@ and Depth Anything V2 (`navila.py`, with a load report). NaVILA key -> ours:
   every token (NaVILA's `mm_vision_select_layer` / `cls_patch`). The tiny preset uses LLaVA's `mlp2x_gelu`.
 - Depth Anything V2's `backbone.*` (Dinov2) -> `depth_tower.backbone.*`; its `neck.*`/`head.*` are unused.
 - ours only: `depth_projector.*`, `point_encoder.*`, `point_projector.*` (trained from scratch).
+
+Checkpoints are the policy's (LeRobot's `save_pretrained` / `from_pretrained`, `MobileVLAR1Policy`); the
+completions' token log-probs are GRPO's (`rl.grpo.token_logps`, any causal-LM call signature, this one's too).
 """
 
 from __future__ import annotations
@@ -18,7 +21,6 @@ from __future__ import annotations
 import json
 from collections.abc import Iterator
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -30,8 +32,6 @@ from .projector import build_projector
 
 MODALITIES = ("image", "depth", "points")
 _ARGUMENT = {"image": "pixel_values", "depth": "depth_values", "points": "point_values"}
-CONFIG_NAME = "mobilevla_model.json"
-WEIGHTS_NAME = "model.safetensors"
 
 
 def positions_from_mask(attention_mask: torch.Tensor) -> torch.Tensor:
@@ -160,41 +160,6 @@ class MobileVLAModel(nn.Module):
         """Every part trainable (GRPO with `trainable="all"`): the freeze flags of the towers and the LLM cleared."""
         self._frozen = dict.fromkeys(self._frozen, False)
         self.requires_grad_(True)
-
-    # ------------------------------------------------------------------------------------ save / load
-    def save_pretrained(self, directory: str | Path) -> None:
-        """Write `mobilevla_model.json` (config + the applied LoRA settings or null) and `model.safetensors`."""
-        from peft import PeftModel
-        from safetensors.torch import save_model
-
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        lora = None
-        if isinstance(self.llm, PeftModel):
-            pc = self.llm.peft_config["default"]
-            lora = {"enabled": True, "r": pc.r, "alpha": pc.lora_alpha, "dropout": pc.lora_dropout,
-                    "target_modules": sorted(pc.target_modules)}
-        meta = {"config": self.config.to_dict(), "lora_applied": lora}
-        (directory / CONFIG_NAME).write_text(json.dumps(meta, indent=2))
-        save_model(self, str(directory / WEIGHTS_NAME))
-
-    @classmethod
-    def from_pretrained(cls, directory: str | Path) -> MobileVLAModel:
-        """Inverse of `save_pretrained` (offline; strict key match)."""
-        from safetensors.torch import load_model
-
-        from .lora import apply_lora
-
-        directory = Path(directory)
-        for name in (CONFIG_NAME, WEIGHTS_NAME):
-            if not (directory / name).is_file():
-                raise FileNotFoundError(f"{directory}: missing {name} (written by MobileVLAModel.save_pretrained)")
-        meta = json.loads((directory / CONFIG_NAME).read_text())
-        model = cls(MobileVLAModelConfig.from_dict(meta["config"]))
-        if meta.get("lora_applied"):
-            apply_lora(model, meta["lora_applied"])
-        load_model(model, str(directory / WEIGHTS_NAME), strict=True)
-        return model
 
     # --------------------------------------------------------------------------------------- encoding
     def _run(self, name: str, module: nn.Module, values: torch.Tensor) -> torch.Tensor:
@@ -387,43 +352,6 @@ class MobileVLAModel(nn.Module):
                 out = self.llm(inputs_embeds=embeds, attention_mask=mask if padded else None, position_ids=positions,
                                use_cache=False, logits_to_keep=1)
         return torch.cat([ids, torch.stack(new_tokens, dim=1)], dim=1)
-
-    def completion_logprobs(
-        self,
-        input_ids: torch.Tensor,
-        attention_mask: torch.Tensor,
-        completion_ids: torch.Tensor,
-        completion_mask: torch.Tensor,
-        pixel_values: torch.Tensor | None = None,
-        depth_values: torch.Tensor | None = None,
-        point_values: torch.Tensor | None = None,
-        temperature: float = 1.0,
-    ) -> torch.Tensor:
-        """Per-token log-probabilities of completions given their prompts -> (B * n, Lc) float32.
-
-        Prompt inputs (B, L) are left-padded; `completion_ids (B * n, Lc)` right-padded with
-        `completion_mask (B * n, Lc)` (1 = real token). With n > 1 each prompt is used for its n consecutive
-        completions (the `generate(num_return_sequences=n)` order). Logits are divided by `temperature`
-        (as GRPO does for the sampling policy); masked positions are 0. Differentiable (no no_grad).
-        """
-        b, lc = input_ids.shape[0], completion_ids.shape[1]
-        if completion_ids.shape[0] % b or completion_mask.shape != completion_ids.shape:
-            raise ValueError(
-                f"completion_ids {tuple(completion_ids.shape)} must be (B * n, Lc) for B={b} prompts, "
-                f"with completion_mask of the same shape (got {tuple(completion_mask.shape)})"
-            )
-        n = completion_ids.shape[0] // b
-        prompt = self.embed_inputs(input_ids, pixel_values, depth_values, point_values).repeat_interleave(n, dim=0)
-        completion_mask = completion_mask.to(attention_mask.dtype)
-        tokens = completion_ids.masked_fill(completion_mask == 0, self.config.pad_token_id)
-        embeds = torch.cat([prompt, self.llm.get_input_embeddings()(tokens)], dim=1)
-        mask = torch.cat([attention_mask.repeat_interleave(n, dim=0), completion_mask], dim=1)
-        logits = self.llm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions_from_mask(mask),
-                          use_cache=False, logits_to_keep=lc + 1).logits[:, :-1]
-        logits = logits.float() / temperature
-        # log_softmax at the chosen ids only: gather - logsumexp (no (B, Lc, V) log-prob tensor kept)
-        logprobs = logits.gather(-1, tokens.unsqueeze(-1)).squeeze(-1) - torch.logsumexp(logits, dim=-1)
-        return logprobs * completion_mask
 
     # ------------------------------------------------------------------------------------------ LoRA
     @contextmanager

@@ -28,7 +28,7 @@ from lerobot_mobilevla.data.frame_column import FrameColumn, frames_to_episode_e
 from lerobot_mobilevla.distributed import data_parallel_denominator, world_size
 from lerobot_mobilevla.model.config import MobileVLAModelConfig
 from lerobot_mobilevla.model.lora import apply_lora
-from lerobot_mobilevla.model.tokenizer import decode_completions, fit_target_ids
+from lerobot_mobilevla.model.tokenizer import decode_completions, encode_prompts, encode_texts, fit_target_ids
 from lerobot_mobilevla.model.vla import MobileVLAModel
 
 from . import prompt_recipes
@@ -290,8 +290,10 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         return prompt_recipes.prompt_text(self.config.prompt_recipe, self.tokenizer, task, counts, self.config.num_frames,
                                           self.use_depth, self.use_points, self.config.actions)
 
-    def _encode(self, texts: list[str]) -> list[list[int]]:
-        return [self.tokenizer(t, add_special_tokens=False)["input_ids"] for t in texts]
+    def prompt_inputs(self, tasks: list[str], device: torch.device | str | None = None) -> tuple[Tensor, Tensor]:
+        """The prompts of `tasks` as model inputs: `(input_ids, attention_mask)` (B, P), left-padded
+        (`tokenizer.encode_prompts`); what training, `generate_completions` and GRPO feed the model."""
+        return encode_prompts(self.tokenizer, [self.prompt_text(t) for t in tasks], device)
 
     def targets_for(self, batch: dict[str, Any], tasks: list[str]) -> list[str]:
         """CoT target per sample: the recipe-rendered language rows, else the canonical answer of `action`."""
@@ -309,16 +311,6 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             targets.append(text)
         return targets
 
-    def _pad_left(self, sequences: list[list[int]], device: torch.device) -> tuple[Tensor, Tensor]:
-        length = max(len(s) for s in sequences)
-        pad = self.tokenizer.pad_token_id
-        ids = torch.full((len(sequences), length), pad, dtype=torch.long)
-        mask = torch.zeros((len(sequences), length), dtype=torch.long)
-        for i, s in enumerate(sequences):
-            ids[i, length - len(s):] = torch.tensor(s)
-            mask[i, length - len(s):] = 1
-        return ids.to(device), mask.to(device)
-
     # -------------------------------------------------------------------------------------- training
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
         """Masked next-token CE on the target completion (its stop frames and the stop window's weighted
@@ -328,24 +320,23 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         inputs = self.model_inputs(batch)
         b = inputs["pixel_values"].shape[0]
         tasks = self._tasks(batch, b)
-        prompts = self._encode([self.prompt_text(t) for t in tasks])
+        device = inputs["pixel_values"].device
+        prompt_ids, prompt_mask = self.prompt_inputs(tasks)
         target_texts = self.targets_for(batch, tasks)
-        targets = self._encode(target_texts)
-        eos = self.tokenizer.eos_token_id
         budget = self.config.max_target_tokens - 1
-        rows = [(p, fit_target_ids(t, budget, self.think_close_id) + [eos]) for p, t in zip(prompts, targets, strict=True)]
+        targets = [fit_target_ids(t, budget, self.think_close_id) + [self.tokenizer.eos_token_id]
+                   for t in encode_texts(self.tokenizer, target_texts)]
         # Prompts left-padded to end at one column P, targets right-padded after it: the LM head then runs on
         # the target positions only (`logits_to_keep`), not on the ~2K prompt tokens of the paper preset.
-        prompt_len, target_len = max(len(p) for p, _ in rows), max(len(t) for _, t in rows)
-        length = prompt_len + target_len
-        device = inputs["pixel_values"].device
-        ids = torch.full((b, length), self.tokenizer.pad_token_id, dtype=torch.long)
+        prompt_len, target_len = prompt_ids.shape[1], max(len(t) for t in targets)
+        target_ids = torch.full((b, target_len), self.tokenizer.pad_token_id, dtype=torch.long)
+        target_mask = torch.zeros((b, target_len), dtype=torch.long)
         labels = torch.full((b, target_len + 1), IGNORE_INDEX, dtype=torch.long)  # positions P-1 .. L-1
-        mask = torch.zeros((b, length), dtype=torch.long)
-        for i, (p, t) in enumerate(rows):  # the prompt is masked out of the loss
-            ids[i, prompt_len - len(p) : prompt_len + len(t)] = torch.tensor(p + t)
+        for i, t in enumerate(targets):  # the prompt is masked out of the loss
+            target_ids[i, : len(t)] = torch.tensor(t)
+            target_mask[i, : len(t)] = 1
             labels[i, 1 : 1 + len(t)] = torch.tensor(t)
-            mask[i, prompt_len - len(p) : prompt_len + len(t)] = 1
+        ids, mask = torch.cat([prompt_ids, target_ids], dim=1), torch.cat([prompt_mask, target_mask], dim=1)
         out = self.model(input_ids=ids.to(device), attention_mask=mask.to(device), logits_to_keep=target_len + 1,
                          output_hidden_states=self.goal_head is not None, **inputs)
         is_stop = torch.tensor([self._is_stop(t) for t in target_texts], dtype=torch.bool)
@@ -421,7 +412,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         """Generate one completion text per sample (decoding settings from the config, or `overrides`)."""
         inputs = self.model_inputs(batch)
         tasks = self._tasks(batch, inputs["pixel_values"].shape[0])
-        ids, mask = self._pad_left(self._encode([self.prompt_text(t) for t in tasks]), inputs["pixel_values"].device)
+        ids, mask = self.prompt_inputs(tasks, inputs["pixel_values"].device)
         settings = {"max_new_tokens": self.config.max_new_tokens, "do_sample": self.config.do_sample,
                     "temperature": self.config.temperature, "top_p": self.config.top_p, "use_cache": self.config.use_cache}
         settings.update(overrides)

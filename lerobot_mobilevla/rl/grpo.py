@@ -52,7 +52,7 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from lerobot_mobilevla.model.tokenizer import decode_completions
+from lerobot_mobilevla.model.tokenizer import decode_completions, encode_prompts
 
 from .distributed import SingleProcess
 
@@ -205,13 +205,12 @@ class InterleavedSource:
                 yield next(iterator)
 
 
-def text_prompt_batcher(
-    tokenizer: Any, prompt_key: str = "prompt", add_special_tokens: bool = False
-) -> Callable[[list[dict]], PromptBatch]:
+def text_prompt_batcher(tokenizer: Any, prompt_key: str = "prompt") -> Callable[[list[dict]], PromptBatch]:
     """`to_batch` for text-only rows `{"prompt": str, <column>: value, ...}`: left-padded token ids.
 
-    Prompts are complete texts (chat template already applied, hence no special tokens added by default,
-    as TRL does). Every other key of the rows becomes a reward column.
+    Prompts are complete texts (chat template already applied), tokenised as the policy's
+    (`tokenizer.encode_prompts`: no special tokens added, as TRL does). Every other key of the rows becomes
+    a reward column.
     """
 
     def to_batch(rows: list[dict]) -> PromptBatch:
@@ -219,12 +218,9 @@ def text_prompt_batcher(
             if not isinstance(row.get(prompt_key), str):
                 raise ValueError(f"text_prompt_batcher: row {row!r} has no string {prompt_key!r} field")
         prompts = [row[prompt_key] for row in rows]
-        encoded = tokenizer(
-            prompts, padding=True, padding_side="left", return_tensors="pt", add_special_tokens=add_special_tokens
-        )
+        input_ids, attention_mask = encode_prompts(tokenizer, prompts)
         columns = {key: [row.get(key) for row in rows] for key in rows[0] if key != prompt_key}
-        inputs = {"input_ids": encoded["input_ids"], "attention_mask": encoded["attention_mask"]}
-        return PromptBatch(inputs, prompts, columns)
+        return PromptBatch({"input_ids": input_ids, "attention_mask": attention_mask}, prompts, columns)
 
     return to_batch
 

@@ -129,8 +129,8 @@ def load_for_grpo(
 def observation_prompt_batch(policy: Any, batch: dict[str, Any], reward_columns: dict[str, list]) -> PromptBatch:
     """A preprocessed batch (`task` list + observation tensors, leading dim B) -> `PromptBatch`.
 
-    Prompts are the policy's chat prompts (`prompt_text`), tokenised without extra special tokens and
-    LEFT-padded, as `policy.generate_completions` does.
+    Prompts are the policy's own prompt inputs (`policy.prompt_inputs`: chat prompts, left-padded), the ones
+    `policy.generate_completions` and SFT feed the model.
     """
     tasks = batch.get("task")
     if isinstance(tasks, str):
@@ -140,9 +140,8 @@ def observation_prompt_batch(policy: Any, batch: dict[str, Any], reward_columns:
     if not isinstance(tasks, list) or len(tasks) != n or not all(isinstance(t, str) and t.strip() for t in tasks):
         raise ValueError(f"batch['task']: expected {n} non-empty instruction strings, got {tasks!r}")
     prompts = [policy.prompt_text(task) for task in tasks]
-    encoded = policy.tokenizer(prompts, padding=True, padding_side="left", add_special_tokens=False, return_tensors="pt")
-    device = inputs["pixel_values"].device
-    inputs = {"input_ids": encoded["input_ids"].to(device), "attention_mask": encoded["attention_mask"].to(device), **inputs}
+    input_ids, attention_mask = policy.prompt_inputs(tasks, inputs["pixel_values"].device)
+    inputs = {"input_ids": input_ids, "attention_mask": attention_mask, **inputs}
     for name, values in reward_columns.items():
         if len(values) != n:
             raise ValueError(f"reward column {name!r} has {len(values)} values for {n} prompts")

@@ -24,6 +24,7 @@ def prompt_text(tokenizer, cfg, instruction: str) -> str:
 
 def encode_prompts(tokenizer, cfg, instructions: list[str]) -> dict[str, torch.Tensor]:
     """Left-padded `input_ids`/`attention_mask` for chat prompts (placeholders included)."""
-    texts = [prompt_text(tokenizer, cfg, s) for s in instructions]
-    enc = tokenizer(texts, return_tensors="pt", padding=True, add_special_tokens=False)
-    return {"input_ids": enc.input_ids, "attention_mask": enc.attention_mask}
+    from lerobot_mobilevla.model.tokenizer import encode_prompts as encode
+
+    input_ids, attention_mask = encode(tokenizer, [prompt_text(tokenizer, cfg, s) for s in instructions])
+    return {"input_ids": input_ids, "attention_mask": attention_mask}

@@ -38,7 +38,7 @@ def test_imagenet_weights_classify_a_real_photo():
     assert top.values[0] > 0.2  # a confident guess, not the near-uniform output of wrong weights
 
 
-def test_tower_in_the_model_trains_its_last_blocks_and_round_trips(tmp_path):
+def test_tower_in_the_model_trains_its_last_blocks():
     cfg = effnet_config(trainable_blocks=2)
     model = MobileVLAModel(cfg).train()
     tower = model.vision_tower
@@ -51,11 +51,6 @@ def test_tower_in_the_model_trains_its_last_blocks_and_round_trips(tmp_path):
     with_grad = {n.split(".")[2] for n, p in tower.named_parameters() if p.grad is not None and n.startswith("model._blocks")}
     assert with_grad == {"14", "15"}
     assert tower.model._conv_head.weight.grad is not None and tower.model._conv_stem.weight.grad is None
-    model.save_pretrained(tmp_path)
-    again = MobileVLAModel.from_pretrained(tmp_path)
-    with torch.no_grad():
-        torch.testing.assert_close(again.encode_modality("image", batch["pixel_values"]),
-                                   model.eval().encode_modality("image", batch["pixel_values"]))
 
 
 def test_frozen_tower_gets_no_gradient_and_keeps_imagenet_weights():

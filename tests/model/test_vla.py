@@ -1,4 +1,4 @@
-"""MobileVLAModel: placeholders, loss masking, generation, log-probs, LoRA, save/load."""
+"""MobileVLAModel: placeholders, loss masking, generation, GRPO's log-probs on it, LoRA (checkpoints: tests/policy)."""
 
 from __future__ import annotations
 
@@ -139,7 +139,11 @@ def test_generate_stops_at_eos_and_pads(model, tokenizer, cfg):
     assert (out[0, prompt_len + 1 :] == cfg.pad_token_id).all()
 
 
-def test_completion_logprobs_match_manual_gather(model, tokenizer, cfg):
+def test_grpo_token_logps_on_the_model_match_a_manual_gather_per_row(model, tokenizer, cfg):
+    """GRPO's log-probs (`grpo.token_logps`, the one home) on this model: B*n rows of prompt + completion, the
+    LM head on the last C + 1 positions only, equal to each row's own forward pass, log-softmax and gather."""
+    from lerobot_mobilevla.rl.grpo import token_logps
+
     inputs = _inputs(tokenizer, cfg)
     n = 2
     gen = model.generate(**inputs, max_new_tokens=6, do_sample=True, num_return_sequences=n,
@@ -148,8 +152,9 @@ def test_completion_logprobs_match_manual_gather(model, tokenizer, cfg):
     completion = gen[:, prompt_len:]
     mask = torch.ones_like(completion)
     mask[1, 4:] = 0  # a shorter completion, right-padded
-    logprobs = model.completion_logprobs(inputs["input_ids"], inputs["attention_mask"], completion, mask,
-                                         **modality_inputs(cfg, 2), temperature=0.7)
+    extras = {k: v.repeat_interleave(n, dim=0) for k, v in modality_inputs(cfg, 2).items()}
+    attention = torch.cat([inputs["attention_mask"].repeat_interleave(n, dim=0), mask], dim=1)
+    logprobs = token_logps(model, gen, attention, extras, completion.shape[1], 0.7, logits_to_keep=True)
     assert logprobs.shape == completion.shape
     for row in range(completion.shape[0]):
         p = row // n
@@ -161,7 +166,6 @@ def test_completion_logprobs_match_manual_gather(model, tokenizer, cfg):
         manual = torch.log_softmax(logits[prompt_len - 1 : prompt_len - 1 + length] / 0.7, dim=-1)
         manual = manual.gather(-1, completion[row, :length, None]).squeeze(-1)
         torch.testing.assert_close(logprobs[row, :length], manual, atol=1e-4, rtol=1e-4)
-        assert (logprobs[row, length:] == 0).all()
 
 
 def test_lora_trains_only_adapters_in_the_llm(model):
@@ -192,19 +196,6 @@ def test_disable_adapter_gives_base_logits(model, tokenizer, cfg):
     with model.disable_adapter():
         torch.testing.assert_close(model(**inputs).logits, base)
     torch.testing.assert_close(model(**inputs).logits, adapted)
-
-
-def test_save_load_round_trip(model, tokenizer, cfg, tmp_path):
-    apply_lora(model, LoraSettings())
-    _perturb_lora(model)
-    inputs = _inputs(tokenizer, cfg)
-    model.save_pretrained(tmp_path)
-    assert (tmp_path / "model.safetensors").is_file()
-    reloaded = MobileVLAModel.from_pretrained(tmp_path)
-    torch.testing.assert_close(reloaded(**inputs).logits, model(**inputs).logits)
-    (tmp_path / "model.safetensors").unlink()
-    with pytest.raises(FileNotFoundError, match="missing model.safetensors"):
-        MobileVLAModel.from_pretrained(tmp_path)
 
 
 def test_positions_from_mask():

@@ -228,3 +228,33 @@ def test_config_refuses_wrong_features():
     cfg = make_config(depth_key="observation.images.rgb")
     with pytest.raises(ValueError, match=r"must be a depth map of shape \(1, H, W\)"):
         cfg.validate_features()
+
+
+def _perturbed(policy: MobileVLAR1Policy, seed: int = 1) -> MobileVLAR1Policy:
+    """Every trainable weight moved off its init (LoRA's B starts at zero), so a lost tensor shows in the output."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in policy.parameters():
+            if p.requires_grad:
+                p.add_(torch.randn(p.shape, generator=g) * 0.1)
+    return policy.eval()
+
+
+@pytest.mark.parametrize("overrides", [
+    {"use_lora": True},  # peft's LoRA and trainable vocabulary rows in the LLM
+    {"model_overrides": {"vision_tower_type": "efficientnet_lite0", "efficientnet": {"trainable_blocks": 2}},
+     "freeze_vision_tower": False},  # the pretrained RGB tower with its last blocks trained
+], ids=["lora", "efficientnet"])
+def test_lerobot_save_and_from_pretrained_give_the_same_network(tmp_path, overrides):
+    """The one checkpoint format: LeRobot's `save_pretrained` / `from_pretrained` rebuild the network (config,
+    adapter, tower) and its weights; the reloaded policy's logits equal the saved one's."""
+    torch.manual_seed(0)
+    policy = _perturbed(MobileVLAR1Policy(make_config(**overrides)))
+    policy.save_pretrained(tmp_path)
+    again = MobileVLAR1Policy.from_pretrained(tmp_path).eval()
+    batch = make_mobilevla_r1_pre_post_processors(policy.config)[0](observation(batch=1))  # depth -> points
+    inputs = policy.model_inputs(batch)
+    ids, mask = policy.prompt_inputs(batch["task"])
+    with torch.no_grad():
+        torch.testing.assert_close(again.model(input_ids=ids, attention_mask=mask, **inputs).logits,
+                                   policy.model(input_ids=ids, attention_mask=mask, **inputs).logits)
