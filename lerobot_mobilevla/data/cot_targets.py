@@ -3,8 +3,8 @@
 LeRobot 0.6.1's `lerobot-train` collates batches with `lerobot_collate_fn`, which keeps rendered
 `messages` but drops the raw `language_persistent` / `language_events` columns, and its train script
 renders no recipe. So the policy looks the rows up itself, by the frame's global `index` (which does
-reach the policy), and renders them with LeRobot's own `render_sample` and a recipe YAML from
-`policy_configs/recipes/`.
+reach the policy), and renders them with LeRobot's own `render_sample` and a recipe YAML shipped in the
+package (`lerobot_mobilevla/recipes/`, package data) or given as a path.
 """
 
 from __future__ import annotations
@@ -21,14 +21,15 @@ import lerobot_mobilevla.data.language  # noqa: F401  (registers the cot_* style
 
 
 def recipe_path(name_or_path: str) -> Path:
-    """A recipe YAML: a path, or the name of one in `policy_configs/recipes/` (without `.yaml`)."""
+    """A recipe YAML: a path, or the name of one shipped in `lerobot_mobilevla/recipes/` (without `.yaml`)."""
     candidate = Path(name_or_path)
     if candidate.suffix in (".yaml", ".yml") and candidate.exists():
         return candidate
-    packaged = importlib.resources.files("lerobot_mobilevla.policy_configs") / "recipes" / f"{name_or_path}.yaml"
+    shipped = importlib.resources.files("lerobot_mobilevla") / "recipes"
+    packaged = shipped / f"{name_or_path}.yaml"
     if packaged.is_file():
         return Path(str(packaged))
-    available = sorted(p.name.removesuffix(".yaml") for p in (importlib.resources.files("lerobot_mobilevla.policy_configs") / "recipes").iterdir() if p.name.endswith(".yaml"))
+    available = sorted(p.name.removesuffix(".yaml") for p in shipped.iterdir() if p.name.endswith(".yaml"))
     raise FileNotFoundError(f"--policy.recipe={name_or_path!r}: no such YAML file and no packaged recipe of that name; packaged: {available}")
 
 
