@@ -17,7 +17,8 @@ import torch
 from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.processor import ObservationProcessorStep, PolicyProcessorPipeline, ProcessorStepRegistry
-from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE, OBS_STR
+
+from lerobot_mobilevla.keys import ACTION, ENV_DEPTH, OBS_DEPTH, OBS_POINTS, OBS_RGB, OBS_STATE
 
 from .quard import QUARD_TASKS, check_task
 from .world import STATE_NAMES
@@ -40,12 +41,11 @@ class MobileVLADepthProcessorStep(ObservationProcessorStep):
 
     def observation(self, observation):
         obs = dict(observation)
-        key = f"{OBS_STR}.depth"
-        if key in obs:
-            depth = torch.as_tensor(obs.pop(key), dtype=torch.float32)
+        if ENV_DEPTH in obs:
+            depth = torch.as_tensor(obs.pop(ENV_DEPTH), dtype=torch.float32)
             if depth.ndim == 3:
                 depth = depth.unsqueeze(0)
-            obs[f"{OBS_IMAGES}.depth"] = depth.permute(0, 3, 1, 2).contiguous() * DEPTH_UNITS[self.unit]
+            obs[OBS_DEPTH] = depth.permute(0, 3, 1, 2).contiguous() * DEPTH_UNITS[self.unit]
         return obs
 
     def transform_features(
@@ -85,13 +85,13 @@ class _MobileVLAEnvBase(EnvConfig):
         self.features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,))}
         self.features["pixels/rgb"] = PolicyFeature(type=FeatureType.VISUAL, shape=(s, s, 3))
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(len(STATE_NAMES),))
-        self.features_map = {ACTION: ACTION, "pixels/rgb": f"{OBS_IMAGES}.rgb", "agent_pos": OBS_STATE}
+        self.features_map = {ACTION: ACTION, "pixels/rgb": OBS_RGB, "agent_pos": OBS_STATE}
         if self.use_depth:
             self.features["depth"] = PolicyFeature(type=FeatureType.VISUAL, shape=(s, s, 1))
-            self.features_map["depth"] = f"{OBS_IMAGES}.depth"
+            self.features_map["depth"] = OBS_DEPTH
         if self.use_points:
             self.features["points"] = PolicyFeature(type=FeatureType.STATE, shape=(self.num_points, 3))
-            self.features_map["points"] = f"{OBS_STR}.points"
+            self.features_map["points"] = OBS_POINTS
 
     suite: ClassVar[str] = "quard"
     registered_gym_id: ClassVar[str] = QUARD_GYM_ID

@@ -27,6 +27,7 @@ from tqdm import tqdm
 from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.cot import verify_completion
 from lerobot_mobilevla.data.video import ONE_FILE_PER_EPISODE_MB
+from lerobot_mobilevla.keys import ACTION, EXPERT_GOAL, OBS_DEPTH, OBS_POINTS, OBS_RGB, OBS_STATE
 from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES
 
 from .cot_text import CoTRecorder
@@ -35,7 +36,7 @@ from .quard import QUARD_TASKS
 from .rollout import StepRecord, expert_rollout
 from .world import STATE_NAMES
 ALL_TASKS = (*QUARD_TASKS, "vln")
-GOAL_KEY = "expert.goal"
+GOAL_KEY = EXPERT_GOAL
 GOAL_NAMES = ["goal_distance_m", "goal_bearing_rad"]
 GENERATOR_META = "meta/mobilevla_generator.json"
 COT_DIR = "meta/mobilevla_cot"
@@ -57,20 +58,20 @@ def dataset_features(env: MobileVLAEnv, use_depth: bool = True, use_points: bool
     intr = {f"camera.{k}": float(v) for k, v in env.intrinsics.items() if k in ("fx", "fy", "cx", "cy")}
     hw = [cam.height, cam.width]
     features = {
-        "observation.images.rgb": {"dtype": "video", "shape": (*hw, 3), "names": ["height", "width", "channels"], "info": dict(intr)},
-        "observation.images.depth": {
+        OBS_RGB: {"dtype": "video", "shape": (*hw, 3), "names": ["height", "width", "channels"], "info": dict(intr)},
+        OBS_DEPTH: {
             "dtype": "video", "shape": (*hw, 1), "names": ["height", "width", "channels"],
             "info": {"is_depth_map": True, **intr},
         },
-        "observation.points": {"dtype": "float32", "shape": (env.config.num_points, 3), "names": None},
-        "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
-        "action": {"dtype": "float32", "shape": (4,), "names": list(ACTION_NAMES)},
+        OBS_POINTS: {"dtype": "float32", "shape": (env.config.num_points, 3), "names": None},
+        OBS_STATE: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
+        ACTION: {"dtype": "float32", "shape": (4,), "names": list(ACTION_NAMES)},
         GOAL_KEY: {"dtype": "float32", "shape": (len(GOAL_NAMES),), "names": GOAL_NAMES},
     }
     if not use_depth:
-        del features["observation.images.depth"]
+        del features[OBS_DEPTH]
     if not use_points:
-        del features["observation.points"]
+        del features[OBS_POINTS]
     return features
 
 
@@ -83,11 +84,11 @@ def expert_frame(rec: StepRecord, task: str) -> dict:
     """One dataset frame of an expert step (all of `dataset_features`' keys; drop the unused ones)."""
     obs = rec.observation
     return {
-        "observation.images.rgb": obs["pixels"]["rgb"],
-        "observation.images.depth": obs["depth"],
-        "observation.points": obs["points"],
-        "observation.state": obs["agent_pos"],
-        "action": rec.action,
+        OBS_RGB: obs["pixels"]["rgb"],
+        OBS_DEPTH: obs["depth"],
+        OBS_POINTS: obs["points"],
+        OBS_STATE: obs["agent_pos"],
+        ACTION: rec.action,
         GOAL_KEY: np.array([rec.facts["goal_distance"], math.radians(rec.facts["goal_bearing_deg"])], dtype=np.float32),
         "task": task,
     }

@@ -17,6 +17,7 @@ from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTr
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits
+from lerobot_mobilevla.keys import ACTION, EXPERT_GOAL, OBS_POINTS
 from lerobot_mobilevla.model.config import DEPTH_ANYTHING_V2_SMALL, NAVILA_REPO
 
 PRESETS = ("tiny", "paper")
@@ -93,7 +94,7 @@ class MobileVLAR1Config(PreTrainedConfig):
     # 1 channel = depth, LeRobot's depth convention).
     rgb_key: str | None = None
     depth_key: str | None = None
-    points_key: str = "observation.points"
+    points_key: str = OBS_POINTS
     # Unit of the depth map as it reaches the policy: LeRobot decodes depth videos in "mm" by default
     # (`--dataset.depth_output_unit`); "m" for metres. Non-finite depth is treated as "no return" (0).
     depth_unit: str = "mm"
@@ -114,7 +115,7 @@ class MobileVLAR1Config(PreTrainedConfig):
     max_vy: float = VelocityLimits.vy
     max_wz: float = VelocityLimits.wz
     # Recipe rendering the dataset's CoT language rows into the training target: a name of
-    # policy_configs/recipes/<name>.yaml or a path. Frames without CoT rows train on the canonical
+    # lerobot_mobilevla/recipes/<name>.yaml (shipped in the package) or a path. Frames without CoT rows train on the canonical
     # answer built from their `action` with an empty think.
     recipe: str = "mobilevla_cot"
     max_target_tokens: int = 160
@@ -122,7 +123,7 @@ class MobileVLAR1Config(PreTrainedConfig):
     # regresses the expert's goal distance and bearing (`goal_key`, [m, rad], written by our MuJoCo
     # generator); the loss is CE + goal_loss_weight * MSE. 0 = off (no head; any dataset trains).
     goal_loss_weight: float = 0.0
-    goal_key: str = "expert.goal"
+    goal_key: str = EXPERT_GOAL
     # Which LLM state the head reads (transformers' hidden_states index: -1 = the last layer's output, -2 =
     # the one before). A state below the top is what the later (reasoning) tokens attend to.
     goal_head_layer: int = -1
@@ -352,8 +353,8 @@ class MobileVLAR1Config(PreTrainedConfig):
             if len(shape) != 2 or shape[1] != 3:
                 raise ValueError(f"'{self.points_key}' must have shape (N, 3) (metres, robot frame), got {shape}")
         if not self.output_features:
-            self.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
-        action = self.output_features.get("action")
+            self.output_features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
+        action = self.output_features.get(ACTION)
         if action is None or tuple(action.shape) != (ACTION_DIM,):
             raise ValueError(
                 "mobilevla_r1 outputs 'action' = [vx (m/s), vy (m/s), wz (rad/s), action_id] of shape (4,); "

@@ -26,6 +26,7 @@ from lerobot_mobilevla.data.cot_targets import CoTTargets
 from lerobot_mobilevla.data.episode_frames import EpisodeFrames
 from lerobot_mobilevla.data.frame_column import FrameColumn, frames_to_episode_end
 from lerobot_mobilevla.distributed import data_parallel_denominator, world_size
+from lerobot_mobilevla.keys import ACTION
 from lerobot_mobilevla.model.config import MobileVLAModelConfig
 from lerobot_mobilevla.model.lora import apply_lora
 from lerobot_mobilevla.model.tokenizer import decode_completions, encode_prompts, encode_texts, fit_target_ids
@@ -297,7 +298,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
 
     def targets_for(self, batch: dict[str, Any], tasks: list[str]) -> list[str]:
         """CoT target per sample: the recipe-rendered language rows, else the canonical answer of `action`."""
-        actions = batch.get("action")
+        actions = batch.get(ACTION)
         if not isinstance(actions, Tensor) or actions.dim() != 2 or actions.shape[1] != 4:
             raise ValueError(f"batch['action']: expected (B, 4) [vx, vy, wz, action_id], got {None if actions is None else tuple(actions.shape)}")
         indices = batch.get("index")

@@ -28,6 +28,7 @@ from lerobot.processor import (
 )
 
 from lerobot_mobilevla.pointcloud import depth_to_points, intrinsics_from_fov
+from lerobot_mobilevla.keys import OBS_POINTS
 
 from .configuration_mobilevla_r1 import MobileVLAR1Config
 
@@ -48,7 +49,7 @@ class MobileVLADepthToPointsStep(ProcessorStep):
     """
 
     depth_key: str | None = None
-    points_key: str = "observation.points"
+    points_key: str = OBS_POINTS
     depth_unit: str = "mm"
     max_depth_m: float = 10.0
     num_points: int = 256

@@ -30,6 +30,7 @@ from typing import Any
 import torch
 
 from lerobot_mobilevla import cot
+from lerobot_mobilevla.keys import ACTION
 from lerobot_mobilevla.model.lora import apply_lora
 
 from .grpo import PromptBatch, RewardFunc, freeze_all_but_adapters
@@ -161,7 +162,7 @@ def frames_to_prompt_batch(policy: Any, preprocessor: Callable) -> Callable[[lis
     def to_batch(frames: list[dict]) -> PromptBatch:
         truth = []
         for frame in frames:
-            vector = frame.get("action")
+            vector = frame.get(ACTION)
             if not isinstance(vector, torch.Tensor) or tuple(vector.shape) != (4,):
                 got = tuple(vector.shape) if isinstance(vector, torch.Tensor) else repr(vector)
                 raise ValueError(f"dataset frame {frame.get('index')}: 'action' must be (4,) [vx, vy, wz, action_id], got {got}")
