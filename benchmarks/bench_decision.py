@@ -23,10 +23,12 @@ from lerobot_mobilevla.cli import docstring_parser
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS, build_user_prompt, format_completion
 from lerobot_mobilevla.model import MobileVLAModel, load_tiny_tokenizer, tiny
 
+FRAMES = 4  # RGB frames per prompt (a policy's num_frames)
+
 
 def make_inputs(cfg, tokenizer, seed: int = 0) -> dict[str, torch.Tensor]:
     """One prompt (placeholders + the CoT contract's user prompt) with random modality tensors, batch 1."""
-    counts = cfg.placeholder_counts()
+    counts = cfg.placeholder_counts(FRAMES)
     content = ("<image>" * counts["image"] + "<depth>" * counts["depth"] + "<points>" * counts["points"] + "\n"
                + build_user_prompt("go to the red cube and avoid the obstacle", DEFAULT_ACTIONS))
     text = tokenizer.apply_chat_template([{"role": "user", "content": content}], tokenize=False, add_generation_prompt=True)
@@ -35,7 +37,7 @@ def make_inputs(cfg, tokenizer, seed: int = 0) -> dict[str, torch.Tensor]:
     return {
         "input_ids": enc.input_ids,
         "attention_mask": enc.attention_mask,
-        "pixel_values": torch.rand(1, cfg.num_frames, 3, 128, 128, generator=g),
+        "pixel_values": torch.rand(1, FRAMES, 3, 128, 128, generator=g),
         "depth_values": torch.rand(1, 1, 128, 128, generator=g) * 5.0,
         "point_values": torch.randn(1, cfg.num_points, 3, generator=g) * 2.0,
     }

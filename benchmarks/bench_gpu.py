@@ -38,6 +38,8 @@ from lerobot_mobilevla.model import MobileVLAModel
 from lerobot_mobilevla.model.config import paper, tiny
 from lerobot_mobilevla.model.lora import apply_lora
 
+FRAMES = 8  # RGB frames per prompt: NaVILA's 8 (the paper preset's num_frames)
+
 PAPER_LORA = {"enabled": True, "r": 16, "alpha": 32, "dropout": 0.0}  # dropout off: steps repeat
 
 
@@ -70,14 +72,14 @@ def prompt_inputs(model: MobileVLAModel, batch: int, text_tokens: int, device: t
                   seed: int = 0) -> dict[str, torch.Tensor]:
     """A batch of full prompts: every modality's placeholders then `text_tokens` random text ids, random inputs."""
     cfg = model.config
-    counts = cfg.placeholder_counts()
+    counts = cfg.placeholder_counts(FRAMES)
     g = torch.Generator().manual_seed(seed)
     text = torch.randint(1000 if cfg.llm["vocab_size"] > 2000 else 10, cfg.llm["vocab_size"] - 300, (batch, text_tokens), generator=g)
     ids = torch.cat([torch.full((batch, counts["image"]), cfg.image_token_id), torch.full((batch, counts["depth"]), cfg.depth_token_id),
                      torch.full((batch, counts["points"]), cfg.points_token_id), text], dim=1)
     return {
         "input_ids": ids.to(device), "attention_mask": torch.ones_like(ids).to(device),
-        "pixel_values": torch.rand(batch, cfg.num_frames, 3, cfg.image_size, cfg.image_size, generator=g).to(device, dtype),
+        "pixel_values": torch.rand(batch, FRAMES, 3, cfg.image_size, cfg.image_size, generator=g).to(device, dtype),
         "depth_values": (torch.rand(batch, 1, cfg.depth_size, cfg.depth_size, generator=g) * 5.0).to(device, dtype),
         "point_values": (torch.randn(batch, cfg.num_points, 3, generator=g) * 2.0).to(device, dtype),
     }

@@ -20,6 +20,9 @@ NAVILA_REPO = "a8cheng/navila-llama3-8b-8f"
 DEPTH_ANYTHING_V2_SMALL = "depth-anything/Depth-Anything-V2-Small-hf"
 
 VISION_TOWER_TYPES = ("siglip", "efficientnet_lite0")
+# Keys of networks saved before the policy config became their one home (issue 43): `num_frames` (the policy's
+# `num_frames`; this copy was never read) and `lora` (the policy's `use_lora` / `lora_*`).
+LEGACY_KEYS = ("num_frames", "lora")
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 
 
@@ -61,7 +64,8 @@ class EfficientNetTowerConfig:
 
 @dataclass
 class LoraSettings:
-    """LoRA on the LLM (peft). The paper: r=16, alpha=32, attention and MLP projections."""
+    """LoRA on the LLM (peft), what `lora.apply_lora` applies. The paper: r=16, alpha=32, attention and MLP
+    projections. Users set it in the policy config (`use_lora`, `lora_*`, whose defaults are these)."""
 
     enabled: bool = True
     r: int = 16
@@ -77,7 +81,8 @@ class MobileVLAModelConfig:
     vision: `SiglipVisionConfig.to_dict()`; depth: `DepthAnythingConfig.to_dict()` (its `backbone_config`
     is the Dinov2 backbone we use as the depth feature extractor); points: `PointEncoderConfig` fields;
     llm: `LlamaConfig.to_dict()`. `tokens_per_image` is per RGB frame (a perfect square: adaptive 2D
-    pooling of the patch grid); a prompt holds `num_frames * tokens_per_image` `<image>` placeholders,
+    pooling of the patch grid); a prompt of T frames (the policy config's `num_frames`, its one home) holds
+    `T * tokens_per_image` `<image>` placeholders,
     `tokens_per_depth` `<depth>` and `tokens_per_points` `<points>` (see `placeholder_counts`).
     `image_size`/`depth_size`: the side (pixels) inputs are resized to before their tower.
     `vision_select_layer`: None = SigLIP's last (post-LayerNorm) state, i = its `hidden_states[i]`.
@@ -95,7 +100,6 @@ class MobileVLAModelConfig:
     depth: dict[str, Any]
     llm: dict[str, Any]
     points: dict[str, Any] = field(default_factory=lambda: asdict(PointEncoderConfig()))
-    lora: dict[str, Any] = field(default_factory=lambda: asdict(LoraSettings()))
     projector_type: str = "mlp2x_gelu"
     # "siglip": `vision` (a SiglipVisionConfig dict) builds the RGB tower; "efficientnet_lite0": the
     # pretrained EfficientNet-Lite0 tower of `efficientnet` (`EfficientNetTowerConfig` fields; `vision` unused).
@@ -105,7 +109,6 @@ class MobileVLAModelConfig:
     tokens_per_image: int = 16
     tokens_per_depth: int = 16
     tokens_per_points: int = 16
-    num_frames: int = 8
     image_size: int = 64
     depth_size: int = 64
     max_depth_m: float = 10.0
@@ -158,10 +161,9 @@ class MobileVLAModelConfig:
         """Patch tokens of one frame at `image_size`: (image_size // vision patch_size) ** 2."""
         return (self.image_size // int(self.vision["patch_size"])) ** 2
 
-    def placeholder_counts(self, num_frames: int | None = None) -> dict[str, int]:
-        """Placeholder tokens a prompt must hold per modality: {"image": T * tokens_per_image, ...}."""
-        frames = self.num_frames if num_frames is None else num_frames
-        return {"image": frames * self.tokens_per_image, "depth": self.tokens_per_depth, "points": self.tokens_per_points}
+    def placeholder_counts(self, num_frames: int) -> dict[str, int]:
+        """Placeholder tokens a prompt of `num_frames` RGB frames must hold per modality: {"image": T * tokens_per_image, ...}."""
+        return {"image": num_frames * self.tokens_per_image, "depth": self.tokens_per_depth, "points": self.tokens_per_points}
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-normalised dict (tuples become lists, int dict keys strings): equal to its JSON round trip."""
@@ -169,8 +171,10 @@ class MobileVLAModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> MobileVLAModelConfig:
-        """Inverse of `to_dict`; unknown keys raise a ValueError naming them."""
+        """Inverse of `to_dict`; unknown keys raise a ValueError naming them. `LEGACY_KEYS` (settings that moved
+        to the policy config, still in checkpoints saved before) are dropped: they never changed the network."""
         known = {f.name for f in fields(cls)}
+        data = {key: value for key, value in data.items() if key not in LEGACY_KEYS}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"MobileVLAModelConfig: unknown keys {unknown}; expected a subset of {sorted(known)}")
@@ -220,7 +224,7 @@ def merge_network_overrides(network: dict[str, Any], overrides: dict[str, Any]) 
 def tiny() -> MobileVLAModelConfig:
     """About a million parameters; random init; 64x64 RGB (patch 16), 64x64 depth (patch 8), 2-layer towers,
     a 3-layer Llama with hidden 128 over the shipped tiny tokenizer (3 layers: a 64-token decision in
-    ~0.1 s of one CPU core). LoRA off (the LLM trains fully)."""
+    ~0.1 s of one CPU core)."""
     from transformers import DepthAnythingConfig, Dinov2Config, LlamaConfig, SiglipVisionConfig
 
     from .tokenizer import load_tiny_tokenizer
@@ -244,9 +248,7 @@ def tiny() -> MobileVLAModelConfig:
     return MobileVLAModelConfig(
         vision=vision.to_dict(), depth=depth.to_dict(), llm=llm.to_dict(),
         points=asdict(PointEncoderConfig(hidden_size=64, num_layers=2, num_heads=4, patch_size=32)),
-        # LoRA on a random-init LLM barely learns (frozen random embeddings / head): train it fully.
-        lora=asdict(LoraSettings(enabled=False)),
-        tokens_per_image=4, tokens_per_depth=4, tokens_per_points=8, num_frames=4,
+        tokens_per_image=4, tokens_per_depth=4, tokens_per_points=8,
         image_size=64, depth_size=64, num_points=256,
         image_token_id=tok.convert_tokens_to_ids("<image>"), depth_token_id=tok.convert_tokens_to_ids("<depth>"),
         points_token_id=tok.convert_tokens_to_ids("<points>"), pad_token_id=tok.pad_token_id,
@@ -282,7 +284,7 @@ def paper() -> MobileVLAModelConfig:
     return MobileVLAModelConfig(
         vision=vision.to_dict(), depth=depth.to_dict(), llm=llm.to_dict(),
         points=asdict(PointEncoderConfig(hidden_size=256, num_layers=6, num_heads=8, patch_size=128, voxel_size=0.02)),
-        projector_type="mlp_downsample", vision_select_layer=-2, tokens_per_image=196, tokens_per_depth=64, tokens_per_points=64, num_frames=8,
+        projector_type="mlp_downsample", vision_select_layer=-2, tokens_per_image=196, tokens_per_depth=64, tokens_per_points=64,
         image_size=384, depth_size=518, num_points=4096,
         image_token_id=-200, depth_token_id=-201, points_token_id=-202, pad_token_id=128001,
         bos_token_id=128000, eos_token_id=128009,

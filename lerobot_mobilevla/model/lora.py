@@ -10,10 +10,10 @@ if TYPE_CHECKING:
     from .vla import MobileVLAModel
 
 
-def apply_lora(model: MobileVLAModel, settings: dict[str, Any] | LoraSettings | None = None) -> MobileVLAModel:
+def apply_lora(model: MobileVLAModel, settings: dict[str, Any] | LoraSettings) -> MobileVLAModel:
     """Wrap `model.llm` in a peft `PeftModel` with LoRA adapters (in place; returns `model`).
 
-    settings: `LoraSettings` fields (default: `model.config.lora`). Afterwards only the adapters are
+    settings: `LoraSettings` fields (the policy config's `lora_*`). Afterwards only the adapters are
     trainable inside the LLM (its base weights are frozen); the encoders keep the freezing the model
     config asked for, projectors and the point encoder stay trainable unless frozen there.
     `model.disable_adapter()` then gives the base model (the GRPO reference). The vocabulary rows
@@ -23,8 +23,6 @@ def apply_lora(model: MobileVLAModel, settings: dict[str, Any] | LoraSettings | 
     """
     from peft import LoraConfig, PeftModel, get_peft_model
 
-    if settings is None:
-        settings = model.config.lora
     if isinstance(settings, dict):
         settings = LoraSettings(**{**settings, "target_modules": tuple(settings.get("target_modules", LoraSettings.target_modules))})
     if not settings.enabled or isinstance(model.llm, PeftModel):

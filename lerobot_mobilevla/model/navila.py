@@ -93,7 +93,7 @@ def navila_network(base: MobileVLAModelConfig, navila_dir: Path, depth_dir: Path
         llm=llm.to_dict(), vision=vision.to_dict(), depth=depth.to_dict(), projector_type=projector_type,
         vision_select_layer=int(root.get("mm_vision_select_layer", -2)), image_size=vision.image_size,
         tokens_per_image=downsampled_tokens(grid) if projector_type == "mlp_downsample" else base.tokens_per_image,
-        depth_size=depth.backbone_config.image_size, num_frames=int(root.get("num_video_frames", base.num_frames)),
+        depth_size=depth.backbone_config.image_size,
         pretrained={"navila": str(navila_dir), "depth": str(depth_dir)},
     )
     return MobileVLAModelConfig.from_dict(json.loads(json.dumps(data)))

@@ -18,7 +18,7 @@ from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits
 from lerobot_mobilevla.keys import ACTION, EXPERT_GOAL, OBS_POINTS
-from lerobot_mobilevla.model.config import DEPTH_ANYTHING_V2_SMALL, NAVILA_REPO
+from lerobot_mobilevla.model.config import DEPTH_ANYTHING_V2_SMALL, NAVILA_REPO, LoraSettings
 
 PRESETS = ("tiny", "paper")
 DTYPES = ("float32", "bfloat16", "float16")
@@ -47,12 +47,13 @@ class MobileVLAR1Config(PreTrainedConfig):
     # --- Network (paper section 3.1) -------------------------------------------------------------
     # "tiny": offline random init for CPU runs and tests; "paper": NaVILA-8B + Depth Anything V2 (online).
     preset: str = "tiny"
-    # Resolved `MobileVLAModelConfig.to_dict()`; filled from `preset` when empty. Cached so that a
-    # checkpoint rebuilds without the network.
+    # The network is `preset` + `model_overrides`. `model` is what they resolve to (`MobileVLAModelConfig.to_dict()`),
+    # written here by the config so that a checkpoint rebuilds without the network: a record, not a setting.
     model: dict | None = None
     # Part of the network to change from the preset's, merged in when `model` is resolved from `preset`:
-    # e.g. '{"vision": {"hidden_size": 128, "num_hidden_layers": 3}}' (nested dicts merge into the sub-config
-    # of the same name; unknown fields raise). With `model` given (a checkpoint), it must already hold them.
+    # e.g. '{"vision": {"hidden_size": 128, "num_hidden_layers": 3}, "tokens_per_image": 16}' (nested dicts merge
+    # into the sub-config of the same name; unknown fields raise; `tokens_per_image`: RGB tokens per frame, a
+    # perfect square). With `model` given (a checkpoint), it must already hold them.
     model_overrides: dict | None = None
     # Tokenizer: None = the shipped tiny tokenizer (tiny preset) or NaVILA's llm/ one (paper preset); a checkpoint
     # directory's own tokenizer files always win when loading with `from_pretrained`.
@@ -64,8 +65,8 @@ class MobileVLAR1Config(PreTrainedConfig):
     # Control steps (dataset frames) between those frames: num_frames=3, frame_stride=10 at 10 fps shows the
     # model the frames of 2 s ago, 1 s ago and now.
     frame_stride: int = 1
-    # RGB tokens per frame (a perfect square; the patch grid is average-pooled to it): None = the preset's
-    # (tiny: 4 of its 4x4 grid). Applied when the network is resolved from `preset`; a checkpoint keeps its own.
+    # Read from configs saved before issue 43 only (folded into `model_overrides`, saved as null): set
+    # `--policy.model_overrides='{"tokens_per_image": 16}'` instead.
     tokens_per_image: int | None = None
     # Load the pretrained parts (NaVILA + Depth Anything V2) when training from scratch: None = the preset's
     # (paper: yes; tiny: no, random init). The network's sizes then come from those checkpoints' own configs.
@@ -161,13 +162,12 @@ class MobileVLAR1Config(PreTrainedConfig):
 
     # --- Fine-tuning (paper section 4.1: LoRA r=16, alpha=32 on attention and MLP projections) -------
     # None = the preset's choice: tiny trains its random LLM fully, paper uses LoRA.
+    # The one home of LoRA (LeRobot's `--peft` is refused: `MobileVLAR1Policy.wrap_with_peft`).
     use_lora: bool | None = None
-    lora_r: int = 16
-    lora_alpha: int = 32
-    lora_dropout: float = 0.05
-    lora_target_modules: list[str] = field(
-        default_factory=lambda: ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
-    )
+    lora_r: int = LoraSettings.r
+    lora_alpha: int = LoraSettings.alpha
+    lora_dropout: float = LoraSettings.dropout
+    lora_target_modules: list[str] = field(default_factory=lambda: list(LoraSettings.target_modules))
     freeze_vision_tower: bool = True
     freeze_depth_tower: bool = True
 
@@ -219,17 +219,24 @@ class MobileVLAR1Config(PreTrainedConfig):
             raise ValueError(f"--policy.stop_loss_weight={self.stop_loss_weight}: expected > 0 (1 = stop frames weigh as any)")
         if not 0 <= self.stop_loss_window_s < float("inf"):
             raise ValueError(f"--policy.stop_loss_window_s={self.stop_loss_window_s}: expected a finite number of seconds >= 0 (0 = off)")
-        from lerobot_mobilevla.model.config import merge_network_overrides, network_override_differences, paper, tiny
+        from lerobot_mobilevla.model.config import (
+            MobileVLAModelConfig,
+            merge_network_overrides,
+            network_override_differences,
+            paper,
+            tiny,
+        )
 
+        if self.tokens_per_image is not None:  # an old config's field: one home, `model_overrides`
+            self.model_overrides = {**(self.model_overrides or {}), "tokens_per_image": self.tokens_per_image}
+            self.tokens_per_image = None
         overrides = exponent_strings_to_floats(dict(self.model_overrides or {}))
-        if self.tokens_per_image is not None:
-            overrides["tokens_per_image"] = self.tokens_per_image
         if self.model is None:
             self.model = merge_network_overrides({"tiny": tiny, "paper": paper}[self.preset]().to_dict(), overrides)
-        else:
-            self.model = exponent_strings_to_floats(self.model)
+        else:  # a checkpoint's network: the keys that moved to this config (`LEGACY_KEYS`) are dropped
+            self.model = MobileVLAModelConfig.from_dict(exponent_strings_to_floats(self.model)).to_dict()
         for path, wanted, current in network_override_differences(self.model, overrides):
-            flag = "tokens_per_image" if path == "tokens_per_image" else f"model_overrides {path}"
+            flag = f"model_overrides {path}"
             raise ValueError(
                 f"--policy.{flag}={wanted} differs from the network's {path}={current} "
                 "(fixed by the checkpoint or --policy.model)"

@@ -216,6 +216,19 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     # --------------------------------------------------------------------------------------- LeRobot
+    def wrap_with_peft(self, peft_config: Any = None, peft_cli_overrides: dict | None = None) -> PreTrainedPolicy:
+        """LeRobot's `--peft.*` (lerobot-train wraps the whole policy in a PeftModel) is refused: this policy's LoRA
+        has one home, `--policy.use_lora=true` (`--policy.lora_r`, `lora_alpha`, `lora_dropout`,
+        `lora_target_modules`), because its adapter sits on the LLM alone with the vocabulary rows the tokenizer
+        added, its checkpoints save and reload it, and GRPO's reference is that adapter switched off."""
+        asked = {k: v for k, v in (peft_cli_overrides or {}).items() if v is not None}
+        raise ValueError(
+            f"mobilevla_r1 takes LoRA through --policy.use_lora=true --policy.lora_r=... --policy.lora_alpha=... "
+            f"--policy.lora_dropout=... --policy.lora_target_modules=[...] (defaults r={self.config.lora_r}, "
+            f"alpha={self.config.lora_alpha}, on {list(self.config.lora_target_modules)}), not LeRobot's --peft.* "
+            f"(given: {asked or peft_config}); drop the --peft flags"
+        )
+
     def get_optim_params(self) -> list[torch.nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]
 

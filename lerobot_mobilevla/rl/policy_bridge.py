@@ -31,11 +31,12 @@ import torch
 
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.keys import ACTION
+from lerobot_mobilevla.model.config import LoraSettings
 from lerobot_mobilevla.model.lora import apply_lora
 
 from .grpo import PromptBatch, RewardFunc, freeze_all_but_adapters
 
-DEFAULT_LORA = {"r": 16, "alpha": 32, "dropout": 0.05}  # the paper's LoRA (section 4.1)
+DEFAULT_LORA = {"r": LoraSettings.r, "alpha": LoraSettings.alpha, "dropout": LoraSettings.dropout}  # the paper's (section 4.1)
 TRAINABLE = ("adapter", "all")  # what GRPO updates: a new LoRA adapter on the LLM (the paper's), or every weight
 LORA_KEYS = ("r", "alpha", "dropout", "target_modules", "init_seed")
 

@@ -10,7 +10,7 @@ import torch
 from lerobot_mobilevla.model import LoraSettings, MobileVLAModel, MobileVLAModelConfig, apply_lora, paper
 from lerobot_mobilevla.model.vla import positions_from_mask
 
-from model_test_inputs import encode_prompts, modality_inputs
+from model_test_inputs import FRAMES, encode_prompts, modality_inputs
 
 INSTRUCTIONS = ["go to the red cube", "crawl under the bar quickly and then stop next to the sofa"]
 
@@ -39,15 +39,15 @@ def test_config_json_round_trip(cfg):
 
 def test_presets(model, cfg, tokenizer):
     assert 0.5e6 < model.num_parameters() < 5e6
-    assert cfg.llm["vocab_size"] == len(tokenizer) and not cfg.lora["enabled"]
+    assert cfg.llm["vocab_size"] == len(tokenizer) and "lora" not in cfg.to_dict() and "num_frames" not in cfg.to_dict()
     assert (cfg.image_token_id, cfg.depth_token_id, cfg.points_token_id) == tuple(
         tokenizer.convert_tokens_to_ids(t) for t in ("<image>", "<depth>", "<points>"))
     big = paper()
-    assert big.to_dict()["lora"] == {"enabled": True, "r": 16, "alpha": 32, "dropout": 0.05,
-                        "target_modules": ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]}
+    assert (LoraSettings().r, LoraSettings().alpha, LoraSettings().dropout, LoraSettings().target_modules) == (
+        16, 32, 0.05, ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"))  # the paper's LoRA
     assert big.pretrained == {"navila": "a8cheng/navila-llama3-8b-8f", "depth": "depth-anything/Depth-Anything-V2-Small-hf"}
     assert (big.projector_type, big.tokens_per_image) == ("mlp_downsample", 196)  # 27x27 SigLIP grid, 2x2-merged
-    assert big.num_frames == 8 and big.llm["hidden_size"] == 4096
+    assert big.llm["hidden_size"] == 4096
 
 
 @pytest.mark.parametrize("modality", ["image", "depth", "points"])
@@ -243,7 +243,7 @@ def test_adopt_tokenizer_extends_a_tokenizer_without_vla_tokens(tokenizer, tmp_p
     assert model.config.llm["vocab_size"] == len(plain) == model.llm.get_input_embeddings().num_embeddings
     assert model.config.image_token_id == plain.convert_tokens_to_ids("<image>")
     assert model.config.eos_token_id == plain.eos_token_id and model.config.pad_token_id == plain.pad_token_id
-    counts = model.config.placeholder_counts()
+    counts = model.config.placeholder_counts(FRAMES)
     text = "<image>" * counts["image"] + "<depth>" * counts["depth"] + "<points>" * counts["points"] + "go"
     enc = plain([text], return_tensors="pt")
     logits = model(input_ids=enc.input_ids, attention_mask=enc.attention_mask, **modality_inputs(model.config, 1)).logits

@@ -70,8 +70,7 @@ def test_navila_root_config_is_checked(mini_checkpoints, tmp_path):
 
     navila, depth = mini_checkpoints
     network = navila_network(paper(), navila, depth)
-    assert (network.projector_type, network.vision_select_layer, network.tokens_per_image, network.num_frames) == (
-        "mlp_downsample", -2, 9, 8)
+    assert (network.projector_type, network.vision_select_layer, network.tokens_per_image) == ("mlp_downsample", -2, 9)
     assert network.llm["hidden_size"] == 64 and network.image_size == 70 and network.depth_size == 112
     broken = tmp_path / "navila"
     shutil.copytree(navila, broken)

@@ -3,9 +3,12 @@ where `1e-06` (no dot) is a string; the config turns such strings back into numb
 `--policy.model_overrides`: a partial network dict merged onto the preset's, checked against a checkpoint's."""
 
 import json
+from pathlib import Path
 
 import draccus
 import pytest
+from lerobot.configs import PreTrainedConfig
+from peft import PeftModel
 from test_policy_inputs import make_config
 
 from lerobot_mobilevla.model.config import tiny
@@ -37,10 +40,10 @@ def test_a_partial_network_override_from_the_command_line_changes_only_its_field
     expected = tiny().to_dict()
     expected["vision"].update(patch_size=8, hidden_size=32, intermediate_size=64)
     assert cfg.model == expected  # the rest of the preset kept, the exponent read back as a number
-    policy = MobileVLAR1Policy(make_config(model_overrides=cfg.model_overrides, tokens_per_image=16))
+    policy = MobileVLAR1Policy(make_config(model_overrides={**cfg.model_overrides, "tokens_per_image": 16}))
     assert policy.model.vision_tower.hidden_size == 32 and policy.prompt_text("go").count("<image>") == 16
     # A checkpoint's network (model given) must already hold the overrides: the same ones pass, others are named.
-    assert make_config(model=policy.config.model, model_overrides=cfg.model_overrides).model == policy.config.model
+    assert make_config(model=policy.config.model, model_overrides=policy.config.model_overrides).model == policy.config.model
     with pytest.raises(ValueError, match=r"model_overrides vision.hidden_size=48 differs from the network's vision.hidden_size=32"):
         make_config(model=policy.config.model, model_overrides={"vision": {"hidden_size": 48}})
 
@@ -52,3 +55,28 @@ def test_an_unknown_override_field_names_its_path_and_the_known_fields():
         make_config(model_overrides={"visio": {"hidden_size": 128}})
     with pytest.raises(ValueError, match="tokens_per_image must be a positive perfect square"):
         make_config(model_overrides={"tokens_per_image": 5})  # the merged network is validated as a whole
+
+
+CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
+
+
+@pytest.mark.parametrize("name", ["tiny_scenes_memory_sft", "tiny_scenes_memory_grpo_keeplast_s2000"])
+def test_a_shipped_checkpoint_saved_before_the_one_homes_loads_with_them(name):
+    """Saved with `num_frames` in the policy (3) and in the network (4, never read), `tokens_per_image` as its own
+    field and the network's `lora`: the config keeps the policy's 3 frames, drops the network's copies and folds
+    `tokens_per_image` into `model_overrides`; the GRPO checkpoint's adapter comes from the policy's LoRA fields."""
+    saved = json.loads((CHECKPOINTS / name / "config.json").read_text())
+    assert (saved["num_frames"], saved["model"]["num_frames"], saved["tokens_per_image"]) == (3, 4, 16) and "lora" in saved["model"]
+    cfg = PreTrainedConfig.from_pretrained(CHECKPOINTS / name)
+    assert cfg.num_frames == 3 and not {"num_frames", "lora"} & set(cfg.model)
+    assert cfg.tokens_per_image is None and cfg.model_overrides["tokens_per_image"] == 16 == cfg.model["tokens_per_image"]
+    policy = MobileVLAR1Policy.from_pretrained(CHECKPOINTS / name, config=cfg)
+    assert policy.prompt_text("go").count("<image>") == 3 * 16
+    assert isinstance(policy.model.llm, PeftModel) == saved["use_lora"]
+
+
+def test_lerobots_peft_flags_are_refused_naming_the_policys_lora_fields():
+    """lerobot-train calls `policy.wrap_with_peft` when any --peft.* flag is given: LoRA has one home here."""
+    policy = MobileVLAR1Policy(make_config())
+    with pytest.raises(ValueError, match=r"--policy.use_lora=true .*not LeRobot's --peft\.\* \(given: \{'method_type': 'LORA', 'r': 8\}\)"):
+        policy.wrap_with_peft(peft_cli_overrides={"method_type": "LORA", "r": 8, "target_modules": None})

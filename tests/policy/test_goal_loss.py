@@ -116,10 +116,14 @@ def test_off_by_default_no_head_and_plain_ce():
 
 
 def test_tokens_per_image_override_and_conflict():
-    policy = MobileVLAR1Policy(make_config(tokens_per_image=16))
+    policy = MobileVLAR1Policy(make_config(model_overrides={"tokens_per_image": 16}))
     assert policy.model.config.tokens_per_image == 16
     assert policy.prompt_text("go").count("<image>") == 16
-    with pytest.raises(ValueError, match="tokens_per_image=9 differs from the network's tokens_per_image=16"):
-        make_config(tokens_per_image=9, model=policy.config.model)
+    with pytest.raises(ValueError, match="model_overrides tokens_per_image=9 differs from the network's tokens_per_image=16"):
+        make_config(model_overrides={"tokens_per_image": 9}, model=policy.config.model)
     with pytest.raises(ValueError, match="perfect square"):
-        make_config(tokens_per_image=5)
+        make_config(model_overrides={"tokens_per_image": 5})
+    # the field of configs saved before issue 43 is folded into model_overrides (its one home) and saved as null
+    old = make_config(tokens_per_image=16, model_overrides={"vision": {"patch_size": 8}})
+    assert old.tokens_per_image is None and old.model_overrides == {"vision": {"patch_size": 8}, "tokens_per_image": 16}
+    assert old.model["tokens_per_image"] == 16

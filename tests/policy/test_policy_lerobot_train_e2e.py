@@ -74,21 +74,24 @@ def test_train_with_cot_rows_loss_falls_checkpoint_reloads(cot_dataset, tmp_path
 
 def test_train_with_past_frames_and_act_on_an_episode_in_closed_loop(cot_dataset, tmp_path, monkeypatch):
     """`--policy.num_frames=2 --policy.frame_stride=2`: lerobot-train reads the past frames through its delta
-    timestamps; the reloaded checkpoint keeps its own history when stepped frame by frame."""
+    timestamps; the reloaded checkpoint keeps its own history when stepped frame by frame. With LoRA through its one
+    home (`--policy.use_lora=true --policy.lora_r=4`) and the network's `model_overrides` from the command line."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
 
     out = tmp_path / "run"
-    done = train(cot_dataset, out, tmp_path, steps=4, extra=("--policy.num_frames=2", "--policy.frame_stride=2"))
+    done = train(cot_dataset, out, tmp_path, steps=4, extra=("--policy.num_frames=2", "--policy.frame_stride=2", "--policy.use_lora=true", "--policy.lora_r=4",
+                                                                  '--policy.model_overrides={"tokens_per_image": 9}'))
     assert done.returncode == 0, done.stderr[-4000:]
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
     policy = MobileVLAR1Policy.from_pretrained(checkpoint)
     assert (policy.config.num_frames, policy.config.frame_stride) == (2, 2)
     assert policy.config.observation_delta_indices == [-2, 0]
-    assert policy.prompt_text("go").count("<image>") == 2 * policy.model.config.tokens_per_image
+    assert policy.prompt_text("go").count("<image>") == 2 * 9 and "num_frames" not in policy.config.model
+    assert policy.model.llm.peft_config["default"].r == 4  # the adapter trained, saved and rebuilt
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     dataset = LeRobotDataset("local/tiny", root=cot_dataset)
     policy.config.max_new_tokens = 16

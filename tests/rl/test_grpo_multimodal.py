@@ -9,10 +9,12 @@ from lerobot_mobilevla.model.lora import apply_lora
 from lerobot_mobilevla.model.vla import MobileVLAModel
 from lerobot_mobilevla.rl.grpo import GRPOConfig, PromptBatch, Reference, freeze_all_but_adapters, train_grpo
 
+FRAMES = 4  # RGB frames per prompt (a policy's num_frames)
+
 
 def _multimodal_source(tokenizer, cfg, batch_size=2):
     """Endless batches of chat prompts with every placeholder, plus random RGB / depth / points."""
-    counts = cfg.placeholder_counts()
+    counts = cfg.placeholder_counts(FRAMES)
     content = "<image>" * counts["image"] + "<depth>" * counts["depth"] + "<points>" * counts["points"] + "go to the red cube"
     text = tokenizer.apply_chat_template([{"role": "user", "content": content}], tokenize=False, add_generation_prompt=True)
     enc = tokenizer([text] * batch_size, return_tensors="pt", padding=True, add_special_tokens=False)
@@ -21,7 +23,7 @@ def _multimodal_source(tokenizer, cfg, batch_size=2):
         inputs = {
             "input_ids": enc.input_ids,
             "attention_mask": enc.attention_mask,
-            "pixel_values": torch.rand(batch_size, cfg.num_frames, 3, cfg.image_size, cfg.image_size, generator=g),
+            "pixel_values": torch.rand(batch_size, FRAMES, 3, cfg.image_size, cfg.image_size, generator=g),
             "depth_values": torch.rand(batch_size, 1, cfg.depth_size, cfg.depth_size, generator=g) * 5.0,
             "point_values": torch.randn(batch_size, cfg.num_points, 3, generator=g),
         }
