@@ -17,7 +17,8 @@ from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTr
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits
-from lerobot_mobilevla.model.config import DEPTH_ANYTHING_V2_SMALL, NAVILA_REPO, SMOLLM2_GGUF
+from lerobot_mobilevla.keys import ACTION, EXPERT_GOAL, OBS_POINTS
+from lerobot_mobilevla.model.config import DEPTH_ANYTHING_V2_SMALL, NAVILA_REPO, SMOLLM2_GGUF, LoraSettings
 
 PRESETS = ("tiny", "small", "paper")
 DTYPES = ("float32", "bfloat16", "float16")
@@ -47,12 +48,13 @@ class MobileVLAR1Config(PreTrainedConfig):
     # "tiny": offline random init for CPU runs and tests; "small": real pretrained parts offline on a CPU
     # (SmolLM2-135M-Instruct + ImageNet EfficientNet-Lite0, LoRA); "paper": NaVILA-8B + Depth Anything V2 (online).
     preset: str = "tiny"
-    # Resolved `MobileVLAModelConfig.to_dict()`; filled from `preset` when empty. Cached so that a
-    # checkpoint rebuilds without the network.
+    # The network is `preset` + `model_overrides`. `model` is what they resolve to (`MobileVLAModelConfig.to_dict()`),
+    # written here by the config so that a checkpoint rebuilds without the network: a record, not a setting.
     model: dict | None = None
     # Part of the network to change from the preset's, merged in when `model` is resolved from `preset`:
-    # e.g. '{"vision": {"hidden_size": 128, "num_hidden_layers": 3}}' (nested dicts merge into the sub-config
-    # of the same name; unknown fields raise). With `model` given (a checkpoint), it must already hold them.
+    # e.g. '{"vision": {"hidden_size": 128, "num_hidden_layers": 3}, "tokens_per_image": 16}' (nested dicts merge
+    # into the sub-config of the same name; unknown fields raise; `tokens_per_image`: RGB tokens per frame, a
+    # perfect square). With `model` given (a checkpoint), it must already hold them.
     model_overrides: dict | None = None
     # Tokenizer: None = the shipped tiny tokenizer (tiny preset) or NaVILA's llm/ one (paper preset); a checkpoint
     # directory's own tokenizer files always win when loading with `from_pretrained`.
@@ -64,8 +66,8 @@ class MobileVLAR1Config(PreTrainedConfig):
     # Control steps (dataset frames) between those frames: num_frames=3, frame_stride=10 at 10 fps shows the
     # model the frames of 2 s ago, 1 s ago and now.
     frame_stride: int = 1
-    # RGB tokens per frame (a perfect square; the patch grid is average-pooled to it): None = the preset's
-    # (tiny: 4 of its 4x4 grid). Applied when the network is resolved from `preset`; a checkpoint keeps its own.
+    # Read from configs saved before issue 43 only (folded into `model_overrides`, saved as null): set
+    # `--policy.model_overrides='{"tokens_per_image": 16}'` instead.
     tokens_per_image: int | None = None
     # Load the pretrained parts (NaVILA + Depth Anything V2) when training from scratch: None = the preset's
     # (paper: yes; tiny: no, random init). The network's sizes then come from those checkpoints' own configs.
@@ -99,7 +101,7 @@ class MobileVLAR1Config(PreTrainedConfig):
     # 1 channel = depth, LeRobot's depth convention).
     rgb_key: str | None = None
     depth_key: str | None = None
-    points_key: str = "observation.points"
+    points_key: str = OBS_POINTS
     # Unit of the depth map as it reaches the policy: LeRobot decodes depth videos in "mm" by default
     # (`--dataset.depth_output_unit`); "m" for metres. Non-finite depth is treated as "no return" (0).
     depth_unit: str = "mm"
@@ -120,7 +122,7 @@ class MobileVLAR1Config(PreTrainedConfig):
     max_vy: float = VelocityLimits.vy
     max_wz: float = VelocityLimits.wz
     # Recipe rendering the dataset's CoT language rows into the training target: a name of
-    # policy_configs/recipes/<name>.yaml or a path. Frames without CoT rows train on the canonical
+    # lerobot_mobilevla/recipes/<name>.yaml (shipped in the package) or a path. Frames without CoT rows train on the canonical
     # answer built from their `action` with an empty think.
     recipe: str = "mobilevla_cot"
     max_target_tokens: int = 160
@@ -128,7 +130,7 @@ class MobileVLAR1Config(PreTrainedConfig):
     # regresses the expert's goal distance and bearing (`goal_key`, [m, rad], written by our MuJoCo
     # generator); the loss is CE + goal_loss_weight * MSE. 0 = off (no head; any dataset trains).
     goal_loss_weight: float = 0.0
-    goal_key: str = "expert.goal"
+    goal_key: str = EXPERT_GOAL
     # Which LLM state the head reads (transformers' hidden_states index: -1 = the last layer's output, -2 =
     # the one before). A state below the top is what the later (reasoning) tokens attend to.
     goal_head_layer: int = -1
@@ -166,13 +168,12 @@ class MobileVLAR1Config(PreTrainedConfig):
 
     # --- Fine-tuning (paper section 4.1: LoRA r=16, alpha=32 on attention and MLP projections) -------
     # None = the preset's choice: tiny trains its random LLM fully, paper uses LoRA.
+    # The one home of LoRA (LeRobot's `--peft` is refused: `MobileVLAR1Policy.wrap_with_peft`).
     use_lora: bool | None = None
-    lora_r: int = 16
-    lora_alpha: int = 32
-    lora_dropout: float = 0.05
-    lora_target_modules: list[str] = field(
-        default_factory=lambda: ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
-    )
+    lora_r: int = LoraSettings.r
+    lora_alpha: int = LoraSettings.alpha
+    lora_dropout: float = LoraSettings.dropout
+    lora_target_modules: list[str] = field(default_factory=lambda: list(LoraSettings.target_modules))
     freeze_vision_tower: bool = True
     freeze_depth_tower: bool = True
 
@@ -224,19 +225,27 @@ class MobileVLAR1Config(PreTrainedConfig):
             raise ValueError(f"--policy.stop_loss_weight={self.stop_loss_weight}: expected > 0 (1 = stop frames weigh as any)")
         if not 0 <= self.stop_loss_window_s < float("inf"):
             raise ValueError(f"--policy.stop_loss_window_s={self.stop_loss_window_s}: expected a finite number of seconds >= 0 (0 = off)")
-        from lerobot_mobilevla.model.config import merge_network_overrides, network_override_differences, paper, small, tiny
+        from lerobot_mobilevla.model.config import (
+            MobileVLAModelConfig,
+            merge_network_overrides,
+            network_override_differences,
+            paper,
+            small,
+            tiny,
+        )
 
+        if self.tokens_per_image is not None:  # an old config's field: one home, `model_overrides`
+            self.model_overrides = {**(self.model_overrides or {}), "tokens_per_image": self.tokens_per_image}
+            self.tokens_per_image = None
         overrides = exponent_strings_to_floats(dict(self.model_overrides or {}))
-        if self.tokens_per_image is not None:
-            overrides["tokens_per_image"] = self.tokens_per_image
         if self.llm_gguf is None and self.preset == "small":
             self.llm_gguf = SMOLLM2_GGUF
         if self.model is None:
             self.model = merge_network_overrides({"tiny": tiny, "small": small, "paper": paper}[self.preset]().to_dict(), overrides)
-        else:
-            self.model = exponent_strings_to_floats(self.model)
+        else:  # a checkpoint's network: the keys that moved to this config (`LEGACY_KEYS`) are dropped
+            self.model = MobileVLAModelConfig.from_dict(exponent_strings_to_floats(self.model)).to_dict()
         for path, wanted, current in network_override_differences(self.model, overrides):
-            flag = "tokens_per_image" if path == "tokens_per_image" else f"model_overrides {path}"
+            flag = f"model_overrides {path}"
             raise ValueError(
                 f"--policy.{flag}={wanted} differs from the network's {path}={current} "
                 "(fixed by the checkpoint or --policy.model)"
@@ -364,8 +373,8 @@ class MobileVLAR1Config(PreTrainedConfig):
             if len(shape) != 2 or shape[1] != 3:
                 raise ValueError(f"'{self.points_key}' must have shape (N, 3) (metres, robot frame), got {shape}")
         if not self.output_features:
-            self.output_features = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
-        action = self.output_features.get("action")
+            self.output_features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
+        action = self.output_features.get(ACTION)
         if action is None or tuple(action.shape) != (ACTION_DIM,):
             raise ValueError(
                 "mobilevla_r1 outputs 'action' = [vx (m/s), vy (m/s), wz (rad/s), action_id] of shape (4,); "
