@@ -18,7 +18,7 @@ from rl.grpo_stage_helpers import REPO_ID, write_expert_dataset
 
 BIN = Path(sys.executable).parent
 TEST_SIZES = {"image_size": 64, "num_points": 64, "points": {"hidden_size": 32, "num_layers": 1, "patch_size": 32},
-              "tokens_per_points": 8}
+              "tokens_per_points": 8, "tokens_per_image": 4}
 
 
 def test_gguf_file_finds_the_package_file_without_importing_it_and_names_the_package_to_install(tmp_path):
@@ -51,7 +51,7 @@ def test_small_preset_trains_with_lerobot_train_reloads_base_plus_adapter_and_ac
     out = tmp_path / "sft"
     done = subprocess.run(
         [str(BIN / "lerobot-train"), "--policy.type=mobilevla_r1", "--policy.preset=small", "--policy.device=cpu",
-         "--policy.use_amp=false", "--policy.push_to_hub=false", '--policy.model_overrides={"tokens_per_image": 4}',
+         "--policy.use_amp=false", "--policy.push_to_hub=false",
          f"--policy.model_overrides={json.dumps(TEST_SIZES)}", f"--dataset.repo_id={REPO_ID}", f"--dataset.root={data}",
          f"--output_dir={out}", "--steps=2", "--batch_size=1", "--log_freq=1", "--save_freq=2", "--num_workers=0",
          "--wandb.enable=false"], capture_output=True, text=True, timeout=600, env=cli_env(tmp_path, threads=1))
