@@ -92,15 +92,15 @@ def pack(name: str, sources: list[Path], records: Path = RECORDS) -> Path:
         raise ValueError(f"{name}: no files in {', '.join(str(s) for s in sources)}")
     records.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
-    with gzip.GzipFile(filename="", mode="wb", fileobj=buffer, compresslevel=9, mtime=0) as zipped:
-        with tarfile.open(fileobj=zipped, mode="w", format=tarfile.PAX_FORMAT) as archive:
-            for member, file in sorted(files):
-                data = file.read_bytes()
-                info = tarfile.TarInfo(member)
-                info.size, info.mtime, info.mode = len(data), 0, 0o644
-                info.uid = info.gid = 0
-                info.uname = info.gname = "root"
-                archive.addfile(info, io.BytesIO(data))
+    with (gzip.GzipFile(filename="", mode="wb", fileobj=buffer, compresslevel=9, mtime=0) as zipped,
+          tarfile.open(fileobj=zipped, mode="w", format=tarfile.PAX_FORMAT) as archive):
+        for member, file in sorted(files):
+            data = file.read_bytes()
+            info = tarfile.TarInfo(member)
+            info.size, info.mtime, info.mode = len(data), 0, 0o644
+            info.uid = info.gid = 0
+            info.uname = info.gname = "root"
+            archive.addfile(info, io.BytesIO(data))
     path.write_bytes(buffer.getvalue())
     return path
 

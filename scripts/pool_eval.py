@@ -156,7 +156,7 @@ def along_markdown(pooled: dict[str, dict[str, float]], reference: str) -> str:
              "|---" * (len(tasks) + 3) + "|"]
     for policy in names[1:]:
         d = change(policy)
-        dot, norm = sum(x * y for x, y in zip(d, d_ref)), sum(x * x for x in d) ** 0.5
+        dot, norm = sum(x * y for x, y in zip(d, d_ref, strict=True)), sum(x * x for x in d) ** 0.5
         cosine = f"{dot / (norm * ref_norm2 ** 0.5):+.2f}" if norm else "-"
         lines.append(f"| {policy} | " + " | ".join(f"{100 * x:+.1f}" for x in d) + f" | {cosine} | {dot / ref_norm2:+.2f} |")
     return "\n".join(lines)

@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import train  # noqa: E402  (the run layout and the GRPO stage call live in train.py)
-from lerobot_mobilevla.cli import docstring_parser
+from lerobot_mobilevla.cli import docstring_parser  # noqa: E402
 from lerobot_mobilevla.evaluation import REWARDS  # noqa: E402
 
 

@@ -11,7 +11,7 @@ import math
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
+import torch.nn.functional as F  # noqa: N812 (the torch convention)
 from torch import nn
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -236,10 +236,8 @@ class DepthTower(nn.Module):
         depth = depth.clamp(0.0, self.max_depth_m) / self.max_depth_m
         images = (_resize(depth, self.depth_size).expand(-1, 3, -1, -1) - self.mean) / self.std
         feature = self.backbone(pixel_values=images.to(self.backbone.dtype)).feature_maps[-1]
-        if feature.ndim == 4:  # reshape_hidden_states=True: (B, C, h, w)
-            feature = feature.flatten(2).transpose(1, 2)
-        else:  # (B, 1 + h*w, C) with the CLS token first
-            feature = feature[:, 1:]
+        # reshape_hidden_states=True: (B, C, h, w); else (B, 1 + h*w, C) with the CLS token first
+        feature = feature.flatten(2).transpose(1, 2) if feature.ndim == 4 else feature[:, 1:]
         return pool_patch_tokens(feature, self.tokens_per_depth)
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
+import torch.nn.functional as F  # noqa: N812 (the torch convention)
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
@@ -464,7 +464,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             failed = [i for i, p in enumerate(parsed) if not p.ok]
             if not failed:
                 break
-            for i, text in zip(failed, self.generate_completions(_batch_rows(batch, failed, len(texts)), **decoding)):
+            for i, text in zip(failed, self.generate_completions(_batch_rows(batch, failed, len(texts)), **decoding), strict=True):
                 texts[i], parsed[i] = text, parse(text)
                 self.last_attempts[i] += 1
         self.last_reasoning, self.last_decisions = texts, parsed

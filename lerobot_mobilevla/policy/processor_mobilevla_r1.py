@@ -27,8 +27,8 @@ from lerobot.processor import (
     make_policy_processor_pipelines,
 )
 
-from lerobot_mobilevla.pointcloud import depth_to_points, intrinsics_from_fov
 from lerobot_mobilevla.keys import OBS_POINTS
+from lerobot_mobilevla.pointcloud import depth_to_points, intrinsics_from_fov
 
 from .configuration_mobilevla_r1 import MobileVLAR1Config
 

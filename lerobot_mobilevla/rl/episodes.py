@@ -49,10 +49,9 @@ import torch
 
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.evaluation import episode_ending
-
 from lerobot_mobilevla.rewards import format_reward
 
-from .grpo import GRPOConfig, Groups, PromptBatch, generate_groups, pad_token_id
+from .grpo import Groups, GRPOConfig, PromptBatch, generate_groups, pad_token_id
 from .policy_bridge import observation_prompt_batch
 from .rollouts import EnvPool, EpisodeFrames, env_observations_to_batch
 from .stage_config import EpisodesConfig
@@ -175,10 +174,10 @@ class EpisodeWorld:
         config, s, n = self.policy.config, self.settings, cfg.num_generations
         envs = self.step_envs(starts, n)
         episodes = [SampledEpisode(start, "") for start in starts for _ in range(n)]
-        observations = [env.reset(seed=episode.start.seed)[0] for env, episode in zip(envs, episodes)]
+        observations = [env.reset(seed=episode.start.seed)[0] for env, episode in zip(envs, episodes, strict=True)]
         frames = [EpisodeFrames(config) for _ in envs]
         start_distance = []
-        for k, (env, episode) in enumerate(zip(envs, episodes)):
+        for k, (env, episode) in enumerate(zip(envs, episodes, strict=True)):
             episode.instruction = env.episode.instruction
             start_distance.append(env.goal_distance())
             frames[k].seen(observations[k])

@@ -463,7 +463,7 @@ def generate_groups(model: nn.Module, tokenizer: Any, batch: PromptBatch, cfg: G
 def score_completions(reward_funcs: Sequence[RewardFunc], groups: Groups) -> Tensor:
     """(B*N, K) float rewards, one column per function; `None` -> NaN. Rejects malformed outputs."""
     n_rows = len(groups.completions)
-    ids = [row[mask.bool()].tolist() for row, mask in zip(groups.completion_ids, groups.completion_mask)]
+    ids = [row[mask.bool()].tolist() for row, mask in zip(groups.completion_ids, groups.completion_mask, strict=True)]
     columns = []
     for func in reward_funcs:
         values = func(prompts=groups.prompts, completions=groups.completions, completion_ids=ids, **groups.reward_columns)
@@ -493,7 +493,7 @@ def effective_reward_weights(cfg: GRPOConfig, n_funcs: int) -> Tensor:
             f"GRPOConfig: {n_funcs} reward functions but {len(weights)} reward_weights and "
             f"{len(switches)} reward_switches"
         )
-    return torch.tensor([w if s else 0.0 for w, s in zip(weights, switches)], dtype=torch.float32)
+    return torch.tensor([w if s else 0.0 for w, s in zip(weights, switches, strict=True)], dtype=torch.float32)
 
 
 def total_rewards(rewards_per_func: Tensor, weights: Tensor) -> Tensor:
@@ -579,10 +579,10 @@ def train_grpo(
         n_tokens = groups.completion_ids.shape[1]
         chunks = _chunks(input_ids.shape[0], cfg.micro_batch_size)
 
-        def logps_of(module: nn.Module, rows: slice) -> Tensor:
-            extras = {key: value[rows] for key, value in groups.extras.items()}
+        def logps_of(module: nn.Module, rows: slice) -> Tensor:  # called within this step only
+            extras = {key: value[rows] for key, value in groups.extras.items()}  # noqa: B023
             return token_logps(
-                module, input_ids[rows], attention_mask[rows], extras, n_tokens, cfg.temperature, keep_logits
+                module, input_ids[rows], attention_mask[rows], extras, n_tokens, cfg.temperature, keep_logits  # noqa: B023
             )
 
         with torch.no_grad():
@@ -644,7 +644,7 @@ def train_grpo(
 
 
 def _chunks(n_rows: int, size: int | None) -> list[slice]:
-    size = n_rows if not size else size
+    size = size or n_rows
     return [slice(start, min(start + size, n_rows)) for start in range(0, n_rows, size)]
 
 

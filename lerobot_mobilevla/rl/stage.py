@@ -218,7 +218,7 @@ def run_stage(cfg: StageConfig) -> dict[str, Any]:
         wandb.finish()
     summary = summarize(out / LOG_NAME, cfg.reward_names, time.perf_counter() - start)
     summary.update(mode=cfg.mode, checkpoint=str(checkpoint), config=config_to_dict(loop),
-                   rewards_enabled=[n for n, on in zip(cfg.reward_names, loop.reward_switches) if on])
+                   rewards_enabled=[n for n, on in zip(cfg.reward_names, loop.reward_switches, strict=True) if on])
     (out / SUMMARY_NAME).write_text(json.dumps(summary, indent=2, default=str))
     return summary
 

@@ -11,3 +11,7 @@ _spec = importlib.util.spec_from_file_location("suite_conftest", TESTS / "confte
 _suite = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_suite)  # its environment (offscreen EGL, no Hub access)
 pytest_configure = _suite.pytest_configure
+
+# The session fixtures this folder's tests share (imported here, not in each test module, where they would
+# shadow the imported name: ruff's F811)
+from grpo_stage_helpers import expert_dataset, sft_checkpoint  # noqa: E402, F401

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from cli_env import cli_env, load_script, refusal
-from grpo_stage_helpers import REPO_ID, expert_dataset, sft_checkpoint  # noqa: F401
+from grpo_stage_helpers import REPO_ID
 
 SCRIPT = Path(__file__).resolve().parents[1] / "observation_reliance.py"
 

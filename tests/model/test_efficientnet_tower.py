@@ -8,13 +8,13 @@ import matplotlib
 import numpy as np
 import pytest
 import torch
+from model_test_inputs import encode_prompts, modality_inputs
 from PIL import Image
 
 from lerobot_mobilevla.model.config import MobileVLAModelConfig, merge_network_overrides, tiny
 from lerobot_mobilevla.model.encoders import build_efficientnet_lite0, efficientnet_lite0_weights_path
 from lerobot_mobilevla.model.tokenizer import load_tiny_tokenizer
 from lerobot_mobilevla.model.vla import MobileVLAModel
-from model_test_inputs import encode_prompts, modality_inputs
 
 GRACE_HOPPER = Path(matplotlib.get_data_path()) / "sample_data" / "grace_hopper.jpg"
 

@@ -5,7 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lerobot_mobilevla.model.encoders import PointTransformerEncoder, pool_patch_tokens, serialisation_codes, zorder_codes
+from lerobot_mobilevla.model.encoders import (
+    PointTransformerEncoder,
+    pool_patch_tokens,
+    serialisation_codes,
+    zorder_codes,
+)
 
 
 def test_rgb_tower_tokens_per_frame(model, cfg):

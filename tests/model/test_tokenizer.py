@@ -5,8 +5,15 @@ from __future__ import annotations
 import pytest
 
 from lerobot_mobilevla.cot import format_completion
-from lerobot_mobilevla.model.tokenizer import (ROLE_TOKENS, SPECIAL_TOKENS, TAG_TOKENS, TINY_TOKENIZER_DIR,
-                                               TINY_VOCAB_SIZE, load_tiny_tokenizer, main)
+from lerobot_mobilevla.model.tokenizer import (
+    ROLE_TOKENS,
+    SPECIAL_TOKENS,
+    TAG_TOKENS,
+    TINY_TOKENIZER_DIR,
+    TINY_VOCAB_SIZE,
+    load_tiny_tokenizer,
+    main,
+)
 
 
 def test_special_and_tag_tokens_are_single_tokens(tokenizer):

@@ -6,11 +6,10 @@ import json
 
 import pytest
 import torch
+from model_test_inputs import FRAMES, encode_prompts, modality_inputs
 
 from lerobot_mobilevla.model import LoraSettings, MobileVLAModel, MobileVLAModelConfig, apply_lora, paper
 from lerobot_mobilevla.model.vla import positions_from_mask
-
-from model_test_inputs import FRAMES, encode_prompts, modality_inputs
 
 INSTRUCTIONS = ["go to the red cube", "crawl under the bar quickly and then stop next to the sofa"]
 
@@ -121,7 +120,7 @@ def test_left_padding_does_not_change_greedy_tokens(model, tokenizer, cfg):
 
 def test_sampling_groups_shape_and_reproducibility(model, tokenizer, cfg):
     inputs = _inputs(tokenizer, cfg)
-    kwargs = dict(max_new_tokens=12, do_sample=True, temperature=0.9, top_p=0.95, top_k=50, num_return_sequences=3)
+    kwargs = {"max_new_tokens": 12, "do_sample": True, "temperature": 0.9, "top_p": 0.95, "top_k": 50, "num_return_sequences": 3}
     a = model.generate(**inputs, generator=torch.Generator().manual_seed(3), **kwargs)
     b = model.generate(**inputs, generator=torch.Generator().manual_seed(3), **kwargs)
     assert a.shape[0] == 2 * 3 and torch.equal(a, b)
@@ -185,9 +184,8 @@ def test_lora_trains_only_adapters_in_the_llm(model):
 
 def test_disable_adapter_gives_base_logits(model, tokenizer, cfg):
     inputs = _inputs(tokenizer, cfg)
-    with pytest.raises(RuntimeError, match="apply_lora"):
-        with model.disable_adapter():
-            pass
+    with pytest.raises(RuntimeError, match="apply_lora"), model.disable_adapter():
+        pass
     base = model(**inputs).logits
     apply_lora(model, LoraSettings())
     _perturb_lora(model)

@@ -72,7 +72,13 @@ def _bf16_save(module: torch.nn.Module, directory: Path, **kwargs) -> None:
 def write_mini_navila(root: Path, seed: int = 0) -> Path:
     """The miniature NaVILA checkpoint at `root` -> root."""
     from safetensors.torch import save_file
-    from transformers import LlamaConfig, LlamaForCausalLM, SiglipImageProcessor, SiglipVisionConfig, SiglipVisionModel
+    from transformers import (
+        LlamaConfig,
+        LlamaForCausalLM,
+        SiglipImageProcessor,
+        SiglipVisionConfig,
+        SiglipVisionModel,
+    )
 
     torch.manual_seed(seed)
     root.mkdir(parents=True, exist_ok=True)

@@ -117,7 +117,7 @@ def test_training_history_is_navilas_frames_of_the_episode_so_far(tmp_path):
     history = frames.history(torch.tensor([10]), current, num_frames=8)  # episode 1 starts at index 6
     assert history.shape == (1, 8, *current.shape[1:])
     assert not history[0, :3].any()
-    for slot, index in zip(range(3, 7), range(6, 10)):
+    for slot, index in zip(range(3, 7), range(6, 10), strict=True):
         torch.testing.assert_close(history[0, slot], dataset[index][key])
     torch.testing.assert_close(history[0, 7], current[0])
 
@@ -125,9 +125,9 @@ def test_training_history_is_navilas_frames_of_the_episode_so_far(tmp_path):
 def test_cot_length_distribution_of_a_dataset(tmp_path, mini_checkpoints):
     """`python -m lerobot_mobilevla.data.cot_lengths` on a LeRobotDataset with CoT rows, NaVILA's tokenizer."""
     from policy.conftest import write_dataset
+    from transformers import AutoTokenizer
 
     from lerobot_mobilevla.data.cot_lengths import cot_texts, length_summary
-    from transformers import AutoTokenizer
 
     root = write_dataset(tmp_path / "ds", with_cot=True, episodes=2, frames=3, depth=False)
     texts = cot_texts(root)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 from pathlib import Path
+
 from cli_env import cli_env
 
 BIN = Path(sys.executable).parent

@@ -13,8 +13,8 @@ from test_policy_inputs import make_config
 
 from lerobot_mobilevla.model.config import tiny
 from lerobot_mobilevla.policy import MobileVLAR1Config
-from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
 from lerobot_mobilevla.policy.configuration_mobilevla_r1 import exponent_strings_to_floats
+from lerobot_mobilevla.policy.modeling_mobilevla_r1 import MobileVLAR1Policy
 
 
 def test_a_network_dict_from_the_command_line_builds_with_its_numbers():

@@ -161,7 +161,7 @@ def test_answer_retries_with_the_real_untrained_model_end_in_the_safe_stop():
     policy = MobileVLAR1Policy(cfg)
     pre, _ = make_mobilevla_r1_pre_post_processors(cfg)
     action = policy.select_action(pre(observation()))
-    for row, (attempts, parsed) in enumerate(zip(policy.last_attempts, policy.last_decisions)):
+    for row, (attempts, parsed) in enumerate(zip(policy.last_attempts, policy.last_decisions, strict=True)):
         assert attempts == 3 or (parsed.ok and attempts <= 3)
         if not parsed.ok:
             assert action[row].tolist() == [0.0, 0.0, 0.0, float(DEFAULT_ACTIONS.index("stop"))]

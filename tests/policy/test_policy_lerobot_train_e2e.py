@@ -18,7 +18,7 @@ from lerobot_mobilevla.cot import DEFAULT_LIMITS
 def train(dataset: Path, out: Path, tmp_path: Path, steps: int, extra: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
     return run_cli(
         [str(BIN / "lerobot-train"), "--policy.type=mobilevla_r1", "--policy.device=cpu", "--policy.push_to_hub=false",
-         f"--dataset.repo_id=local/tiny", f"--dataset.root={dataset}", f"--output_dir={out}", f"--steps={steps}",
+         "--dataset.repo_id=local/tiny", f"--dataset.root={dataset}", f"--output_dir={out}", f"--steps={steps}",
          "--batch_size=4", "--log_freq=5", f"--save_freq={steps}", "--num_workers=0", "--wandb.enable=false",
          "--policy.optimizer_lr=1e-3", "--policy.scheduler_warmup_steps=2", *extra],
         tmp_path,

@@ -86,7 +86,8 @@ def test_the_stop_window_weights_the_last_frames_of_each_episode(plain_dataset):
     losses = [frame_loss(plain, batch, [i])[:2] for i in range(3)]
     loss, _, logs = frame_loss(windowed, batch, [0, 1, 2])
     weights = [1.0, 4.0, 1.0]
-    expected = sum(w * l * n for w, (l, n) in zip(weights, losses)) / sum(w * n for w, (_, n) in zip(weights, losses))
+    expected = (sum(w * loss * n for w, (loss, n) in zip(weights, losses, strict=True))
+                / sum(w * n for w, (_, n) in zip(weights, losses, strict=True)))
     assert math.isclose(loss, expected, rel_tol=1e-5)
     assert math.isclose(logs["weighted_frames"], 1 / 3, rel_tol=1e-6) and logs["stop_frames"] == 0.0
 

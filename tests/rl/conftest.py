@@ -48,3 +48,7 @@ def tiny_llama(tokenizer):
 def with_lora():
     """`with_lora(model, r=8)` -> the model wrapped by peft with LoRA on every projection."""
     return _with_lora
+
+# The session fixtures this folder's tests share (imported here, not in each test module, where they would
+# shadow the imported name: ruff's F811)
+from grpo_stage_helpers import expert_dataset, sft_checkpoint  # noqa: E402, F401

@@ -21,7 +21,7 @@ from transformers import LlamaConfig, LlamaForCausalLM
 
 from lerobot_mobilevla.model.tokenizer import load_tiny_tokenizer
 from lerobot_mobilevla.rl.distributed import processes_from_environment, shared_source
-from lerobot_mobilevla.rl.grpo import GRPOConfig, Groups, completion_mask, text_prompt_batcher, train_grpo
+from lerobot_mobilevla.rl.grpo import Groups, GRPOConfig, completion_mask, text_prompt_batcher, train_grpo
 
 PROMPTS = ["go to the red cube", "go to the blue cube", "go to the green cube", "go to the black cube"]
 COMPLETION_TOKENS = 6

@@ -106,7 +106,7 @@ def reward_parts(records: list[dict], enabled: tuple[str, ...]) -> list[list[flo
     """Per log record, the `enabled` reward components; checks the steps run 1, 2, ... and each total is their sum."""
     assert [r["step"] for r in records] == list(range(1, len(records) + 1))
     parts = [[r[f"rewards/{name}_reward"] for name in enabled] for r in records]
-    for r, p in zip(records, parts):
+    for r, p in zip(records, parts, strict=True):
         assert r["reward"] == pytest.approx(sum(p), abs=1e-5), r
     return parts
 

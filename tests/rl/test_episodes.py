@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from grpo_stage_helpers import WORLD_SMALL, expert_dataset, reward_parts, run_world_mode, sft_checkpoint, train_sft  # noqa: F401
+from grpo_stage_helpers import WORLD_SMALL, reward_parts, run_world_mode, train_sft
 
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.rl.episodes import Decision, EpisodeStart, EpisodeWorld, SampledEpisode, decision_picks
@@ -135,7 +135,7 @@ def test_starts_of_one_task_in_one_step_each_get_their_own_envs(sft_checkpoint):
     assert len({id(env) for env in envs}) == 2 * n
     assert world.step_envs(starts, n) == envs  # the same envs step after step
     episodes = world.run_episodes(policy.model, policy.tokenizer, starts, GRPOConfig(num_generations=n, max_completion_length=40))
-    for k, (env, episode) in enumerate(zip(envs, episodes)):
+    for k, (env, episode) in enumerate(zip(envs, episodes, strict=True)):
         assert env.episode.seed == episode.start.seed == starts[k // n].seed
         assert episode.end_distance == pytest.approx(env.goal_distance())
         assert episode.instruction == env.episode.instruction
@@ -205,8 +205,8 @@ def test_stage_cli_episodes_mode_with_past_frames_runs_and_saves(expert_dataset,
     assert all((s["failed_stop_distance_m"] is None) == (s["stops"] == s["successes"]) for s in steps)
     assert all(s["failed_stop_distance_m"] is None or s["failed_stop_distance_m"] >= 0 for s in steps)
     # each step's time splits into the episodes, their rows, and the update after them
-    for s, r in zip(steps, records):
-        assert 0 < s["rollout_s"] and 0 < s["rows_s"] and s["rollout_s"] + s["rows_s"] <= r["generation_time_s"] < r["step_time_s"]
+    for s, r in zip(steps, records, strict=True):
+        assert s["rollout_s"] > 0 and s["rows_s"] > 0 and s["rollout_s"] + s["rows_s"] <= r["generation_time_s"] < r["step_time_s"]
     summary = json.loads((out / "grpo_summary.json").read_text())
     assert summary["mode"] == "episodes" and summary["rewards_enabled"] == ["success", "progress", "format"]
     saved = json.loads((out / "pretrained_model" / "config.json").read_text())

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 from cli_env import accelerate_launch, cli_env
-from grpo_stage_helpers import expert_dataset, sft_checkpoint, stage_args  # noqa: F401 (fixtures)
+from grpo_stage_helpers import stage_args
 from safetensors.torch import load_file
 
 HERE = Path(__file__).resolve().parent

@@ -7,8 +7,8 @@ import torch
 from trl.trainer.utils import nanstd as trl_nanstd
 
 from lerobot_mobilevla.rl.grpo import (
-    GRPOConfig,
     Groups,
+    GRPOConfig,
     clipped_objective,
     completion_mask,
     effective_reward_weights,
@@ -85,7 +85,7 @@ def _hand_case():
     objective = [[1.2, 0.5, 1.1], [-1.5, -0.8, -1.1]]
     kl = [[0.0] + [r - LOG(r) - 1 for r in (1 / 0.5, 1 / 1.1)], [1 / 1.5 - LOG(1 / 1.5) - 1, 1 / 0.5 - LOG(1 / 0.5) - 1, 0.0]]
     beta = 0.04
-    per_token = [[-o + beta * k for o, k in zip(orow, krow)] for orow, krow in zip(objective, kl)]
+    per_token = [[-o + beta * k for o, k in zip(orow, krow, strict=True)] for orow, krow in zip(objective, kl, strict=True)]
     return logps, old, ref, advantages, mask, beta, per_token, kl
 
 

@@ -9,17 +9,17 @@ import torch
 
 from lerobot_mobilevla.cot import DEFAULT_ACTIONS, action_label, build_user_prompt, format_completion
 from lerobot_mobilevla.rewards import action_reward, format_reward, movement_reward
-from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES
 from lerobot_mobilevla.rl.grpo import (
     FramePromptSource,
-    GRPOConfig,
     Groups,
+    GRPOConfig,
     PromptBatch,
     Reference,
     freeze_all_but_adapters,
     text_prompt_batcher,
     train_grpo,
 )
+from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES
 
 SMALL_ID = 100  # ids below this are special tokens and single bytes: ~12% of the tiny vocabulary at random init
 
@@ -106,7 +106,7 @@ def test_adapter_reference_refuses_trainable_weights_outside_the_adapter(tokeniz
 
 def _final_lora_weights(tokenizer, tiny_llama, with_lora, **overrides):
     model = with_lora(tiny_llama())
-    settings = dict(num_generations=4, samples_per_step=2, max_steps=2, max_completion_length=6, learning_rate=1e-2)
+    settings = {"num_generations": 4, "samples_per_step": 2, "max_steps": 2, "max_completion_length": 6, "learning_rate": 1e-2}
     cfg = GRPOConfig(**{**settings, **overrides}, progress=False, log_every=0)
     history = train_grpo(model, tokenizer, _source(tokenizer, samples_per_step=2), [small_id_reward], cfg)
     return {k: v.detach().clone() for k, v in model.named_parameters() if v.requires_grad}, history

@@ -12,20 +12,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from grpo_stage_helpers import (  # noqa: F401 (fixtures)
-    IMAGE_SIZE,
-    NUM_POINTS,
-    REPO_ID,
-    expert_dataset,
-    run_stage_cli,
-    sft_checkpoint,
-)
-from grpo_stage_helpers import stage_args as stage_cli_args
+from cli_env import cli_env, refusal
+from grpo_stage_helpers import IMAGE_SIZE, NUM_POINTS, REPO_ID, run_stage_cli, stage_args as stage_cli_args
 from safetensors.torch import load_file
 
 from lerobot_mobilevla.rl.stage import main as stage_main
 from lerobot_mobilevla.rl.stage_config import REMOVED_TAG, load_stage_config
-from cli_env import cli_env, refusal
 
 GRPO_SMALL = {"num_generations": 4, "samples_per_step": 2, "max_completion_length": 40, "learning_rate": 1e-2,
               "log_every": 0, "progress": False}
@@ -247,8 +239,8 @@ def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is
         ({"runs_per_round": [2, 2, 2], "rounds": 2}, "runs_per_round=[2, 2, 2]"),
         # removed options: named, with the tag that keeps them
         ({"mode": "visited"}, f"visited mode (GRPO at the policy's own states, labelled by the expert) was removed from the package (measured null or harmful, docs/EXPERIMENTS.md); its code is on the git tag {REMOVED_TAG}"),
-        ({"grpo": {"num_iterations": 3}}, f"grpo.num_iterations: num_iterations > 1"),
-        ({"trainable": "all"}, f"trainable: trainable 'all'"),
+        ({"grpo": {"num_iterations": 3}}, "grpo.num_iterations: num_iterations > 1"),
+        ({"trainable": "all"}, "trainable: trainable 'all'"),
         ({"online": {"task": "all"}}, "online: the online mode"),
         ({"episodes": {"near_stop_scale_m": 1.0}}, "episodes.near_stop_scale_m: the near_stop reward's length scale"),
         ({"mode": "episodes", "episodes": {"rewards": ["success", "failed_stop"]}}, "episodes.rewards: the failed_stop reward was removed"),

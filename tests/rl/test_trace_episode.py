@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pytest
 from cli_env import cli_env
-from grpo_stage_helpers import expert_dataset, sft_checkpoint  # noqa: F401 (fixtures)
 
 
 def test_trace_episode_script_follows_a_checkpoint_through_an_episode(sft_checkpoint, tmp_path):
