@@ -21,7 +21,7 @@ SMALL_POINTS = json.dumps({"num_points": 64, "points": {"hidden_size": 32, "num_
 
 
 def run(args: list[str], tmp_path, timeout: int = 300) -> subprocess.CompletedProcess:
-    done = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=cli_env(tmp_path, threads=2))
+    done = subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=cli_env(tmp_path))
     assert done.returncode == 0, (done.stdout[-2000:], done.stderr[-4000:])
     return done
 

@@ -11,7 +11,7 @@ from cli_env import cli_env
 BIN = Path(sys.executable).parent
 
 
-def run_cli(args: list[str], tmp_path: Path, timeout: int = 420, threads: int = 2) -> subprocess.CompletedProcess:
+def run_cli(args: list[str], tmp_path: Path, timeout: int = 420, threads: int = 1) -> subprocess.CompletedProcess:
     """`args` run to the end with `threads` torch threads a process; past `timeout` s, a failure showing the output's
     tail (where it stood)."""
     env = cli_env(tmp_path, threads=threads)

@@ -40,8 +40,8 @@ def weights(out: Path) -> dict[str, torch.Tensor]:
 def test_two_process_sft_matches_one_process_with_the_same_global_batch(cot_dataset, tmp_path):
     single = run_cli(sft_args(cot_dataset, tmp_path / "one", batch_size=4), tmp_path)
     assert single.returncode == 0, single.stderr[-4000:]
-    # one thread a rank: two ranks of two threads on two cores (and the other xdist worker) spin in gloo's waits
-    double = run_cli([*accelerate_launch(2), *sft_args(cot_dataset, tmp_path / "two", batch_size=2)], tmp_path, threads=1)
+    # one thread a rank (run_cli's default): two ranks of two threads on two cores spun in gloo's waits
+    double = run_cli([*accelerate_launch(2), *sft_args(cot_dataset, tmp_path / "two", batch_size=2)], tmp_path)
     log = double.stdout + double.stderr
     assert double.returncode == 0, log[-4000:]
     assert "Effective batch size: 2 x 2 = 4" in log  # two ranks, each a half of the global batch

@@ -23,7 +23,7 @@ pytestmark = pytest.mark.e2e
 
 
 def run_cli(args: list[str], tmp_path: Path, timeout: int = 300) -> subprocess.CompletedProcess:
-    env = cli_env(tmp_path, threads=2)
+    env = cli_env(tmp_path)
     env.pop("DISPLAY", None)
     return subprocess.run(args, capture_output=True, text=True, timeout=timeout, env=env, stdin=subprocess.DEVNULL)
 
