@@ -48,7 +48,7 @@ logger = logging.getLogger(__name__)
 
 STATE_TOPIC = "rt/sportmodestate"
 SDK_TIMEOUT = 3104  # the SDK's RPC_ERR_CLIENT_API_TIMEOUT
-CONNECT_RETRIES = 2  # extra StopMove tries at connect on SDK_TIMEOUT
+STOP_RETRIES = 2  # extra StopMove tries on SDK_TIMEOUT (a request lost before DDS discovery or on a loaded link)
 SDK_ERRORS = {3102: "send failed: no Go2 matched the request topic", 3104: "no answer before the timeout",
               3203: "the robot does not implement this API"}
 #: The (domain, interface) this process's DDS was initialised with: the SDK's factory takes only the first.
@@ -150,16 +150,12 @@ class UnitreeGo2(CalibrationFreeRobot):
             client.SetTimeout(cfg.timeout_s)
             client.Init()
             self._client = client
-            code = self._call("StopMove")
-            for _ in range(CONNECT_RETRIES):  # a first request can be lost before DDS discovery completes
-                if code != SDK_TIMEOUT:
-                    break
-                code = self._call("StopMove")
+            code = self._stop_move()
             if code != 0:
                 self._close_dds()
                 raise ConnectionError(
                     f"no Unitree Go2 answered the sport API on DDS domain {cfg.domain_id}, interface "
-                    f"{cfg.network_interface!r} within --robot.timeout_s={cfg.timeout_s} s per try, up to {1 + CONNECT_RETRIES} tries (SDK code {code}: "
+                    f"{cfg.network_interface!r} within --robot.timeout_s={cfg.timeout_s} s per try, up to {1 + STOP_RETRIES} tries (SDK code {code}: "
                     f"{SDK_ERRORS.get(code, 'see unitree_sdk2py/rpc/internal.py')}). Check that the robot is on and in "
                     "sport mode, that --robot.network_interface is the port wired to it (ip addr) and that "
                     "--robot.domain_id matches (0 on the Go2)")
@@ -210,7 +206,7 @@ class UnitreeGo2(CalibrationFreeRobot):
             self._sender.join(timeout=2.0)
         with self._lock:
             self._move, self._active = None, False
-            self._call("StopMove")
+            self._stop_move()
             self._connected = False
         for cam in self.cameras.values():
             if cam.is_connected:
@@ -294,7 +290,7 @@ class UnitreeGo2(CalibrationFreeRobot):
                           "unload": "the Go2 has nothing to unload"}.get(label, "not in --robot.allowed_gestures")
                 logger.warning("unitree_go2 refuses %r: %s; sending StopMove", label, reason)
             if self._active or previous != label:
-                self._call("StopMove")
+                self._stop_move()
             self._active = False
             return vector_to_action(stop)
 
@@ -313,6 +309,15 @@ class UnitreeGo2(CalibrationFreeRobot):
             logger.error("unitree_go2: %s%s returned SDK code %s (%s)", method, args, code, SDK_ERRORS.get(code, "?"))
         return code
 
+    def _stop_move(self) -> int:
+        """`StopMove`, tried again up to STOP_RETRIES times while the SDK reports no answer -> the last code."""
+        code = self._call("StopMove")
+        for _ in range(STOP_RETRIES):
+            if code != SDK_TIMEOUT:
+                break
+            code = self._call("StopMove")
+        return code
+
     def _sender_loop(self) -> None:
         """Re-send the latest move at control_hz; after watchdog_s without send_action, StopMove once."""
         period = 1.0 / self.config.control_hz
@@ -324,7 +329,7 @@ class UnitreeGo2(CalibrationFreeRobot):
                     if time.monotonic() - self._last_command_t > self.config.watchdog_s:
                         logger.warning("unitree_go2 watchdog: no command for %.2f s: StopMove", self.config.watchdog_s)
                         self._move, self._active, self._last_label = None, False, "stop"
-                        self._call("StopMove")
+                        self._stop_move()
                     elif self._move is not None:
                         self._call("Move", *self._move)
             except Exception:  # the thread must outlive an SDK error: it is the watchdog

@@ -167,8 +167,10 @@ class StandInGo2:
                 self.pose = [float(p) for p in legs.pose(data)]
             self._publish((float(v[0]), float(v[1])), float(legs.velocity(data)[2]),
                           STANDING_BODY_HEIGHT_M + legs.trunk_z_offset(data))
-            next_t += POLICY_DT
-            self._stop.wait(max(0.0, next_t - time.monotonic()))
+            # behind schedule (a loaded machine), drop the missed ticks rather than run back to back: the loop
+            # would hold the GIL and starve the sport server's threads of it (requests then time out)
+            next_t = max(next_t + POLICY_DT, time.monotonic())
+            self._stop.wait(max(0.001, next_t - time.monotonic()))
 
 
 def main(argv: list[str] | None = None) -> None:
