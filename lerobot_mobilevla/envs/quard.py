@@ -177,9 +177,10 @@ def make_crawl(seed: int, rng: np.random.Generator) -> Episode:
 
 
 def _letter_props(name: str, letter: str, box_centre: np.ndarray, face_yaw: float, half: float) -> list[Prop]:
-    """Pixel-art letter on the box face whose outward normal has heading `face_yaw` (visual only)."""
+    """Pixel-art letter on the box face whose outward normal has heading `face_yaw` (visual only); its columns run
+    to the right of a viewer facing the face (heading face_yaw + pi), so it reads the right way round."""
     pix = 0.05
-    normal, right = _unit(face_yaw), _unit(face_yaw - math.pi / 2)
+    normal, right = _unit(face_yaw), _unit(face_yaw + math.pi / 2)
     props = []
     for r, row in enumerate(LETTERS[letter]):
         for c, bit in enumerate(row):
