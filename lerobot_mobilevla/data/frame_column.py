@@ -65,14 +65,3 @@ class FrameColumn:
             raise KeyError(f"frame index {int(unknown[0])} has no '{self.key}' value in this dataset")
         return torch.from_numpy(self._values[idx])
 
-
-def frames_to_episode_end(meta: object) -> FrameColumn:
-    """Per global `index`, how many frames each frame lies before its episode's last frame (0 = the last), from
-    LeRobot's episode metadata (`dataset_from_index`, `dataset_to_index`)."""
-    episodes = getattr(meta, "episodes", None)
-    if episodes is None or len(episodes) == 0:
-        raise ValueError(f"{getattr(meta, 'root', 'the dataset')}: no episode metadata (meta/episodes) to find episode ends in")
-    spans = list(zip(episodes["dataset_from_index"], episodes["dataset_to_index"], strict=True))
-    index = np.concatenate([np.arange(start, end) for start, end in spans])
-    remaining = np.concatenate([np.arange(end - start - 1, -1, -1) for start, end in spans])
-    return FrameColumn.from_values("frames to episode end", index, remaining)

@@ -138,10 +138,6 @@ class MobileVLAR1Config(PreTrainedConfig):
     # token of such a frame counts `stop_loss_weight` times in the token mean. The expert's stop is one
     # frame an episode (about one frame in a hundred of our generator's). 1 = plain token-mean CE.
     stop_loss_weight: float = 1.0
-    # The frames at most `stop_loss_window_s` seconds before each training episode's last frame (the expert's
-    # final approach and turn before its stop) count `stop_loss_weight` times as well; found from the
-    # dataset's episode ends, which lerobot-train passes. 0 = the stop frames only.
-    stop_loss_window_s: float = 0.0
 
     # --- Decoding and control ---------------------------------------------------------------------
     max_new_tokens: int = 160
@@ -223,8 +219,6 @@ class MobileVLAR1Config(PreTrainedConfig):
             raise ValueError(f"--policy.goal_loss_weight={self.goal_loss_weight}: expected >= 0 (0 = off)")
         if not self.stop_loss_weight > 0:
             raise ValueError(f"--policy.stop_loss_weight={self.stop_loss_weight}: expected > 0 (1 = stop frames weigh as any)")
-        if not 0 <= self.stop_loss_window_s < float("inf"):
-            raise ValueError(f"--policy.stop_loss_window_s={self.stop_loss_window_s}: expected a finite number of seconds >= 0 (0 = off)")
         from lerobot_mobilevla.model.config import (
             MobileVLAModelConfig,
             merge_network_overrides,

@@ -24,7 +24,7 @@ from torch import Tensor
 from lerobot_mobilevla import cot
 from lerobot_mobilevla.data.cot_targets import CoTTargets
 from lerobot_mobilevla.data.episode_frames import EpisodeFrames
-from lerobot_mobilevla.data.frame_column import FrameColumn, frames_to_episode_end
+from lerobot_mobilevla.data.frame_column import FrameColumn
 from lerobot_mobilevla.distributed import data_parallel_denominator, world_size
 from lerobot_mobilevla.keys import ACTION
 from lerobot_mobilevla.model.config import MobileVLAModelConfig
@@ -141,14 +141,10 @@ class MobileVLAR1Policy(PreTrainedPolicy):
                 f"column ([goal distance m, bearing rad], written by lerobot_mobilevla.envs.generate_dataset); "
                 f"{getattr(dataset_meta, 'root', 'the dataset')} has none: set --policy.goal_loss_weight=0"
             )
-        # The stop window's frames to each training frame's episode end, by frame index (None outside training).
-        window_on = config.stop_loss_window_s > 0 and dataset_meta is not None
-        self.frames_to_end = frames_to_episode_end(dataset_meta) if window_on else None
         # The navila recipe's episode-wide history of training frames, read from the dataset by index.
         self.episode_frames = None
         if dataset_meta is not None:
             self.read_history_from(dataset_meta)
-        self.stop_window_frames = round(config.stop_loss_window_s * dataset_meta.fps) if window_on else 0
         self.last_reasoning: list[str] = []
         self.last_decisions: list[cot.ParsedCommand] = []
         self.last_attempts: list[int] = []  # generations each of the last decisions took (1 + its answer retries)
@@ -328,8 +324,7 @@ class MobileVLAR1Policy(PreTrainedPolicy):
 
     # -------------------------------------------------------------------------------------- training
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        """Masked next-token CE on the target completion (its stop frames and the stop window's weighted
-        `stop_loss_weight` times; + the weighted goal loss when on); a CoT longer than `max_target_tokens` is
+        """Masked next-token CE on the target completion (its stop frames weighted `stop_loss_weight` times; + the weighted goal loss when on); a CoT longer than `max_target_tokens` is
         cut inside its reasoning, keeping the answer (`fit_target_ids`). -> (loss, logs)."""
         batch = self.with_episode_history(batch)
         inputs = self.model_inputs(batch)
@@ -355,11 +350,10 @@ class MobileVLAR1Policy(PreTrainedPolicy):
         out = self.model(input_ids=ids.to(device), attention_mask=mask.to(device), logits_to_keep=target_len + 1,
                          output_hidden_states=self.goal_head is not None, **inputs)
         is_stop = torch.tensor([self._is_stop(t) for t in target_texts], dtype=torch.bool)
-        weighted = is_stop | self._in_stop_window(batch, b)
-        frame_weights = torch.where(weighted, self.config.stop_loss_weight, 1.0).to(device)
+        frame_weights = torch.where(is_stop, self.config.stop_loss_weight, 1.0).to(device)
         loss = frame_weighted_ce(out.logits, labels.to(device), frame_weights)
         logs = {"ce_loss": float(loss.detach()), "target_tokens": float((labels != IGNORE_INDEX).sum()) / b,
-                "stop_frames": float(is_stop.float().mean()), "weighted_frames": float(weighted.float().mean())}
+                "stop_frames": float(is_stop.float().mean())}
         if self.goal_head is not None:
             state = out.hidden_states[self.config.goal_head_layer]
             goal_loss = self.goal_loss(state[:, prompt_len - 1], batch)  # every prompt ends at column P - 1
@@ -384,20 +378,6 @@ class MobileVLAR1Policy(PreTrainedPolicy):
             return batch
         frames = self.episode_frames.history(batch["index"], batch[key], self.config.num_frames)
         return {**batch, key: frames}
-
-    def _in_stop_window(self, batch: dict[str, Any], b: int) -> Tensor:
-        """`(B,)` bool: the frames at most `stop_loss_window_s` before their episode's last frame, the last included
-        (all False when off), found by `batch["index"]` in the training dataset's episode ends (KeyError for an index
-        the dataset does not have)."""
-        if self.config.stop_loss_window_s <= 0:
-            return torch.zeros(b, dtype=torch.bool)
-        index = batch.get("index")
-        if self.frames_to_end is None or not isinstance(index, Tensor):
-            raise ValueError(
-                f"--policy.stop_loss_window_s={self.config.stop_loss_window_s} needs the training dataset's episode ends "
-                "and each frame's batch['index'] (lerobot-train passes both); set --policy.stop_loss_window_s=0 otherwise"
-            )
-        return self.frames_to_end.lookup(index) <= self.stop_window_frames
 
     def _is_stop(self, target_text: str) -> bool:
         """Whether a training target's answer is the `stop` action (read by the CoT contract's parser)."""

@@ -25,7 +25,7 @@ def sft_args(dataset: Path, out: Path, batch_size: int) -> list[str]:
     return [str(BIN / "lerobot-train"), "--policy.type=mobilevla_r1", "--policy.device=cpu", "--policy.push_to_hub=false",
             "--dataset.repo_id=local/tiny", f"--dataset.root={dataset}", f"--output_dir={out}", "--steps=4",
             f"--batch_size={batch_size}", "--log_freq=1", "--save_freq=4", "--num_workers=0", "--wandb.enable=false",
-            "--seed=3", "--policy.stop_loss_weight=3", "--policy.stop_loss_window_s=0.2"]  # frame weights by index
+            "--seed=3", "--policy.stop_loss_weight=3"]  # frame weights from the targets looked up by index
 
 
 def logged_losses(log: str) -> list[float]:

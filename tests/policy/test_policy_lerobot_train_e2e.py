@@ -106,16 +106,15 @@ def test_train_with_past_frames_and_act_on_an_episode_in_closed_loop(cot_dataset
 
 @pytest.mark.e2e
 def test_train_without_cot_rows_uses_canonical_answers(plain_dataset, tmp_path):
-    """Also with the stop window on: it needs the episode ends and each frame's index, which lerobot-train
-    must hand the policy (the forward raises without them)."""
+    """Also with the stop weight on: it reads each frame's target by its index, which lerobot-train hands the policy."""
     out = tmp_path / "run"
     done = train(plain_dataset, out, tmp_path, steps=10,
-                 extra=("--policy.stop_loss_weight=3", "--policy.stop_loss_window_s=0.2"))
+                 extra=("--policy.stop_loss_weight=3",))
     assert done.returncode == 0, done.stderr[-4000:]
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
     assert (checkpoint / "model.safetensors").is_file()
     saved = json.loads((checkpoint / "config.json").read_text())
-    assert (saved["stop_loss_weight"], saved["stop_loss_window_s"]) == (3.0, 0.2)
+    assert saved["stop_loss_weight"] == 3.0
     assert logged_losses(done.stdout + done.stderr)
 
 

@@ -1,6 +1,5 @@
 """`--policy.stop_loss_weight`: the CE's frame weights against per-frame losses computed one frame at a time,
-the plain token mean at weight 1, and the clear error for a weight that is not positive; `--policy.stop_loss_window_s`:
-the frames it weights, found from a real LeRobotDataset's episode ends, and its errors."""
+the plain token mean at weight 1, and the clear error for a weight that is not positive."""
 
 from __future__ import annotations
 
@@ -62,51 +61,6 @@ def test_stop_frames_count_weight_times_in_the_token_mean():
     loss, _ = weighted.forward(batch)
     loss.backward()
     assert weighted.model.mm_projector[0].weight.grad.abs().sum() > 0
-
-
-def test_the_stop_window_weights_the_last_frames_of_each_episode(plain_dataset):
-    """The tiny dataset: 2 episodes x 6 frames at 10 fps; a 0.2 s window is the last frame and the 2 before it."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-    from lerobot_mobilevla.data.frame_column import frames_to_episode_end
-
-    meta = LeRobotDatasetMetadata("local/tiny", root=plain_dataset)
-    assert frames_to_episode_end(meta).lookup(torch.arange(12)).tolist() == [5, 4, 3, 2, 1, 0] * 2
-
-    torch.manual_seed(0)
-    plain = MobileVLAR1Policy(make_config(), dataset_meta=meta).eval()
-    windowed = MobileVLAR1Policy(make_config(stop_loss_weight=4.0, stop_loss_window_s=0.2), dataset_meta=meta).eval()
-    windowed.load_state_dict(plain.state_dict())
-    assert windowed.stop_window_frames == 2
-    pre, _ = make_mobilevla_r1_pre_post_processors(plain.config)
-    batch = pre(observation(batch=3))
-    batch["action"] = torch.tensor([GO, GO, GO], dtype=torch.float32)
-    batch["index"] = torch.tensor([1, 9, 2])  # episode 0 frame 1 (4 from its end), episode 1 frame 3 (2), frame 2 (3)
-
-    losses = [frame_loss(plain, batch, [i])[:2] for i in range(3)]
-    loss, _, logs = frame_loss(windowed, batch, [0, 1, 2])
-    weights = [1.0, 4.0, 1.0]
-    expected = (sum(w * loss * n for w, (loss, n) in zip(weights, losses, strict=True))
-                / sum(w * n for w, (_, n) in zip(weights, losses, strict=True)))
-    assert math.isclose(loss, expected, rel_tol=1e-5)
-    assert math.isclose(logs["weighted_frames"], 1 / 3, rel_tol=1e-6) and logs["stop_frames"] == 0.0
-
-
-def test_the_stop_window_without_episode_ends_or_indices_is_a_clear_error(plain_dataset):
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-    pre, _ = make_mobilevla_r1_pre_post_processors(make_config())
-    batch = pre(observation(batch=1))
-    batch["action"] = torch.tensor([GO], dtype=torch.float32)
-    no_meta = MobileVLAR1Policy(make_config(stop_loss_weight=2.0, stop_loss_window_s=0.5))
-    with pytest.raises(ValueError, match=r"stop_loss_window_s=0.5 needs the training dataset's episode ends"):
-        no_meta.forward(batch)
-    meta = LeRobotDatasetMetadata("local/tiny", root=plain_dataset)
-    with_meta = MobileVLAR1Policy(make_config(stop_loss_weight=2.0, stop_loss_window_s=0.5), dataset_meta=meta)
-    with pytest.raises(KeyError, match=r"frame index 12 has no 'frames to episode end' value in this dataset"):
-        with_meta.forward({**batch, "index": torch.tensor([12])})
-    with pytest.raises(ValueError, match=r"--policy.stop_loss_window_s=-1.0: expected a finite number of seconds"):
-        make_config(stop_loss_window_s=-1.0)
 
 
 @pytest.mark.parametrize("weight", [0.0, -1.0, float("nan")])
