@@ -9,15 +9,19 @@ Layout (docs: NAVILA_CHECKPOINT.md sections 1-4): `<root>/config.json` (`model_t
 `<root>/mm_projector/` (`mlp_downsample`, tensors `layers.{1,2,4}.*`). Depth Anything V2 is one
 `DepthAnythingForDepthEstimation` directory. The network's sizes come from these configs (`navila_network`),
 so a miniature checkpoint of the same layout gives a miniature network on the same code path.
-A GGUF source (`gguf_file`) gives the LLM's config, weights (dequantised by transformers' GGUF reader) and tokenizer.
+A GGUF source (`gguf_file`) gives the LLM's config, weights (dequantised by transformers' GGUF reader) and tokenizer,
+converted once into a safetensors directory (`gguf_cache`) that every later load reads.
 Safetensors (or GGUF) only, no remote code.
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
 import logging
+import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -77,6 +81,39 @@ def gguf_file(spec: str) -> Path:
     return path
 
 
+def gguf_cache(path: Path) -> Path:
+    """The GGUF file `path` as a transformers directory (config.json, fp32 model.safetensors, tokenizer): made once
+    under `$HF_HOME/lerobot_mobilevla/gguf/<stem>-<sha256 prefix>/` (dequantising SmolLM2 takes 10-30 s on 2 cores,
+    loading the copy about a second), written to a temporary directory and renamed, so a crash leaves nothing half
+    made. The tokenizer's end-of-turn token is the file's `eos_token_id` (transformers' GGUF reader names
+    `<|im_start|>` for SmolLM2)."""
+    from huggingface_hub import constants
+    from transformers import LlamaForCausalLM, PreTrainedTokenizerFast
+
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 24), b""):
+            digest.update(block)
+    directory = Path(constants.HF_HOME) / "lerobot_mobilevla" / "gguf" / f"{path.stem}-{digest.hexdigest()[:16]}"
+    if (directory / "model.safetensors").is_file():
+        return directory
+    log.info("converting %s once into %s (safetensors)", path, directory)
+    llm = LlamaForCausalLM.from_pretrained(str(path.parent), gguf_file=path.name)
+    tokenizer = PreTrainedTokenizerFast.from_pretrained(str(path.parent), gguf_file=path.name)
+    eos = llm.config.eos_token_id
+    if isinstance(eos, int):
+        tokenizer.eos_token = tokenizer.convert_ids_to_tokens(eos)
+    partial = directory.with_name(f"{directory.name}.partial-{os.getpid()}")
+    shutil.rmtree(partial, ignore_errors=True)
+    llm.save_pretrained(partial, safe_serialization=True)
+    tokenizer.save_pretrained(partial)
+    try:
+        partial.rename(directory)
+    except OSError:  # another process made it first
+        shutil.rmtree(partial, ignore_errors=True)
+    return directory
+
+
 def _read_json(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing (NaVILA / Depth Anything checkpoint layout, docs NAVILA_CHECKPOINT.md)")
@@ -129,7 +166,7 @@ def gguf_network(base: MobileVLAModelConfig, path: Path) -> MobileVLAModelConfig
     ValueError naming the file otherwise) and `pretrained={"llm_gguf": path}`."""
     from transformers import AutoConfig
 
-    llm = AutoConfig.from_pretrained(str(path.parent), gguf_file=path.name)
+    llm = AutoConfig.from_pretrained(str(gguf_cache(path)))
     if llm.model_type != "llama":
         raise ValueError(f"{path}: a {llm.model_type!r} LLM; the network's LLM is a Llama (LlamaForCausalLM)")
     data = base.to_dict()
@@ -242,31 +279,25 @@ def load_base(config: MobileVLAModelConfig, navila_path: str, depth_path: str, l
 
 
 def load_gguf_parts(network: MobileVLAModelConfig, path: Path, dtype: torch.dtype | None = None) -> PretrainedParts:
-    """The Llama LLM of the GGUF file `path` (quantised tensors dequantised by transformers, then cast to `dtype`),
+    """The Llama LLM of the GGUF file `path` (dequantised by transformers into `gguf_cache`, then cast to `dtype`),
     with its `LoadReport` entry; every tower and projector is new."""
     from transformers import LlamaConfig, LlamaForCausalLM
 
     llm_config = LlamaConfig.from_dict(network.llm)
-    llm, info = _from_pretrained(LlamaForCausalLM, path.parent, dtype, network.attn_implementation,
-                                 gguf_file=path.name, config=llm_config)
+    llm, info = _from_pretrained(LlamaForCausalLM, gguf_cache(path), dtype, network.attn_implementation,
+                                 use_safetensors=True, config=llm_config)
     report = LoadReport()
     report.sources["llm"] = _entry(path, sorted(llm.state_dict()), **info)
     return PretrainedParts(llm, None, None, {}, report, new=NEW_MODULES + GGUF_NEW_MODULES)
 
 
 def base_tokenizer(network: MobileVLAModelConfig):
-    """The pretrained base's tokenizer (`network.pretrained`): NaVILA's `llm/` one, or the GGUF file's (its
-    chat template inside; the end-of-turn token set to the file's `eos_token_id`, which transformers' GGUF
-    reader gets wrong for SmolLM2: it names `<|im_start|>`)."""
-    from transformers import AutoTokenizer, PreTrainedTokenizerFast
+    """The pretrained base's tokenizer (`network.pretrained`): NaVILA's `llm/` one, or the GGUF file's (its chat
+    template inside, its end-of-turn token the file's `eos_token_id`), read from `gguf_cache`."""
+    from transformers import AutoTokenizer
 
     if "llm_gguf" in network.pretrained:
-        path = Path(network.pretrained["llm_gguf"])
-        tokenizer = PreTrainedTokenizerFast.from_pretrained(str(path.parent), gguf_file=path.name)
-        eos = network.llm.get("eos_token_id")
-        if eos is not None:
-            tokenizer.eos_token = tokenizer.convert_ids_to_tokens(int(eos))
-        return tokenizer
+        return AutoTokenizer.from_pretrained(str(gguf_cache(Path(network.pretrained["llm_gguf"]))))
     return AutoTokenizer.from_pretrained(network.pretrained["navila"], subfolder="llm", trust_remote_code=False)
 
 

@@ -37,6 +37,33 @@ def test_gguf_file_finds_the_package_file_without_importing_it_and_names_the_pac
         gguf_file(str(tmp_path / "weights.bin"))
 
 
+def test_the_gguf_file_is_converted_once_into_a_safetensors_copy_that_loads_the_same_llm_and_tokenizer(tmp_path, monkeypatch):
+    from huggingface_hub import constants
+    from transformers import AutoTokenizer, LlamaForCausalLM, PreTrainedTokenizerFast
+
+    from lerobot_mobilevla.model.config import SMOLLM2_GGUF
+    from lerobot_mobilevla.model.navila import gguf_cache, gguf_file
+
+    monkeypatch.setattr(constants, "HF_HOME", str(tmp_path / "hf"))
+    path = gguf_file(SMOLLM2_GGUF)
+    cache = gguf_cache(path)
+    assert cache.parent == tmp_path / "hf" / "lerobot_mobilevla" / "gguf" and (cache / "model.safetensors").is_file()
+    assert [p.name for p in cache.parent.iterdir()] == [cache.name]  # no partial directory left
+    made = (cache / "model.safetensors").stat().st_mtime_ns
+    assert gguf_cache(path) == cache and (cache / "model.safetensors").stat().st_mtime_ns == made  # not made again
+
+    direct = LlamaForCausalLM.from_pretrained(str(path.parent), gguf_file=path.name).state_dict()
+    copied = LlamaForCausalLM.from_pretrained(str(cache), use_safetensors=True).state_dict()
+    assert direct.keys() == copied.keys()
+    for name, tensor in direct.items():
+        torch.testing.assert_close(copied[name], tensor, rtol=0, atol=0, msg=name)
+    tokenizer = AutoTokenizer.from_pretrained(str(cache))
+    reference = PreTrainedTokenizerFast.from_pretrained(str(path.parent), gguf_file=path.name)
+    text = "go to the yellow cylinder <think>2.1 m ahead</think>"
+    assert tokenizer(text).input_ids == reference(text).input_ids
+    assert tokenizer.eos_token == "<|im_end|>" and tokenizer.chat_template == reference.chat_template
+
+
 @pytest.mark.e2e
 def test_small_preset_trains_with_lerobot_train_reloads_base_plus_adapter_and_acts(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
