@@ -1,4 +1,4 @@
-"""research/perception_probe.py end to end on a tiny sample of real expert frames (MuJoCo), and its scoring."""
+"""scripts/perception_probe.py end to end on a tiny sample of real expert frames (MuJoCo), and its scoring."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from cli_env import cli_env, load_script, refusal
 
-SCRIPT = Path(__file__).resolve().parents[1] / "perception_probe.py"
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "perception_probe.py"
 
 
 @pytest.fixture(scope="module")

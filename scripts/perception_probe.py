@@ -1,6 +1,6 @@
 """Can an RGB tower see what the task needs? Linear and small-MLP probes on its frozen features of expert frames.
 
-    python research/perception_probe.py [--tasks all] [--episodes 12] [--frame-stride 2] [--sizes 64 96 128] \\
+    python scripts/perception_probe.py [--tasks all] [--episodes 12] [--frame-stride 2] [--sizes 64 96 128] \\
         [--towers siglip-random effnet-random effnet-imagenet] [--tokens-per-image 4] [--json out.json]
 
 Renders the scripted expert's episodes of our MuJoCo world (QUARD tasks, `--render-size` pixels; episode
