@@ -43,7 +43,23 @@ from lerobot_mobilevla.cli import docstring_parser
 BIN = Path(sys.executable).parent
 WANDB_PROJECT = "mobilevla-r1"
 DONE = "stage_done.json"
+SFT_SEED = 1000  # an SFT phase's lerobot-train --seed when neither the phase nor the preset's "sft" names one
 PEAK_RSS = Path(__file__).resolve().parent / "scripts" / "peak_rss.py"  # the stages' launcher (peak memory)
+
+
+def offset_seeds(preset: dict, offset: int) -> dict:
+    """A copy of `preset` with every training seed + `offset` (each SFT phase's and the GRPO stage's, whose runs and
+    rounds follow it), the data's unchanged: a second seed of a recipe on the same data."""
+    preset = json.loads(json.dumps(preset))
+    sft = preset["sft"]
+    for phase in sft["phases"]:
+        phase["seed"] = phase.get("seed", sft.get("seed", SFT_SEED)) + offset
+    if preset.get("grpo"):
+        from lerobot_mobilevla.rl.grpo import GRPOConfig
+
+        loop = preset["grpo"].setdefault("grpo", {})
+        loop["seed"] = loop.get("seed", GRPOConfig.seed) + offset
+    return preset
 
 
 def load_preset(path: Path) -> dict:
@@ -174,7 +190,7 @@ def stage_sft(preset: dict, data_root: Path, repo_id: str, out: Path, launch: li
         common = [f"--dataset.repo_id={repo_id}", f"--dataset.root={data_root}", f"--steps={phase['steps']}",
                   f"--batch_size={sft.get('batch_size', 8)}", f"--log_freq={sft.get('log_freq', 25)}",
                   f"--save_freq={phase['steps']}", f"--num_workers={sft.get('num_workers', 0)}", *wandb_sft_flags(wandb),
-                  f"--seed={phase.get('seed', sft.get('seed', 1000))}"]
+                  f"--seed={phase.get('seed', sft.get('seed', SFT_SEED))}"]
         if checkpoint.is_dir():  # interrupted after a checkpoint: lerobot-train's own resume
             cmd = [*launch, str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true"]
         else:
@@ -313,6 +329,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--accelerate-config", type=Path, default=None,
                         help="an `accelerate launch` config file (DeepSpeed / FSDP, e.g. policy_configs/accelerate/*.yaml)")
     parser.add_argument("--wandb", action="store_true", help="log SFT and GRPO to Weights & Biases (WANDB_MODE: online, offline)")
+    parser.add_argument("--seed-offset", type=int, default=0,
+                        help="add this to every training seed (SFT phases, GRPO) for another seed of the recipe; the data stays the preset's")
     parser.add_argument("--wandb-project", default=WANDB_PROJECT, help="the W&B project (with --wandb)")
     args = parser.parse_args(argv)
     if args.accelerate_config is not None and not args.accelerate_config.is_file():
@@ -320,6 +338,8 @@ def main(argv: list[str] | None = None) -> None:
     launch = launcher(args.num_processes, args.accelerate_config)
     wandb = args.wandb_project if args.wandb else None
     preset = load_preset(args.config)
+    if args.seed_offset:
+        preset = offset_seeds(preset, args.seed_offset)
     out = args.output_dir or Path("outputs") / preset.get("name", args.config.stem)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()

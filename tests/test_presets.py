@@ -35,3 +35,13 @@ def test_preset_loads_and_its_policy_config_is_valid(path):
         cfg = MobileVLAR1Config(**flags)
         assert cfg.model["tokens_per_image"] == flags.get("tokens_per_image", cfg.model["tokens_per_image"])
         assert list(cfg.actions) == list(DEFAULT_ACTIONS)
+
+
+def test_seed_offset_moves_every_training_seed_and_leaves_the_data():
+    train = _train_module()
+    preset = train.load_preset(ROOT / "policy_configs" / "tiny_scenes_stop.json")
+    second = train.offset_seeds(preset, 1)
+    assert [p["seed"] for p in second["sft"]["phases"]] == [1001, 1001, 1001, 2001, 3001]  # defaults 1000 / named
+    assert second["grpo"]["grpo"]["seed"] == 4001 and second["data"] == preset["data"]
+    assert "seed" not in preset["sft"]["phases"][0]  # the loaded preset is left as it was
+    assert train.offset_seeds(train.load_preset(ROOT / "policy_configs" / "tiny.json"), 2)["grpo"]["grpo"]["seed"] == 2
