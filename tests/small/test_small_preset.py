@@ -17,6 +17,18 @@ from cli_env import cli_env
 from rl.grpo_stage_helpers import REPO_ID, write_expert_dataset
 
 BIN = Path(sys.executable).parent
+@pytest.fixture(scope="module")
+def gguf_home(tmp_path_factory):
+    """An `HF_HOME` of this module's own (in this process and for its CLIs): the GGUF file is converted into it
+    once, by the first test that loads the LLM, and read from it after."""
+    from huggingface_hub import constants
+
+    home = tmp_path_factory.mktemp("hf_home")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(constants, "HF_HOME", str(home))
+        yield home
+
+
 TEST_SIZES = {"image_size": 64, "num_points": 64, "points": {"hidden_size": 32, "num_layers": 1, "patch_size": 32},
               "tokens_per_points": 8, "tokens_per_image": 4}
 
@@ -37,17 +49,15 @@ def test_gguf_file_finds_the_package_file_without_importing_it_and_names_the_pac
         gguf_file(str(tmp_path / "weights.bin"))
 
 
-def test_the_gguf_file_is_converted_once_into_a_safetensors_copy_that_loads_the_same_llm_and_tokenizer(tmp_path, monkeypatch):
-    from huggingface_hub import constants
+def test_the_gguf_file_is_converted_once_into_a_safetensors_copy_that_loads_the_same_llm_and_tokenizer(gguf_home):
     from transformers import AutoTokenizer, LlamaForCausalLM, PreTrainedTokenizerFast
 
     from lerobot_mobilevla.model.config import SMOLLM2_GGUF
     from lerobot_mobilevla.model.navila import gguf_cache, gguf_file
 
-    monkeypatch.setattr(constants, "HF_HOME", str(tmp_path / "hf"))
     path = gguf_file(SMOLLM2_GGUF)
     cache = gguf_cache(path)
-    assert cache.parent == tmp_path / "hf" / "lerobot_mobilevla" / "gguf" and (cache / "model.safetensors").is_file()
+    assert cache.parent == gguf_home / "lerobot_mobilevla" / "gguf" and (cache / "model.safetensors").is_file()
     assert [p.name for p in cache.parent.iterdir()] == [cache.name]  # no partial directory left
     made = (cache / "model.safetensors").stat().st_mtime_ns
     assert gguf_cache(path) == cache and (cache / "model.safetensors").stat().st_mtime_ns == made  # not made again
@@ -65,7 +75,7 @@ def test_the_gguf_file_is_converted_once_into_a_safetensors_copy_that_loads_the_
 
 
 @pytest.mark.e2e
-def test_small_preset_trains_with_lerobot_train_reloads_base_plus_adapter_and_acts(tmp_path):
+def test_small_preset_trains_with_lerobot_train_reloads_base_plus_adapter_and_acts(tmp_path, gguf_home):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors
     from safetensors import safe_open
@@ -81,7 +91,8 @@ def test_small_preset_trains_with_lerobot_train_reloads_base_plus_adapter_and_ac
          "--policy.use_amp=false", "--policy.push_to_hub=false",
          f"--policy.model_overrides={json.dumps(TEST_SIZES)}", f"--dataset.repo_id={REPO_ID}", f"--dataset.root={data}",
          f"--output_dir={out}", "--steps=2", "--batch_size=1", "--log_freq=1", "--save_freq=2", "--num_workers=0",
-         "--wandb.enable=false"], capture_output=True, text=True, timeout=600, env=cli_env(tmp_path, threads=1))
+         "--wandb.enable=false"], capture_output=True, text=True, timeout=600,
+        env={**cli_env(tmp_path, threads=1), "HF_HOME": str(gguf_home)})
     assert done.returncode == 0, (done.stdout[-2000:], done.stderr[-4000:])
     assert len(re.findall(r"step:\d+ .*?loss:([0-9.]+)", done.stdout + done.stderr)) == 2
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
