@@ -15,8 +15,8 @@ last checkpoint) and each checkpoint kept under `<output-dir>/`:
 3. `grpo/`: the GRPO stage (`lerobot_mobilevla.rl.stage`, the preset's "grpo" section: its typed config as JSON,
    `python -m lerobot_mobilevla.rl.stage --help`) from the SFT checkpoint: the paper's offline GRPO on
    step-level frames, or episodes GRPO; one run, or rounds of same-init runs and their weight averages.
-4. `baselines/<name>/`: LeRobot policies (ACT) trained on the RGB-only copy of the same data with the
-   same number of steps and batch size (or the steps a preset gives the baseline, to match CPU time).
+4. `baselines/<name>/`: LeRobot policies (ACT) trained on the RGB-only copy of the same data (`data_rgb/`,
+   made by `lerobot-edit-dataset`'s remove_feature: seconds, not a second render) with the same number of steps and batch size (or the steps a preset gives the baseline, to match CPU time).
 5. `eval/`: `eval.py` over the task suite on held-out seeds: the paper's tables for our world
    (Markdown, CSV, PNG) and a few videos; printed at the end.
 
@@ -242,19 +242,28 @@ def run_grpo(grpo: dict, sft_checkpoint: Path, data_root: Path, repo_id: str, gr
     return checkpoint
 
 
-def stage_baselines(preset: dict, out: Path) -> dict[str, Path]:
-    """LeRobot baselines (e.g. ACT) trained on the RGB-only copy of the same expert data with the same
-    budget as SFT (LeRobot's image policies take 3-channel cameras only): SFT's steps and batch, or the
-    baseline's own `"steps"` where the preset matches CPU time instead. -> name -> pretrained_model dir."""
+def non_rgb_observations(data_root: Path) -> list[str]:
+    """The dataset's observation features other than 3-channel cameras and `observation.state` (depth video,
+    point cloud), from its `meta/info.json`."""
+    features = json.loads((data_root / "meta" / "info.json").read_text())["features"]
+    return [key for key, f in features.items() if key.startswith("observation.") and key != "observation.state"
+            and not (f["dtype"] in ("video", "image") and f["shape"][-1] == 3)]
+
+
+def stage_baselines(preset: dict, data_root: Path, repo_id: str, out: Path) -> dict[str, Path]:
+    """LeRobot baselines (e.g. ACT) trained on the RGB-only copy of the same expert data (LeRobot's image policies
+    take 3-channel cameras only; the copy is `lerobot-edit-dataset`'s remove_feature) with the same budget as SFT:
+    SFT's steps and batch, or the baseline's own `"steps"` where the preset matches CPU time instead.
+    -> name -> pretrained_model dir."""
     baselines = preset.get("baselines") or {}
     if not baselines:
         return {}
-    gen = preset["data"]["generate"]
-    rgb_root, rgb_repo = out / "data_rgb", f"local/{preset.get('name', 'mobilevla')}_sim_rgb"
+    rgb_root, rgb_repo = out / "data_rgb", f"{repo_id}_rgb"
     if not finished(out / "data_rgb_stage"):
-        cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", gen.get("task", "all"),
-               "--episodes", str(gen["episodes"]), "--root", str(rgb_root), "--repo-id", rgb_repo,
-               "--seed", str(gen.get("seed", 0)), "--image-size", str(gen.get("image_size", 128)), "--no-depth", "--no-points"]
+        shutil.rmtree(rgb_root, ignore_errors=True)  # a copy interrupted while writing is made again
+        cmd = [str(BIN / "lerobot-edit-dataset"), f"--repo_id={repo_id}", f"--root={data_root}", f"--new_repo_id={rgb_repo}",
+               f"--new_root={rgb_root}", "--operation.type=remove_feature",
+               f"--operation.feature_names={json.dumps(non_rgb_observations(data_root))}"]
         usage = run(cmd, out / "logs" / "data_rgb.log")
         mark_finished(out / "data_rgb_stage", {"root": str(rgb_root), **usage})
     sft = preset["sft"]
@@ -351,7 +360,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"\nfinal checkpoint: {checkpoint}  ({time.perf_counter() - start:.0f} s this run so far)")
     show_decisions(checkpoint, data_root, repo_id)
     if not args.skip_eval:
-        checkpoints.update(stage_baselines(preset, out))
+        checkpoints.update(stage_baselines(preset, data_root, repo_id, out))
         stage_eval(preset, checkpoints, data_root, out)
     print(f"\nstages (as measured when each finished; stage_done.json):\n{stage_table(out)}")
     print(f"\ndone in {time.perf_counter() - start:.0f} s this run; outputs in {out}")

@@ -62,6 +62,9 @@ def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining_and_
     for stage in ("data_stage", "sft/reasoning/stage", "sft/step/stage", "grpo/stage", "data_rgb_stage",
                   "baselines/act/stage", "eval_stage"):
         assert (out / stage / "stage_done.json").is_file(), stage
+    rgb, data = (json.loads((out / name / "meta" / "info.json").read_text()) for name in ("data_rgb", "data"))
+    assert {k for k in rgb["features"] if k.startswith("observation.")} == {"observation.images.rgb", "observation.state"}
+    assert rgb["total_frames"] == data["total_frames"]  # ACT's copy: the same frames without depth and points
     step = json.loads((out / "sft" / "step" / "stage" / "stage_done.json").read_text())
     assert step["recipe"] == "mobilevla_cot_step" and step["steps"] == 2
     for stage in ("sft/step/stage", "grpo/stage", "eval_stage"):  # each stage's own peak memory (a torch process)
