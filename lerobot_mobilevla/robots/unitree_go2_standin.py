@@ -46,6 +46,12 @@ class StandInGo2:
         self._stop = threading.Event()
         self._published = threading.Event()
         self._thread: threading.Thread | None = None
+        self._answer_delays: list[float] = []  # a slow link: the next requests answered this late (s), in turn
+
+    def delay_answers(self, *seconds: float) -> None:
+        """Answer the next `len(seconds)` sport requests that many seconds late each (a slow or lossy link)."""
+        with self._lock:
+            self._answer_delays.extend(float(s) for s in seconds)
 
     def start(self) -> StandInGo2:
         from unitree_sdk2py.core.channel import ChannelPublisher
@@ -102,6 +108,8 @@ class StandInGo2:
                 if self.log_path is not None:
                     with self.log_path.open("a") as f:
                         f.write(json.dumps(record) + "\n")
+                delay = self._answer_delays.pop(0) if self._answer_delays else 0.0
+            time.sleep(delay)
             return 0, ""
         return handle
 

@@ -147,6 +147,25 @@ def test_legged_state_front_camera_and_stop_on_exception_in_process(standin, tmp
     assert standin.calls_since(t0)[-1]["api_id"] == STOP and not robot.is_connected
 
 
+def test_a_stop_move_answered_too_late_is_sent_again(standin, tmp_path):
+    """A slow link: the first two StopMoves are answered after the client's timeout (SDK code 3104); connect
+    and disconnect each send one again, and the Go2 ends stopped."""
+    cfg = UnitreeGo2Config(domain_id=DOMAIN, network_interface="lo", timeout_s=0.5, calibration_dir=tmp_path)
+    robot = make_robot_from_config(cfg)
+    t0 = time.time()
+    standin.delay_answers(0.7)
+    robot.connect()
+    assert robot.is_connected and list(robot.calls)[:2] == [("StopMove", ()), ("StopMove", ())]
+    robot.send_action(vector_to_action([0.2, 0.0, 0.0, ID("move")]))
+    time.sleep(0.2)
+    standin.delay_answers(0.7)
+    robot.disconnect()
+    assert list(robot.calls)[-2:] == [("StopMove", ()), ("StopMove", ())] and not robot.is_connected
+    calls = collapsed(standin.calls_since(t0))
+    assert [api for api, _ in calls] == [STOP, MOVE, STOP], calls  # repeats merged: each StopMove arrived twice
+    assert sum(c["api_id"] == STOP for c in standin.calls_since(t0)) == 4 and standin.velocity == (0.0, 0.0, 0.0)
+
+
 def test_dry_run_sends_nothing(standin, tmp_path):
     cfg = UnitreeGo2Config(domain_id=DOMAIN, network_interface="lo", dry_run=True, calibration_dir=tmp_path)
     t0 = time.time()
