@@ -16,6 +16,7 @@ Safetensors (or GGUF) only, no remote code.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.util
 import json
@@ -81,6 +82,16 @@ def gguf_file(spec: str) -> Path:
     return path
 
 
+@functools.lru_cache(maxsize=8)
+def _file_digest(path: str, size: int, mtime_ns: int) -> str:
+    """sha256 of a file, once per (path, size, mtime) in a process: one policy build asks for it three times."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 24), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def gguf_cache(path: Path) -> Path:
     """The GGUF file `path` as a transformers directory (config.json, fp32 model.safetensors, tokenizer): made once
     under `$HF_HOME/lerobot_mobilevla/gguf/<stem>-<sha256 prefix>/` (dequantising SmolLM2 takes 10-30 s on 2 cores,
@@ -90,11 +101,9 @@ def gguf_cache(path: Path) -> Path:
     from huggingface_hub import constants
     from transformers import LlamaForCausalLM, PreTrainedTokenizerFast
 
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 24), b""):
-            digest.update(block)
-    directory = Path(constants.HF_HOME) / "lerobot_mobilevla" / "gguf" / f"{path.stem}-{digest.hexdigest()[:16]}"
+    stat = path.stat()
+    digest = _file_digest(str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+    directory = Path(constants.HF_HOME) / "lerobot_mobilevla" / "gguf" / f"{path.stem}-{digest[:16]}"
     if (directory / "model.safetensors").is_file():
         return directory
     log.info("converting %s once into %s (safetensors)", path, directory)

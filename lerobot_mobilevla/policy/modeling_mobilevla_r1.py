@@ -324,8 +324,9 @@ class MobileVLAR1Policy(PreTrainedPolicy):
 
     # -------------------------------------------------------------------------------------- training
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        """Masked next-token CE on the target completion (its stop frames weighted `stop_loss_weight` times; + the weighted goal loss when on); a CoT longer than `max_target_tokens` is
-        cut inside its reasoning, keeping the answer (`fit_target_ids`). -> (loss, logs)."""
+        """Masked next-token CE on the target completion (its stop frames weighted `stop_loss_weight` times; + the
+        weighted goal loss when on); a CoT longer than `max_target_tokens` is cut inside its reasoning, keeping the
+        answer (`fit_target_ids`). -> (loss, logs)."""
         batch = self.with_episode_history(batch)
         inputs = self.model_inputs(batch)
         b = inputs["pixel_values"].shape[0]
