@@ -94,8 +94,8 @@ def _file_digest(path: str, size: int, mtime_ns: int) -> str:
 
 def gguf_cache(path: Path) -> Path:
     """The GGUF file `path` as a transformers directory (config.json, fp32 model.safetensors, tokenizer): made once
-    under `$HF_HOME/lerobot_mobilevla/gguf/<stem>-<sha256 prefix>/` (dequantising SmolLM2 takes 10-30 s on 2 cores,
-    loading the copy about a second), written to a temporary directory and renamed, so a crash leaves nothing half
+    under `$HF_HOME/lerobot_mobilevla/gguf/<stem>-<sha256 prefix>/` (reading SmolLM2 from its GGUF file takes about
+    37 s on one CPU thread, the copy about 5 s: benchmarks/bench_gguf_cache.py), written to a temporary directory and renamed, so a crash leaves nothing half
     made. The tokenizer's end-of-turn token is the file's `eos_token_id` (transformers' GGUF reader names
     `<|im_start|>` for SmolLM2)."""
     from huggingface_hub import constants
