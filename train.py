@@ -5,7 +5,8 @@
     python train.py --config policy_configs/tiny.json --output-dir outputs/run2 --push-to-hub user/mobilevla-r1-tiny
 
 Stages, each resumable (a finished stage is skipped; an interrupted lerobot-train run resumes from its
-last checkpoint) and each checkpoint kept under `<output-dir>/`:
+last checkpoint, saved every `sft.save_freq` steps, 1000 unless the preset says) and each checkpoint kept
+under `<output-dir>/`:
 
 1. `data/`: our MuJoCo expert's LeRobotDataset with step / episode / navigation CoT
    (`lerobot_mobilevla.envs.generate_dataset`), unless the preset names an existing dataset.
@@ -44,6 +45,7 @@ BIN = Path(sys.executable).parent
 WANDB_PROJECT = "mobilevla-r1"
 DONE = "stage_done.json"
 SFT_SEED = 1000  # an SFT phase's lerobot-train --seed when neither the phase nor the preset's "sft" names one
+SAVE_FREQ = 1000  # lerobot-train --save_freq (steps) when the preset's "sft" names none: what a killed run loses at most
 PEAK_RSS = Path(__file__).resolve().parent / "scripts" / "peak_rss.py"  # the stages' launcher (peak memory)
 
 
@@ -176,6 +178,20 @@ def _policy_flags(policy: dict) -> list[str]:
     return [f"--policy.{key}={value if isinstance(value, str) else json.dumps(value)}" for key, value in policy.items()]
 
 
+def save_freq(sft: dict, steps: int) -> int:
+    """A run's checkpoint interval in steps: the preset's `sft.save_freq` (else SAVE_FREQ), at most its `steps`."""
+    return min(int(sft.get("save_freq", SAVE_FREQ)), steps)
+
+
+def resumed_or_fresh(launch: list[str], checkpoint: Path, run_dir: Path, fresh: list[str]) -> list[str]:
+    """The lerobot-train command of a run: its own `--resume` from `checkpoint` (the run's last one) when an
+    interrupted run left one, else `fresh` (the run's flags) in a cleared `run_dir`."""
+    if checkpoint.is_dir():
+        return [*launch, str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true"]
+    shutil.rmtree(run_dir, ignore_errors=True)
+    return [*launch, str(BIN / "lerobot-train"), *fresh]
+
+
 def stage_sft(preset: dict, data_root: Path, repo_id: str, out: Path, launch: list[str] = (), wandb: str | None = None) -> Path:
     """The cold start, phase by phase through lerobot-train (`launch`: the `launcher` prefix, `wandb`: a W&B
     project). -> the last phase's pretrained_model dir."""
@@ -187,23 +203,20 @@ def stage_sft(preset: dict, data_root: Path, repo_id: str, out: Path, launch: li
         if finished(phase_dir / "stage"):
             previous = checkpoint
             continue
-        common = [f"--dataset.repo_id={repo_id}", f"--dataset.root={data_root}", f"--steps={phase['steps']}",
-                  f"--batch_size={sft.get('batch_size', 8)}", f"--log_freq={sft.get('log_freq', 25)}",
-                  f"--save_freq={phase['steps']}", f"--num_workers={sft.get('num_workers', 0)}", *wandb_sft_flags(wandb),
-                  f"--seed={phase.get('seed', sft.get('seed', SFT_SEED))}"]
-        if checkpoint.is_dir():  # interrupted after a checkpoint: lerobot-train's own resume
-            cmd = [*launch, str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true"]
+        policy = {**preset["policy"], **phase.get("policy", {}), "recipe": phase["recipe"], "push_to_hub": "false"}
+        if previous is None:
+            source = [f"--policy.type={policy.pop('type', 'mobilevla_r1')}"]
         else:
-            shutil.rmtree(phase_dir, ignore_errors=True)
-            policy = {**preset["policy"], **phase.get("policy", {}), "recipe": phase["recipe"], "push_to_hub": "false"}
-            if previous is None:
-                source = [f"--policy.type={policy.pop('type', 'mobilevla_r1')}"]
-            else:
-                policy.pop("type", None)
-                for key in ("preset", "model"):  # fixed by the checkpoint
-                    policy.pop(key, None)
-                source = [f"--policy.path={previous}"]
-            cmd = [*launch, str(BIN / "lerobot-train"), *source, *_policy_flags(policy), f"--output_dir={phase_dir}", *common]
+            policy.pop("type", None)
+            for key in ("preset", "model"):  # fixed by the checkpoint
+                policy.pop(key, None)
+            source = [f"--policy.path={previous}"]
+        cmd = resumed_or_fresh(launch, checkpoint, phase_dir, [
+            *source, *_policy_flags(policy), f"--output_dir={phase_dir}", f"--dataset.repo_id={repo_id}",
+            f"--dataset.root={data_root}", f"--steps={phase['steps']}", f"--batch_size={sft.get('batch_size', 8)}",
+            f"--log_freq={sft.get('log_freq', 25)}", f"--save_freq={save_freq(sft, phase['steps'])}",
+            f"--num_workers={sft.get('num_workers', 0)}", *wandb_sft_flags(wandb),
+            f"--seed={phase.get('seed', sft.get('seed', SFT_SEED))}"])
         usage = run(cmd, out / "logs" / f"sft_{phase['name']}.log")
         mark_finished(phase_dir / "stage", {"checkpoint": str(checkpoint), **usage, "recipe": phase["recipe"], "steps": phase["steps"]})
         previous = checkpoint
@@ -277,10 +290,11 @@ def stage_baselines(preset: dict, data_root: Path, repo_id: str, out: Path) -> d
         checkpoints[name] = checkpoint
         if finished(run_dir / "stage"):
             continue
-        shutil.rmtree(run_dir, ignore_errors=True)
-        cmd = [str(BIN / "lerobot-train"), *_policy_flags({**policy, "push_to_hub": "false"}), f"--dataset.repo_id={rgb_repo}",
-               f"--dataset.root={rgb_root}", f"--output_dir={run_dir}", f"--steps={steps}", f"--batch_size={sft.get('batch_size', 8)}",
-               f"--log_freq={sft.get('log_freq', 25)}", f"--save_freq={steps}", "--num_workers=0", "--wandb.enable=false"]
+        cmd = resumed_or_fresh([], checkpoint, run_dir, [
+            *_policy_flags({**policy, "push_to_hub": "false"}), f"--dataset.repo_id={rgb_repo}", f"--dataset.root={rgb_root}",
+            f"--output_dir={run_dir}", f"--steps={steps}", f"--batch_size={sft.get('batch_size', 8)}",
+            f"--log_freq={sft.get('log_freq', 25)}", f"--save_freq={save_freq(sft, steps)}", "--num_workers=0",
+            "--wandb.enable=false"])
         usage = run(cmd, out / "logs" / f"baseline_{name}.log")
         mark_finished(run_dir / "stage", {"checkpoint": str(checkpoint), **usage, "steps": steps})
     return checkpoints

@@ -1,9 +1,11 @@
 """train.py end to end on a micro preset, the way `make demo` runs it: expert data, the two SFT phases
 through the real lerobot-train, GRPO, LeRobot's ACT on the RGB-only copy of the data, eval.py through the
 real lerobot-eval; then a second call that finds every stage finished, trains nothing again and pushes the
-final checkpoint (`--push-to-hub`, to a minimal Hub on 127.0.0.1), which a user elsewhere loads back by repo id."""
+final checkpoint (`--push-to-hub`, to a minimal Hub on 127.0.0.1), which a user elsewhere loads back by repo id;
+then a phase cut off after its first checkpoint resumes from it through lerobot-train's own --resume."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +22,7 @@ MICRO_PRESET = {
     "data": {"generate": {"task": "go_to,crawl", "episodes": 1, "seed": 0, "image_size": 32}},
     # the goal loss on: its targets reach the policy through lerobot-train by frame index
     "policy": {"type": "mobilevla_r1", "preset": "tiny", "device": "cpu", "goal_loss_weight": 0.5},
-    "sft": {"batch_size": 2, "log_freq": 1, "phases": [
+    "sft": {"batch_size": 2, "log_freq": 1, "save_freq": 1, "phases": [
         {"name": "reasoning", "recipe": "mobilevla_cot_reasoning", "steps": 2},
         {"name": "step", "recipe": "mobilevla_cot_step", "steps": 2},
     ]},
@@ -108,6 +110,20 @@ def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining_and_
     tokenizer = json.loads((grpo / "tokenizer.json").read_text())
     assert pulled["vocab"] == {**tokenizer["model"]["vocab"], **{t["content"]: t["id"] for t in tokenizer["added_tokens"]}}
     assert pulled["pre_steps"] == len(json.loads((grpo / "policy_preprocessor.json").read_text())["steps"])
+
+    # a phase killed after its first checkpoint (sft.save_freq 1: one a step) goes on from it, not from step 0
+    step_dir = out / "sft" / "step"
+    assert sorted(path.name for path in (step_dir / "checkpoints").iterdir()) == ["000001", "000002", "last"]
+    (step_dir / "stage" / "stage_done.json").unlink()
+    shutil.rmtree(step_dir / "checkpoints" / "000002")
+    last = step_dir / "checkpoints" / "last"
+    last.unlink()
+    last.symlink_to("000001")
+    third = run_train(preset, out, tmp_path, "--skip-grpo", "--skip-eval")
+    commands = [line for line in third.stdout.splitlines() if line.startswith("$ ")]  # train.py's `run` prints each
+    assert len(commands) == 1 and commands[0].endswith(f"--config_path={last / 'pretrained_model' / 'train_config.json'} --resume=true")
+    assert json.loads((last / "training_state" / "training_step.json").read_text())["step"] == 2
+    assert (step_dir / "stage" / "stage_done.json").is_file()
 
 
 TOUCH_MB = 'import sys; n = int(sys.argv[1]) * 2**20; b = bytearray(n); b[::4096] = bytes([1]) * len(range(0, n, 4096))'
