@@ -10,7 +10,6 @@ size on disk are reported). The 1-minute load average is recorded: on a shared m
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -18,6 +17,8 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+from lerobot_mobilevla.cli import docstring_parser
 
 LOAD = {
     "gguf": """
@@ -41,7 +42,7 @@ def timed(kind: str, path: Path, env: dict[str, str]) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = docstring_parser(__doc__)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
