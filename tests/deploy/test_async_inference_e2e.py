@@ -26,6 +26,7 @@ from lerobot_mobilevla.robots.instruction import scene_instruction
 from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES
 
 pytest.importorskip("grpc", reason="the [async] extra (grpcio) is not installed")
+STOP_S = 90  # how long a process may take to exit after Ctrl-C
 HOLD = 5  # n_action_steps of the served copy: one decision a 0.5 s chunk at 10 Hz
 pytestmark = pytest.mark.e2e
 
@@ -46,9 +47,28 @@ def wait_for(predicate, timeout_s: float, what: str, proc: subprocess.Popen) -> 
     raise AssertionError(f"{what}: not within {timeout_s} s")
 
 
+def stop_or_dump(proc: subprocess.Popen | None) -> bool:
+    """Ctrl-C `proc` and wait `STOP_S`; True when it exited (or never ran). One that overstays gets SIGABRT, on
+    which Python's faulthandler (`PYTHONFAULTHANDLER=1`) writes every thread's stack to its stderr, then SIGKILL."""
+    if proc is None or proc.poll() is not None:
+        return True
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=STOP_S)  # a loaded 2-core machine: the client joins its receiver thread
+        return True
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        return False
+
+
 def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
     port, commands_log = free_port(), tmp_path / "commands.jsonl"
-    env = cli_env(tmp_path)
+    env = {**cli_env(tmp_path), "PYTHONFAULTHANDLER": "1"}  # SIGABRT dumps every thread's stack (stop_or_dump)
     server_log, client_log = (tmp_path / "server.log").open("w+"), (tmp_path / "client.log").open("w+")
     server = subprocess.Popen([sys.executable, "-m", "lerobot_mobilevla.deploy.policy_server", "--host=127.0.0.1",
                                f"--port={port}", "--fps=10"], stdout=server_log, stderr=subprocess.STDOUT, env=env,
@@ -68,15 +88,8 @@ def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
         wait_for(lambda: commands_log.is_file() and len(commands_log.read_text().splitlines()) >= 3 * HOLD, 240,
                  "15 commands at the robot", client)
     finally:
-        killed = []
-        for proc in (client, server):  # the client first (its Ctrl-C stops and disconnects the robot), then the server
-            if proc is not None and proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(timeout=90)  # a loaded 2-core machine: the client joins its receiver thread
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    killed.append(proc.args[2])
+        killed = [name for proc, name in ((client, "robot_client"), (server, "policy_server"))
+                  if not stop_or_dump(proc)]  # the client first: its Ctrl-C stops and disconnects the robot
     server_text = Path(server_log.name).read_text()
     assert "Policy type: mobilevla_r1" in server_text
     assert f"action shape: torch.Size([1, {HOLD}, 4])" in server_text  # one decision, held for the chunk
@@ -90,5 +103,7 @@ def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
         assert list(line["received"]) == list(ACTION_NAMES)
         assert line["received"]["action_id.pos"] in range(len(DEFAULT_ACTIONS))
     assert received[-1]["goal_distance_m"] < received[0]["goal_distance_m"] - 0.2, (received[0], received[-1])
-    assert not killed, f"did not stop within 90 s of Ctrl-C: {killed}"
+    assert not killed, f"did not stop within {STOP_S} s of Ctrl-C: {killed}; their stacks:\n" + "\n".join(
+        f"--- {name}\n" + Path(log.name).read_text()[-6000:] for name, log in (("robot_client", client_log),
+                                                                      ("policy_server", server_log)) if name in killed)
     assert "Client stopped" in Path(client_log.name).read_text()
