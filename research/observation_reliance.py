@@ -39,6 +39,36 @@ def command_errors(commands: np.ndarray, truth: np.ndarray) -> dict[str, float]:
             "action_acc": float((np.round(commands[:, 3]) == truth[:, 3]).mean()), "wz_sign_agreement": sign}
 
 
+def policy_and_frames(policy_path: Path, dataset_root: Path, repo_id: str, count: int, seed: int) -> tuple:
+    """The checkpoint at `policy_path` in eval mode (its CoT and goal targets read from the dataset) with its
+    preprocessor, and `count` random frames of the dataset (all when it has fewer; picked by `seed`), each with
+    the policy's own frame history -> (policy, preprocessor, frames). Refuses a path that is no checkpoint or
+    no LeRobotDataset, naming the flag."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from tqdm import tqdm
+
+    from lerobot_mobilevla.data.cot_targets import CoTTargets
+    from lerobot_mobilevla.data.frame_column import FrameColumn
+    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint
+
+    try:
+        policy, pre, _ = load_checkpoint(policy_path)
+    except FileNotFoundError as exc:
+        raise SystemExit(f"--policy-path: {exc}") from exc
+    if not (dataset_root / "meta" / "info.json").is_file():
+        raise SystemExit(f"--dataset-root={dataset_root}: not a LeRobotDataset (no meta/info.json)")
+    policy.eval()
+    meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
+    dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    policy.cot_targets = CoTTargets.from_dataset_meta(meta, policy.config.recipe)
+    if policy.goal_head is not None:
+        policy.goal_targets = FrameColumn.from_dataset_meta(meta, policy.config.goal_key)
+    picked = random.Random(seed).sample(range(len(dataset)), min(count, len(dataset)))
+    return policy, pre, [dataset[i] for i in tqdm(picked, desc="frames", unit="frame")]
+
+
 def main(argv: list[str] | None = None) -> None:
     p = docstring_parser(__doc__)
     p.add_argument("--policy-path", type=Path, required=True, help="a mobilevla_r1 pretrained_model directory")
@@ -49,32 +79,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=0, help="picks the frames and the permutation")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = p.parse_args(argv)
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.utils.collate import lerobot_collate_fn
     from tqdm import tqdm
 
     from lerobot_mobilevla import cot
-    from lerobot_mobilevla.data.cot_targets import CoTTargets
-    from lerobot_mobilevla.data.frame_column import FrameColumn
-    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint
 
-    try:
-        policy, pre, _ = load_checkpoint(args.policy_path)
-    except FileNotFoundError as exc:
-        raise SystemExit(f"--policy-path: {exc}") from exc
-    if not (args.dataset_root / "meta" / "info.json").is_file():
-        raise SystemExit(f"--dataset-root={args.dataset_root}: not a LeRobotDataset (no meta/info.json)")
-    policy.eval()
-    meta = LeRobotDatasetMetadata(args.repo_id, root=args.dataset_root)
-    dataset = LeRobotDataset(args.repo_id, root=args.dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
-    policy.cot_targets = CoTTargets.from_dataset_meta(meta, policy.config.recipe)
-    if policy.goal_head is not None:
-        policy.goal_targets = FrameColumn.from_dataset_meta(meta, policy.config.goal_key)
-    n = min(args.frames, len(dataset))
-    picked = random.Random(args.seed).sample(range(len(dataset)), n)
-    frames = [dataset[i] for i in tqdm(picked, desc="frames", unit="frame")]
+    policy, pre, frames = policy_and_frames(args.policy_path, args.dataset_root, args.repo_id, args.frames, args.seed)
+    n = len(frames)
     truth = torch.stack([f["action"] for f in frames]).float().numpy()
     real = pre(lerobot_collate_fn(frames))
     permutation = torch.randperm(n, generator=torch.Generator().manual_seed(args.seed + 1))

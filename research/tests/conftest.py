@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 TESTS = Path(__file__).resolve().parents[2] / "tests"
-sys.path[:0] = [str(TESTS), str(TESTS / "rl")]
+sys.path[:0] = [str(TESTS), str(TESTS / "rl"), str(TESTS.parent / "research")]  # research/: the scripts import each other
 _spec = importlib.util.spec_from_file_location("suite_conftest", TESTS / "conftest.py")
 _suite = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_suite)  # its environment (offscreen EGL, no Hub access)
