@@ -5,7 +5,8 @@ Importing this package registers the gymnasium ids `MobileVLA/Quard-v0` (kwarg `
 `MobileVLA/VLN-v0`, and LeRobot's `--env.type=mobilevla_quard` / `--env.type=mobilevla_vln`.
 
 Public API: `MobileVLAWorld`, `WorldConfig`, `CameraSpec`, `BodyConfig`, `Layout`, `Prop`, `Episode`,
-`make_episode`, `MobileVLAEnv`, `ScriptedExpert`, `expert_rollout`, `QUARD_TASKS`, `STATE_NAMES`.
+`make_episode`, `MobileVLAEnv`, `ScriptedExpert`, `expert_rollout`, `TurnPerturbation`, `QUARD_TASKS`,
+`STATE_NAMES`.
 """
 
 from gymnasium.envs.registration import register, registry
@@ -17,7 +18,7 @@ from .episode import Episode
 from .expert import ScriptedExpert
 from .gym_env import MobileVLAEnv, make_episode
 from .quard import QUARD_TASKS
-from .rollout import expert_rollout
+from .rollout import TurnPerturbation, expert_rollout
 from .scene import Layout, Prop
 from .world import STATE_NAMES, MobileVLAWorld, WorldConfig
 
@@ -27,6 +28,6 @@ for _gym_id, _suite in ((QUARD_GYM_ID, "quard"), (VLN_GYM_ID, "vln")):
 
 __all__ = [
     "BodyConfig", "CameraSpec", "Episode", "Layout", "MobileVLAEnv", "MobileVLAQuardEnvConfig",
-    "MobileVLAVLNEnvConfig", "MobileVLAWorld", "Prop", "QUARD_TASKS", "STATE_NAMES", "ScriptedExpert",
+    "MobileVLAVLNEnvConfig", "MobileVLAWorld", "Prop", "QUARD_TASKS", "STATE_NAMES", "ScriptedExpert", "TurnPerturbation",
     "WorldConfig", "expert_rollout", "make_episode",
 ]

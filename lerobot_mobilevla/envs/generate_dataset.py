@@ -11,7 +11,8 @@ language columns with `write_cot_rows` at the end of every run.
 Features: RGB video, depth video ((H, W, 1) float32 metres, `is_depth_map` and the intrinsics in its
 info), points, state, action (CONTRACTS.md sections 2-3), task, and the expert's privileged goal geometry
 `expert.goal` = [distance (m), bearing (rad, + = left)] (a training target only, never a policy input).
-fps 10.
+fps 10. `--perturb-rate` > 0 perturbs the turn rate the body executes now and then, the labels staying the
+expert's (`rollout.TurnPerturbation`): the expert's recoveries from headings it would not take itself.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +35,7 @@ from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES
 from .cot_text import CoTRecorder
 from .gym_env import MobileVLAEnv
 from .quard import QUARD_TASKS
-from .rollout import StepRecord, expert_rollout
+from .rollout import StepRecord, TurnPerturbation, expert_rollout
 from .world import STATE_NAMES
 
 ALL_TASKS = (*QUARD_TASKS, "vln")
@@ -165,11 +167,15 @@ class EpisodeWriter:
 def generate(
     tasks: list[str], episodes: int, root: Path, repo_id: str, seed: int, image_size: int = 128,
     num_points: int = 256, push_to_hub: bool = False, progress: bool = True, use_depth: bool = True,
-    use_points: bool = True,
+    use_points: bool = True, perturb_rate: float = 0.0,
 ) -> dict:
-    """Generate (or resume) the dataset; returns {"episodes": total, "frames": added, "success": {...}}."""
+    """Generate (or resume) the dataset (`perturb_rate` > 0: the expert's executed turn rate perturbed, its labels
+    kept: `rollout.TurnPerturbation`); returns {"episodes": total, "frames": added, "success": {...}}."""
+    perturbation = TurnPerturbation(perturb_rate) if perturb_rate > 0 else None
     settings = {"tasks": tasks, "seed": seed, "image_size": image_size, "num_points": num_points,
                 "depth": use_depth, "points": use_points, "episodes": episodes}
+    if perturbation is not None:  # only then: datasets made before the option resume as they were
+        settings["perturbation"] = asdict(perturbation)
     envs = {t: MobileVLAEnv(suite="vln" if t == "vln" else "quard", task=t,
                             image_size=image_size, num_points=num_points) for t in tasks}
     writer = EpisodeWriter(root, repo_id, settings, next(iter(envs.values())), use_depth, use_points)
@@ -180,7 +186,7 @@ def generate(
     for task, ep_seed in bar:
         env = envs[task]
         cot_rng = np.random.default_rng([ep_seed, ALL_TASKS.index(task), 7])
-        records = list(expert_rollout(env, ep_seed))
+        records = list(expert_rollout(env, ep_seed, perturbation=perturbation))
         assert env.episode is not None
         recorder = CoTRecorder(env.episode, writer.fps, cot_rng)
         for n, rec in enumerate(records):
@@ -207,13 +213,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--num-points", type=int, default=256)
     parser.add_argument("--no-depth", action="store_true", help="leave the depth camera out (RGB-only policies)")
     parser.add_argument("--no-points", action="store_true", help="leave the point cloud out")
+    parser.add_argument("--perturb-rate", type=float, default=0.0,
+                        help="chance a control step starts a 0.5-1.5 s offset of up to 0.6 rad/s on the executed turn "
+                             "rate, the labels staying the expert's (DART); 0: the plain expert")
     parser.add_argument("--push-to-hub", action="store_true")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         raise SystemExit(f"--episodes {args.episodes}: must be at least 1")
+    if not 0.0 <= args.perturb_rate <= 1.0:
+        raise SystemExit(f"--perturb-rate {args.perturb_rate}: expected a probability in [0, 1]")
     logging.basicConfig(level=logging.WARNING)
     out = generate(parse_tasks(args.task), args.episodes, args.root, args.repo_id, args.seed, args.image_size,
-                   args.num_points, args.push_to_hub, use_depth=not args.no_depth, use_points=not args.no_points)
+                   args.num_points, args.push_to_hub, use_depth=not args.no_depth, use_points=not args.no_points,
+                   perturb_rate=args.perturb_rate)
     ok = sum(s for _, s in out["success"])
     print(f"dataset {args.root}: {out['episodes']} episodes; this run added {len(out['success'])} episodes, "
           f"{out['frames']} frames, expert success {ok}/{len(out['success'])}")

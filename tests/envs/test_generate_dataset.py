@@ -83,3 +83,27 @@ def test_cli_reproducible_by_seed(tmp_path):
     assert "observation.images.depth" not in a.meta.features
     np.testing.assert_array_equal(np.stack([a[i]["action"] for i in range(a.num_frames)]),
                                   np.stack([b[i]["action"] for i in range(b.num_frames)]))
+
+
+def test_a_perturbed_dataset_holds_the_experts_commands_and_resumes_only_as_made(tmp_path, capsys):
+    from cli_env import refusal
+
+    from lerobot_mobilevla.envs import MobileVLAEnv, TurnPerturbation, expert_rollout
+    from lerobot_mobilevla.envs.generate_dataset import main
+
+    root = tmp_path / "dart"
+    out = generate(["go_to"], 1, root, "local/dart", seed=3, image_size=32, num_points=16, progress=False,
+                   perturb_rate=0.1)
+    assert out["success"] == [("go_to", True)]
+    records = list(expert_rollout(MobileVLAEnv(task="go_to", image_size=32, num_points=16), 3,
+                                  perturbation=TurnPerturbation(0.1)))
+    assert any(r.executed is not None for r in records)
+    ds = LeRobotDataset("local/dart", root=root)
+    np.testing.assert_array_equal(np.stack([ds[i]["action"].numpy() for i in range(ds.num_frames)]),
+                                  np.stack([r.action for r in records]))  # the labels: the expert's, not what ran
+    meta = json.loads((root / "meta" / "mobilevla_generator.json").read_text())
+    assert meta["perturbation"] == {"rate": 0.1, "max_wz": 0.6, "min_steps": 5, "max_steps": 15}
+    with pytest.raises(SystemExit, match="use another --root"):  # the plain expert does not mix into it
+        generate(["go_to"], 2, root, "local/dart", seed=3, image_size=32, num_points=16, progress=False)
+    error = refusal(main, ["--root", str(tmp_path / "x"), "--repo-id", "local/x", "--perturb-rate", "2"], capsys)
+    assert "--perturb-rate 2.0: expected a probability in [0, 1]" in error

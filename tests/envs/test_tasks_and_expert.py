@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from lerobot_mobilevla.cot import verify_completion
-from lerobot_mobilevla.envs import QUARD_TASKS, MobileVLAEnv, expert_rollout, make_episode
+from lerobot_mobilevla.envs import QUARD_TASKS, MobileVLAEnv, TurnPerturbation, expert_rollout, make_episode
 from lerobot_mobilevla.envs.cot_text import CoTRecorder
+from lerobot_mobilevla.envs.expert import MAX_YAW_RATE
 
 
 def test_episodes_are_deterministic_per_seed():
@@ -174,3 +175,32 @@ def test_stated_goal_reads_back_what_the_step_cot_writes_and_never_raises():
     assert stated_goal("My goal lies straight ahead, 0.4 m from me.") == (0.4, 0.0)
     for junk in (None, 3, "", "The goal point is far away.", "The goal point is nan m away, straight ahead"):
         assert stated_goal(junk) is None
+
+
+@pytest.mark.parametrize("task", ["go_to", "go_through", "crawl"])
+def test_the_perturbed_expert_recovers_and_records_its_own_commands(task):
+    """DART: the env executes the expert's command with a turn-rate offset now and then; each record keeps the
+    expert's command (vx, vy and the label untouched, the turn differing by at most the offset), the body goes
+    elsewhere than the plain expert's (so its commands differ), and the expert still succeeds, stopping once."""
+    env = MobileVLAEnv(task=task, image_size=32)
+    plain = list(expert_rollout(env, 1))
+    perturbed = list(expert_rollout(env, 1, perturbation=TurnPerturbation(0.1)))
+    assert perturbed[-1].terminated and perturbed[-1].info["is_success"], f"{task}: the expert did not recover"
+    changed = [r for r in perturbed if r.executed is not None]
+    assert 0 < len(changed) < len(perturbed)
+    for r in changed:
+        np.testing.assert_array_equal(r.executed[[0, 1, 3]], r.action[[0, 1, 3]])
+        assert 0 < abs(float(r.executed[2] - r.action[2])) <= 0.6 + 1e-6 and abs(float(r.executed[2])) <= MAX_YAW_RATE
+    stop = 1  # DEFAULT_ACTIONS.index("stop")
+    assert [int(r.action[3]) for r in perturbed].count(stop) == [int(r.action[3]) for r in plain].count(stop) == 1
+    assert len(perturbed) != len(plain) or any((a.action != b.action).any() for a, b in zip(perturbed, plain, strict=True))
+    unperturbed = list(expert_rollout(env, 1, perturbation=TurnPerturbation(0.0)))
+    assert all(r.executed is None for r in unperturbed)
+    np.testing.assert_array_equal(np.stack([r.action for r in unperturbed]), np.stack([r.action for r in plain]))
+
+
+def test_a_perturbation_outside_its_range_is_refused():
+    with pytest.raises(ValueError, match=r"perturbation rate 1.5: expected a probability in \[0, 1\]"):
+        TurnPerturbation(1.5)
+    with pytest.raises(ValueError, match="expected max_wz > 0"):
+        TurnPerturbation(0.1, max_wz=0.0)
