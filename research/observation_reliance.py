@@ -69,16 +69,22 @@ def policy_and_frames(policy_path: Path, dataset_root: Path, repo_id: str, count
     return policy, pre, [dataset[i] for i in tqdm(picked, desc="frames", unit="frame")]
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = docstring_parser(__doc__)
+def frame_probe_parser(doc: str, frames: int, seed_help: str):
+    """The flags of a probe on a checkpoint's decisions on dataset frames (`policy_and_frames`'s, the batch size,
+    the JSON output), with the script's `doc` as its help and `frames` frames by default."""
+    p = docstring_parser(doc)
     p.add_argument("--policy-path", type=Path, required=True, help="a mobilevla_r1 pretrained_model directory")
     p.add_argument("--dataset-root", type=Path, required=True, help="a LeRobotDataset root with RGB (and depth / points)")
     p.add_argument("--repo-id", required=True, help="its repo id")
-    p.add_argument("--frames", type=int, default=128, help="random frames to decide on")
+    p.add_argument("--frames", type=int, default=frames, help="random frames to decide on")
     p.add_argument("--batch-size", type=int, default=32, help="frames per generation batch")
-    p.add_argument("--seed", type=int, default=0, help="picks the frames and the permutation")
+    p.add_argument("--seed", type=int, default=0, help=seed_help)
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = frame_probe_parser(__doc__, 128, "picks the frames and the permutation").parse_args(argv)
     from lerobot.utils.collate import lerobot_collate_fn
     from tqdm import tqdm
 

@@ -17,13 +17,10 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import torch
-from observation_reliance import policy_and_frames
-
-from lerobot_mobilevla.cli import docstring_parser
+from observation_reliance import frame_probe_parser, policy_and_frames
 
 #: the bands' upper edges, m (the last is open): Go to's expert stops at 0.8 m, the gate tasks' past the opening
 BAND_EDGES_M = (0.5, 1.0, 1.5, 2.5, math.inf)
@@ -51,16 +48,9 @@ def stop_rates(distances_m: np.ndarray, expert_stop: np.ndarray, policy_stop: np
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = docstring_parser(__doc__)
-    p.add_argument("--policy-path", type=Path, required=True, help="a mobilevla_r1 pretrained_model directory")
-    p.add_argument("--dataset-root", type=Path, required=True, help="a LeRobotDataset root with an expert.goal column")
-    p.add_argument("--repo-id", required=True, help="its repo id")
-    p.add_argument("--frames", type=int, default=512, help="random frames to decide on")
+    p = frame_probe_parser(__doc__, 512, "picks the frames and seeds the sampling")
     p.add_argument("--samples", type=int, default=4, help="sampled decisions a frame (1 when greedy)")
     p.add_argument("--temperature", type=float, default=0.7, help="decoding temperature; 0: greedy")
-    p.add_argument("--batch-size", type=int, default=32, help="frames per generation batch")
-    p.add_argument("--seed", type=int, default=0, help="picks the frames and seeds the sampling")
-    p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = p.parse_args(argv)
     if args.samples < 1 or not args.temperature >= 0:
         raise SystemExit(f"--samples must be >= 1 and --temperature >= 0, got {args.samples} and {args.temperature}")
