@@ -64,15 +64,15 @@ class _Perturber:
     def __init__(self, perturbation: TurnPerturbation, rng: np.random.Generator) -> None:
         self.p, self.rng, self.left, self.offset = perturbation, rng, 0, 0.0
 
-    def executed(self, label: np.ndarray, action_name: str) -> np.ndarray:
-        """The command the env executes for the expert's `label` (4,) [vx, vy, wz, action id] named `action_name`."""
+    def executed(self, label: np.ndarray) -> np.ndarray:
+        """The command the env executes for the expert's `label` (4,) [vx, vy, wz, action id]."""
         if self.left == 0 and self.rng.random() < self.p.rate:
             self.left = int(self.rng.integers(self.p.min_steps, self.p.max_steps + 1))
             self.offset = float(self.rng.uniform(-self.p.max_wz, self.p.max_wz))
         if self.left == 0:
             return label
         self.left -= 1
-        if action_name not in PERTURBED_LABELS:
+        if DEFAULT_ACTIONS[int(label[3])] not in PERTURBED_LABELS:
             return label
         wz = np.float32(np.clip(float(label[2]) + self.offset, -MAX_YAW_RATE, MAX_YAW_RATE))
         if wz == label[2]:  # already turning at the limit the offset pushes toward
@@ -97,7 +97,7 @@ def expert_rollout(env: MobileVLAEnv, seed: int, with_snapshots: bool = False,
         snapshot = env.snapshot() if with_snapshots else None
         action = expert.act()
         facts = expert.facts()
-        executed = action if perturber is None else perturber.executed(action, DEFAULT_ACTIONS[int(action[3])])
+        executed = action if perturber is None else perturber.executed(action)
         next_obs, _, terminated, truncated, info = env.step(executed)
         yield StepRecord(obs, action, facts, terminated, truncated, info, snapshot,
                          None if executed is action else executed)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from lerobot_mobilevla.cot import verify_completion
+from lerobot_mobilevla.cot import DEFAULT_ACTIONS, verify_completion
 from lerobot_mobilevla.envs import QUARD_TASKS, MobileVLAEnv, TurnPerturbation, expert_rollout, make_episode
 from lerobot_mobilevla.envs.cot_text import CoTRecorder
 from lerobot_mobilevla.envs.expert import MAX_YAW_RATE
@@ -191,7 +191,7 @@ def test_the_perturbed_expert_recovers_and_records_its_own_commands(task):
     for r in changed:
         np.testing.assert_array_equal(r.executed[[0, 1, 3]], r.action[[0, 1, 3]])
         assert 0 < abs(float(r.executed[2] - r.action[2])) <= 0.6 + 1e-6 and abs(float(r.executed[2])) <= MAX_YAW_RATE
-    stop = 1  # DEFAULT_ACTIONS.index("stop")
+    stop = DEFAULT_ACTIONS.index("stop")
     assert [int(r.action[3]) for r in perturbed].count(stop) == [int(r.action[3]) for r in plain].count(stop) == 1
     assert len(perturbed) != len(plain) or any((a.action != b.action).any() for a, b in zip(perturbed, plain, strict=True))
     unperturbed = list(expert_rollout(env, 1, perturbation=TurnPerturbation(0.0)))
