@@ -1,7 +1,7 @@
 """Where does a mobilevla_r1 checkpoint stop? Its stop rate on expert frames, by how far the goal is.
 
     python research/stop_hazard.py --policy-path checkpoints/tiny_scenes_stop_sft --dataset-root <held-out data> \\
-        --repo-id <id> [--frames 512] [--samples 4] [--temperature 0.7] [--json out.json]
+        --repo-id <id> [--frames 512] [--samples 4] [--temperature 0.7] [--still-history] [--json out.json]
 
 For each of `--frames` random frames (held-out episodes: generate some with `--seed 10000`), `--samples`
 decisions decoded as `lerobot-eval` decodes them (sampled at `--temperature`; 0 is greedy, one sample), each
@@ -10,7 +10,9 @@ the share the expert labels stop, the share of the policy's decisions that stop,
 were a failed parse (the contract's safe stop). In closed loop a decision is held for `n_action_steps` control
 steps, so a policy that stops in a share p of its decisions where the expert walks on, over the k decisions an
 episode spends in that band, ends the episode short with chance 1 - (1 - p)^k: a rate of a few percent far from
-the goal is what failed stops 2 m short look like on expert frames.
+the goal is what failed stops 2 m short look like on expert frames. `--still-history` (a policy that reads past RGB
+frames) puts the current frame in every past slot: the view of a body that has stood still, as the expert does
+only at its stop, while a policy in closed loop also stands (turning in place, or holding a slow command).
 """
 
 from __future__ import annotations
@@ -47,10 +49,18 @@ def stop_rates(distances_m: np.ndarray, expert_stop: np.ndarray, policy_stop: np
     return rows
 
 
+def still_history(rgb: torch.Tensor) -> torch.Tensor:
+    """(B, T, C, H, W) RGB history -> the same shape with the newest frame in every slot (a body that stood still)."""
+    if rgb.dim() != 5:
+        raise SystemExit(f"--still-history: the checkpoint reads one RGB frame {tuple(rgb.shape)}, no history to still")
+    return rgb[:, -1:].expand_as(rgb).contiguous()
+
+
 def main(argv: list[str] | None = None) -> None:
     p = frame_probe_parser(__doc__, 512, "picks the frames and seeds the sampling")
     p.add_argument("--samples", type=int, default=4, help="sampled decisions a frame (1 when greedy)")
     p.add_argument("--temperature", type=float, default=0.7, help="decoding temperature; 0: greedy")
+    p.add_argument("--still-history", action="store_true", help="the current RGB frame in every past slot (a body at rest)")
     args = p.parse_args(argv)
     if args.samples < 1 or not args.temperature >= 0:
         raise SystemExit(f"--samples must be >= 1 and --temperature >= 0, got {args.samples} and {args.temperature}")
@@ -73,7 +83,11 @@ def main(argv: list[str] | None = None) -> None:
     policy_stop = np.zeros((len(frames), samples), dtype=bool)
     failed_parse = np.zeros_like(policy_stop)
     for start in tqdm(range(0, len(frames), args.batch_size), desc="decisions", unit="batch"):
-        batch = pre(lerobot_collate_fn(frames[start:start + args.batch_size]))
+        batch = lerobot_collate_fn(frames[start:start + args.batch_size])
+        if args.still_history:
+            rgb_key = policy.config.resolved_rgb_key
+            batch[rgb_key] = still_history(batch[rgb_key])
+        batch = pre(batch)
         for s in range(samples):
             for i, text in enumerate(policy.generate_completions(batch, **decoding)):
                 parsed = cot.parse_completion(text, actions, policy.config.limits)
@@ -81,15 +95,15 @@ def main(argv: list[str] | None = None) -> None:
                 failed_parse[start + i, s] = not parsed.ok
     rows = stop_rates(distances, expert_stop, policy_stop, failed_parse)
 
-    print(f"\n{len(frames)} frames of {args.dataset_root}, {samples} decision(s) each at T {args.temperature:g}; "
-          f"checkpoint {args.policy_path}")
+    print(f"\n{len(frames)} frames of {args.dataset_root}{' (history stilled)' if args.still_history else ''}, "
+          f"{samples} decision(s) each at T {args.temperature:g}; checkpoint {args.policy_path}")
     print("| goal distance | frames | expert stops | policy stops | failed parses of its stops |\n|---|---|---|---|---|")
     for label, row in rows.items():
         print(f"| {label} | {row['frames']} | {row['expert_stop']:.3f} | {row['policy_stop']:.3f} | "
               f"{row['failed_parse_of_stops']:.2f} |")
     if args.json is not None:
         args.json.write_text(json.dumps({"frames": len(frames), "samples": samples, "temperature": args.temperature,
-                                         "bands": rows}, indent=2))
+                                         "still_history": args.still_history, "bands": rows}, indent=2))
 
 
 if __name__ == "__main__":

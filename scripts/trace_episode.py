@@ -4,9 +4,10 @@
         --task go_to --seeds 10000,10001,10002 [--every 10] [--n-action-steps 5] [--image-size 64]
 
 For each seed: the instruction, then every `--every` control steps the distance from the body to the
-episode's goal (m), the command executed `[vx m/s, vy m/s, wz rad/s, action_id]` and the reasoning the
+episode's goal (m) and its bearing from the heading (deg, left positive; `*` when the target is in the camera's
+view), the command executed `[vx m/s, vy m/s, wz rad/s, action_id]` and the reasoning the
 policy wrote for it; at the end the closest and the final distance, whether it called `stop`, and the
-task's success. The observations reach the policy as in `lerobot-eval` (LeRobot's preprocess, our env
+task's success; last, one line per episode. The observations reach the policy as in `lerobot-eval` (LeRobot's preprocess, our env
 processor, the checkpoint's own pre/post-processors). Use it to see why an evaluation fails.
 """
 
@@ -29,6 +30,8 @@ def main() -> None:
     p.add_argument("--every", type=int, default=10, help="print every N control steps (and the last)")
     p.add_argument("--n-action-steps", type=int, default=5, help="control steps a decision is held (eval.py's default 5)")
     p.add_argument("--image-size", type=int, default=None, help="env image size (default: the checkpoint's RGB size)")
+    p.add_argument("--temperature", type=float, default=0.0,
+                   help="sample at this temperature as eval.py's T 0.7 runs do (seeded by the episode seed); 0: the checkpoint's decoding")
     args = p.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot_mobilevla.rl.policy_bridge import load_checkpoint
@@ -40,10 +43,14 @@ def main() -> None:
         raise SystemExit(f"--policy-path: {exc}") from exc
     policy.eval()
     policy.config.n_action_steps = args.n_action_steps
+    if args.temperature > 0:
+        policy.config.do_sample, policy.config.temperature = True, args.temperature
     use_points = policy.config.has_points_input
     env = env_for_policy(policy.config, "vln" if args.task == "vln" else "quard", args.task, args.image_size)
+    endings = []
     try:
         for seed in (int(s) for s in args.seeds.split(",")):
+            torch.manual_seed(seed)
             obs, _ = env.reset(seed=seed)
             policy.reset()
             episode = env.episode
@@ -57,14 +64,18 @@ def main() -> None:
                 obs, _, terminated, truncated, info = env.step(command)
                 distance = float(np.linalg.norm(env.world.pose[:2] - episode.goal_xy))
                 closest = min(closest, distance)
+                bearing = f"{env.goal_bearing_deg():+4.0f}{'*' if env.target_in_view() else ' '}"
                 if step % args.every == 0 or terminated or truncated:
-                    print(f"  step {step:3d}  d={distance:5.2f} m  command={[round(float(x), 2) for x in command]}  "
+                    print(f"  step {step:3d}  d={distance:5.2f} m  bearing={bearing} deg  command={[round(float(x), 2) for x in command]}  "
                           f"{policy.last_reasoning[0] if policy.last_reasoning else ''}")
                 step += 1
                 if terminated or truncated:
                     break
             print(f"  end after {step} steps: closest {closest:.2f} m, final {distance:.2f} m, "
                   f"called stop: {terminated}, success: {bool(info['is_success'])}")
+            ending = "success" if info["is_success"] else "failed stop" if terminated else "time-out"
+            endings.append(f"seed {seed}: {ending}, {distance:.2f} m, bearing {bearing} deg, {step} steps")
+        print("\nendings (bearing from the heading; * the target in view):\n  " + "\n  ".join(endings))
     finally:
         env.close()
 

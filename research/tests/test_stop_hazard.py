@@ -51,3 +51,15 @@ def test_stop_hazard_refuses_a_dataset_that_is_no_lerobot_dataset(sft_checkpoint
     main = load_script(SCRIPT, "stop_hazard").main
     error = refusal(main, [f"--policy-path={sft_checkpoint}", f"--dataset-root={tmp_path}", f"--repo-id={REPO_ID}"], capsys)
     assert f"--dataset-root={tmp_path}: not a LeRobotDataset (no meta/info.json)" in error
+
+
+def test_still_history_puts_the_newest_frame_in_every_past_slot():
+    import torch
+
+    hazard = load_script(SCRIPT, "stop_hazard")
+    rgb = torch.rand(2, 3, 3, 8, 8)  # (B, T, C, H, W), oldest first
+    still = hazard.still_history(rgb)
+    assert still.shape == rgb.shape
+    assert all(torch.equal(still[:, t], rgb[:, -1]) for t in range(3)) and not torch.equal(rgb[:, 0], rgb[:, -1])
+    with pytest.raises(SystemExit, match="reads one RGB frame"):
+        hazard.still_history(rgb[:, -1])

@@ -1,5 +1,5 @@
 """scripts/trace_episode.py follows a checkpoint through a real MuJoCo episode, printing its decisions and the
-distance to the goal."""
+distance and bearing to the goal, sampled as eval.py's T 0.7 runs are."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from cli_env import cli_env
 def test_trace_episode_script_follows_a_checkpoint_through_an_episode(sft_checkpoint, tmp_path):
     script = Path(__file__).resolve().parents[2] / "scripts" / "trace_episode.py"
     done = subprocess.run([sys.executable, str(script), f"--policy-path={sft_checkpoint}", "--task=go_to", "--seeds=10000",
-                           "--every=20", "--n-action-steps=10"], capture_output=True, text=True, timeout=240,
+                           "--every=20", "--n-action-steps=10", "--temperature=0.7"], capture_output=True, text=True, timeout=240,
                           env=cli_env(tmp_path))
     assert done.returncode == 0, done.stderr[-3000:]
     assert "seed 10000: 'go to the" in done.stdout
@@ -25,3 +25,8 @@ def test_trace_episode_script_follows_a_checkpoint_through_an_episode(sft_checkp
     steps, closest, final = int(end[1]), float(end[2]), float(end[3])
     assert 1 <= steps <= 200 and closest <= min(distances) + 1e-2 and final == pytest.approx(distances[-1], abs=1e-2)
     assert (end[4] == "True") == (steps < 200)  # only a stop ends go_to before its 20 s limit
+    bearings = [float(b) for b in re.findall(r"bearing=\s*([-+0-9]+)[* ] deg", done.stdout)]
+    assert len(bearings) == len(distances) and all(-180 <= b <= 180 for b in bearings), done.stdout[-2000:]
+    ending = re.search(r"seed 10000: (success|failed stop|time-out), ([0-9.]+) m, bearing\s*([-+0-9]+)[* ] deg, (\d+) steps",
+                       done.stdout)
+    assert ending and float(ending[2]) == final and float(ending[3]) == bearings[-1] and int(ending[4]) == steps
