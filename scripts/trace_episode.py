@@ -7,7 +7,8 @@ For each seed: the instruction, then every `--every` control steps the distance 
 episode's goal (m) and its bearing from the heading (deg, left positive; `*` when the target is in the camera's
 view), the command executed `[vx m/s, vy m/s, wz rad/s, action_id]` and the reasoning the
 policy wrote for it; at the end the closest and the final distance, whether it called `stop`, and the
-task's success; last, one line per episode. The observations reach the policy as in `lerobot-eval` (LeRobot's preprocess, our env
+task's success; last, one line per episode and how often a moving command turned to the goal's side (with the
+target in view and out of it: a policy that reads where the target is turns to it). The observations reach the policy as in `lerobot-eval` (LeRobot's preprocess, our env
 processor, the checkpoint's own pre/post-processors). Use it to see why an evaluation fails.
 """
 
@@ -20,6 +21,9 @@ import numpy as np
 import torch
 
 from lerobot_mobilevla.cli import docstring_parser
+
+#: a control step counts for the turn-side tally when the goal is this far off the heading and the turn this fast
+OFF_HEADING_DEG, TURNING_WZ = 10.0, 0.05
 
 
 def main() -> None:
@@ -47,7 +51,8 @@ def main() -> None:
         policy.config.do_sample, policy.config.temperature = True, args.temperature
     use_points = policy.config.has_points_input
     env = env_for_policy(policy.config, "vln" if args.task == "vln" else "quard", args.task, args.image_size)
-    endings = []
+    endings, turns = [], {True: [0, 0], False: [0, 0]}  # target in view -> [turned to the goal's side, counted]
+    moving = [i for i, name in enumerate(policy.config.actions) if name in ("move", "crawl")]
     try:
         for seed in (int(s) for s in args.seeds.split(",")):
             torch.manual_seed(seed)
@@ -58,9 +63,13 @@ def main() -> None:
                   f"goal {np.round(episode.goal_xy, 2).tolist()}")
             closest, step = float("inf"), 0
             while True:
+                seen_bearing, seen_in_view = env.goal_bearing_deg(), env.target_in_view()
                 batch = env_observations_to_batch([obs], [episode.instruction], policy.config.depth_unit, use_points)
                 with torch.no_grad():
                     command = post(policy.select_action(pre(batch)))[0].numpy()
+                if int(round(float(command[3]))) in moving and abs(seen_bearing) > OFF_HEADING_DEG and abs(command[2]) > TURNING_WZ:
+                    turns[seen_in_view][0] += int(np.sign(command[2]) == np.sign(seen_bearing))
+                    turns[seen_in_view][1] += 1
                 obs, _, terminated, truncated, info = env.step(command)
                 distance = float(np.linalg.norm(env.world.pose[:2] - episode.goal_xy))
                 closest = min(closest, distance)
@@ -76,6 +85,9 @@ def main() -> None:
             ending = "success" if info["is_success"] else "failed stop" if terminated else "time-out"
             endings.append(f"seed {seed}: {ending}, {distance:.2f} m, bearing {bearing} deg, {step} steps")
         print("\nendings (bearing from the heading; * the target in view):\n  " + "\n  ".join(endings))
+        print(f"turned to the goal's side (control steps moving, the goal > {OFF_HEADING_DEG:g} deg off the heading, "
+              f"|wz| > {TURNING_WZ:g} rad/s): target in view {turns[True][0]}/{turns[True][1]}, "
+              f"out of view {turns[False][0]}/{turns[False][1]}")
     finally:
         env.close()
 

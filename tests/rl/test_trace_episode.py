@@ -30,3 +30,6 @@ def test_trace_episode_script_follows_a_checkpoint_through_an_episode(sft_checkp
     ending = re.search(r"seed 10000: (success|failed stop|time-out), ([0-9.]+) m, bearing\s*([-+0-9]+)[* ] deg, (\d+) steps",
                        done.stdout)
     assert ending and float(ending[2]) == final and float(ending[3]) == bearings[-1] and int(ending[4]) == steps
+    tally = re.search(r"target in view (\d+)/(\d+), out of view (\d+)/(\d+)", done.stdout)
+    assert tally and int(tally[1]) <= int(tally[2]) and int(tally[3]) <= int(tally[4])
+    assert int(tally[2]) + int(tally[4]) <= steps
