@@ -1,7 +1,7 @@
 """Can an RGB tower see what the task needs? Linear and small-MLP probes on its frozen features of expert frames.
 
     python scripts/perception_probe.py [--tasks all] [--episodes 12] [--frame-stride 2] [--sizes 64 96 128] \\
-        [--towers siglip-random effnet-random effnet-imagenet] [--tokens-per-image 4] [--json out.json]
+        [--towers siglip-random effnet-random effnet-imagenet] [--tokens-per-image 4] [--condition-on-target] [--json out.json]
 
 Renders the scripted expert's episodes of our MuJoCo world (QUARD tasks, `--render-size` pixels; episode
 seeds 0 .. episodes-1 per task, every `--frame-stride`-th frame) and labels each frame with the goal's
@@ -15,7 +15,10 @@ each task's episodes, tuned on the next quarter, scored on the last quarter (hel
   its penalty picked per target on the tuning episodes;
 - mlp: one hidden layer (ReLU), Adam, the same targets (the in-view one through a logistic loss), the
   epoch with the best tuning loss kept.
-Printed (and written as JSON with `--json`): distance MAE (m), bearing MAE (deg, wrapped; over all test
+With `--condition-on-target` each probe also reads a one-hot of the instructed object's phrase ("the blue
+cylinder"; none for a goal point), what the LLM has from the text: a scene with distractors shows several
+objects, and only the instruction says which is the goal. The MLP can bind the phrase to a place in the
+features; ridge, linear in both, cannot (a floor for the binding). Printed (and written as JSON with `--json`): distance MAE (m), bearing MAE (deg, wrapped; over all test
 frames and over those with the target in view, the ones whose image can show it), in-view balanced
 accuracy, per tower / size / probe, beside the constant predictor (training mean / majority).
 """
@@ -42,7 +45,7 @@ RIDGE_PENALTIES = (1e-1, 1.0, 10.0, 100.0, 1e3, 1e4, 1e5)  # times the number of
 @dataclass
 class Frames:
     """Expert frames: rgb (N, 3, S, S) uint8, distance (N,) m, bearing (N,) rad, in_view (N,) bool,
-    split (N,) 0 = fit, 1 = tune, 2 = test, task (N,) task index."""
+    split (N,) 0 = fit, 1 = tune, 2 = test, task (N,) task index, target (N,) the instructed object's phrase."""
 
     rgb: np.ndarray
     distance: np.ndarray
@@ -50,6 +53,7 @@ class Frames:
     in_view: np.ndarray
     split: np.ndarray
     task: np.ndarray
+    target: np.ndarray
 
 
 def episode_split(k: int, episodes: int) -> int:
@@ -74,7 +78,8 @@ def expert_frames(tasks: list[str], episodes: int, frame_stride: int, render_siz
                 if step % frame_stride == 0:
                     for name, value in (("rgb", obs["pixels"]["rgb"].transpose(2, 0, 1)), ("distance", env.goal_distance()),
                                         ("bearing", math.radians(env.goal_bearing_deg())), ("in_view", env.target_in_view()),
-                                        ("split", episode_split(k, episodes)), ("task", t)):
+                                        ("split", episode_split(k, episodes)), ("task", t),
+                                        ("target", env.episode.target_phrase)):
                         rows[name].append(value)
                 obs, _, terminated, truncated, _ = env.step(expert.act())
                 if terminated or truncated:
@@ -104,6 +109,12 @@ def tower_features(tower: nn.Module, rgb: np.ndarray, batch: int = 64) -> np.nda
     """(N, 3, S, S) uint8 -> (N, tokens_per_image * C) float32: one frame each, the tokens flattened."""
     out = [tower(torch.from_numpy(rgb[i:i + batch]).float().div(255).unsqueeze(1)).flatten(1) for i in range(0, len(rgb), batch)]
     return torch.cat(out).numpy()
+
+
+def target_one_hot(frames: Frames) -> np.ndarray:
+    """(N, K) float32: one column per instructed phrase of the frames (sorted; "" a goal point without one)."""
+    phrases = sorted(set(frames.target.tolist()))
+    return (frames.target[:, None] == np.array(phrases)[None]).astype(np.float32)
 
 
 def targets(frames: Frames) -> np.ndarray:
@@ -207,6 +218,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--mlp-hidden", type=int, default=128)
     parser.add_argument("--mlp-epochs", type=int, default=60)
     parser.add_argument("--seed", type=int, default=0, help="seed of the random-init towers and of the MLP")
+    parser.add_argument("--condition-on-target", action="store_true",
+                        help="the probes also read a one-hot of the instructed object's phrase")
     parser.add_argument("--json", type=Path, default=None, help="write the rows here")
     args = parser.parse_args(argv)
     tasks = list(QUARD_TASKS) if args.tasks == "all" else parse_tasks(args.tasks)
@@ -215,6 +228,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     frames = expert_frames(tasks, args.episodes, args.frame_stride, args.render_size)
     counts = [int((frames.split == s).sum()) for s in range(3)]
     print(f"{len(frames.distance)} frames of {len(tasks)} tasks x {args.episodes} episodes (fit / tune / test frames {counts}), "
+          f"{len(set(frames.target.tolist()))} instructed phrases, "
           f"in view {frames.in_view.mean():.2f}, rendered in {time.perf_counter() - start:.0f} s; torch threads {torch.get_num_threads()}")
     test = frames.split == 2
     rows = [{"tower": "constant", "size": None, "probe": "-", "features": 0, **scores(constant_prediction(frames), frames, test)}]
@@ -224,6 +238,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
             began = time.perf_counter()
             x = tower_features(tower, frames.rgb)
             ms = 1000 * (time.perf_counter() - began) / len(x)
+            if args.condition_on_target:
+                x = np.hstack([x, target_one_hot(frames)])
             for probe in ("ridge", "mlp"):
                 pred = ridge_prediction(x, frames) if probe == "ridge" else mlp_prediction(x, frames, args.mlp_hidden, args.mlp_epochs, args.seed)
                 rows.append({"tower": tower_name, "size": size, "probe": probe, "features": x.shape[1], "ms_per_frame": ms,

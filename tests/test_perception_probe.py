@@ -23,7 +23,7 @@ def probe():
 def test_probe_runs_end_to_end_on_expert_frames(tmp_path):
     out = tmp_path / "probe.json"
     done = subprocess.run([sys.executable, str(SCRIPT), "--tasks=go_to", "--episodes=3", "--frame-stride=8",
-                           "--sizes", "64", "--towers", "siglip-random", "effnet-imagenet", "--mlp-epochs=2", f"--json={out}"],
+                           "--sizes", "64", "--towers", "siglip-random", "effnet-imagenet", "--mlp-epochs=2", "--condition-on-target", f"--json={out}"],
                           capture_output=True, text=True, timeout=300, env=cli_env(tmp_path))
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads(out.read_text())
@@ -31,7 +31,10 @@ def test_probe_runs_end_to_end_on_expert_frames(tmp_path):
     assert fit > tune > 0 and test > 0  # episode 0 fits, 1 tunes, 2 tests, for each task
     rows = {(r["tower"], r["probe"]): r for r in result["rows"]}
     assert set(rows) == {("constant", "-"), *((t, p) for t in ("siglip-random", "effnet-imagenet") for p in ("ridge", "mlp"))}
-    assert rows[("effnet-imagenet", "ridge")]["features"] == 4 * 1280 and rows[("siglip-random", "mlp")]["features"] == 4 * 64
+    phrases = int(done.stdout.split(" instructed phrases")[0].rsplit(" ", 1)[-1])  # go_to's colours, one column each
+    assert phrases >= 2
+    assert rows[("effnet-imagenet", "ridge")]["features"] == 4 * 1280 + phrases
+    assert rows[("siglip-random", "mlp")]["features"] == 4 * 64 + phrases
     for row in rows.values():
         assert row["distance_mae_m"] >= 0 and 0 <= row["bearing_mae_deg"] <= 180 and 0 <= row["in_view_balanced_acc"] <= 1
         assert f"| {row['tower']} | " in done.stdout and f"{row['bearing_mae_deg']:.1f}" in done.stdout
@@ -40,7 +43,8 @@ def test_probe_runs_end_to_end_on_expert_frames(tmp_path):
 def test_scores_wrap_the_bearing_and_balance_the_classes(probe):
     bearing = np.array([math.pi - 0.01, 0.0, 0.5, -0.5])
     frames = probe.Frames(rgb=np.zeros((4, 3, 8, 8), np.uint8), distance=np.array([1.0, 2.0, 3.0, 4.0]), bearing=bearing,
-                          in_view=np.array([True, True, True, False]), split=np.full(4, 2), task=np.zeros(4, int))
+                          in_view=np.array([True, True, True, False]), split=np.full(4, 2), task=np.zeros(4, int),
+                          target=np.array(["the red cube"] * 4))
     pred = probe.targets(frames)
     pred[0, 1:3] = [math.sin(-math.pi + 0.01), math.cos(-math.pi + 0.01)]  # 2 cm of arc across the +-180 deg seam
     pred[:, 3] = 1.0  # always "in view": right on the three seen frames, wrong on the one unseen
@@ -49,6 +53,13 @@ def test_scores_wrap_the_bearing_and_balance_the_classes(probe):
     assert scores["bearing_mae_deg"] == pytest.approx(math.degrees(0.02) / 4)
     assert scores["bearing_in_view_mae_deg"] == pytest.approx(math.degrees(0.02) / 3)  # frame 3 is out of view
     assert scores["in_view_balanced_acc"] == pytest.approx(0.5)
+
+
+def test_target_one_hot_has_a_column_per_instructed_phrase(probe):
+    frames = probe.Frames(rgb=np.zeros((3, 3, 8, 8), np.uint8), distance=np.ones(3), bearing=np.zeros(3),
+                          in_view=np.ones(3, bool), split=np.zeros(3, int), task=np.zeros(3, int),
+                          target=np.array(["the red cube", "", "the blue cylinder"]))
+    assert probe.target_one_hot(frames).tolist() == [[0, 0, 1], [1, 0, 0], [0, 1, 0]]  # "", blue, red
 
 
 def test_probe_refuses_too_few_episodes(probe, capsys):
