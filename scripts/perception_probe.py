@@ -15,8 +15,8 @@ each task's episodes, tuned on the next quarter, scored on the last quarter (hel
   its penalty picked per target on the tuning episodes;
 - mlp: one hidden layer (ReLU), Adam, the same targets (the in-view one through a logistic loss), the
   epoch with the best tuning loss kept.
-With `--condition-on-target` each probe also reads a one-hot of the instructed object's phrase ("the blue
-cylinder"; none for a goal point), what the LLM has from the text: a scene with distractors shows several
+With `--condition-on-target` each probe also reads the words of the instructed object's phrase, one column a
+word ("the blue cylinder": blue, cylinder; none for a goal point), what the LLM has from the text: a scene with distractors shows several
 objects, and only the instruction says which is the goal. The MLP can bind the phrase to a place in the
 features; ridge, linear in both, cannot (a floor for the binding). Printed (and written as JSON with `--json`): distance MAE (m), bearing MAE (deg, wrapped; over all test
 frames and over those with the target in view, the ones whose image can show it), in-view balanced
@@ -111,10 +111,12 @@ def tower_features(tower: nn.Module, rgb: np.ndarray, batch: int = 64) -> np.nda
     return torch.cat(out).numpy()
 
 
-def target_one_hot(frames: Frames) -> np.ndarray:
-    """(N, K) float32: one column per instructed phrase of the frames (sorted; "" a goal point without one)."""
-    phrases = sorted(set(frames.target.tolist()))
-    return (frames.target[:, None] == np.array(phrases)[None]).astype(np.float32)
+def target_words(frames: Frames) -> np.ndarray:
+    """(N, K) float32: one column per word of the frames' instructed phrases but "the" (sorted; a colour and a
+    shape each, shared by every phrase that has them), 1 where the frame's phrase has it."""
+    words = [set(phrase.lower().split()) - {"the"} for phrase in frames.target.tolist()]
+    vocabulary = sorted(set().union(*words))
+    return np.array([[w in frame_words for w in vocabulary] for frame_words in words], dtype=np.float32).reshape(len(words), -1)
 
 
 def targets(frames: Frames) -> np.ndarray:
@@ -219,7 +221,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--mlp-epochs", type=int, default=60)
     parser.add_argument("--seed", type=int, default=0, help="seed of the random-init towers and of the MLP")
     parser.add_argument("--condition-on-target", action="store_true",
-                        help="the probes also read a one-hot of the instructed object's phrase")
+                        help="the probes also read the words of the instructed object's phrase")
     parser.add_argument("--json", type=Path, default=None, help="write the rows here")
     args = parser.parse_args(argv)
     tasks = list(QUARD_TASKS) if args.tasks == "all" else parse_tasks(args.tasks)
@@ -228,7 +230,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     frames = expert_frames(tasks, args.episodes, args.frame_stride, args.render_size)
     counts = [int((frames.split == s).sum()) for s in range(3)]
     print(f"{len(frames.distance)} frames of {len(tasks)} tasks x {args.episodes} episodes (fit / tune / test frames {counts}), "
-          f"{len(set(frames.target.tolist()))} instructed phrases, "
+          f"{len(set(frames.target.tolist()))} instructed phrases of {target_words(frames).shape[1]} words, "
           f"in view {frames.in_view.mean():.2f}, rendered in {time.perf_counter() - start:.0f} s; torch threads {torch.get_num_threads()}")
     test = frames.split == 2
     rows = [{"tower": "constant", "size": None, "probe": "-", "features": 0, **scores(constant_prediction(frames), frames, test)}]
@@ -239,7 +241,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             x = tower_features(tower, frames.rgb)
             ms = 1000 * (time.perf_counter() - began) / len(x)
             if args.condition_on_target:
-                x = np.hstack([x, target_one_hot(frames)])
+                x = np.hstack([x, target_words(frames)])
             for probe in ("ridge", "mlp"):
                 pred = ridge_prediction(x, frames) if probe == "ridge" else mlp_prediction(x, frames, args.mlp_hidden, args.mlp_epochs, args.seed)
                 rows.append({"tower": tower_name, "size": size, "probe": probe, "features": x.shape[1], "ms_per_frame": ms,

@@ -31,10 +31,10 @@ def test_probe_runs_end_to_end_on_expert_frames(tmp_path):
     assert fit > tune > 0 and test > 0  # episode 0 fits, 1 tunes, 2 tests, for each task
     rows = {(r["tower"], r["probe"]): r for r in result["rows"]}
     assert set(rows) == {("constant", "-"), *((t, p) for t in ("siglip-random", "effnet-imagenet") for p in ("ridge", "mlp"))}
-    phrases = int(done.stdout.split(" instructed phrases")[0].rsplit(" ", 1)[-1])  # go_to's colours, one column each
-    assert phrases >= 2
-    assert rows[("effnet-imagenet", "ridge")]["features"] == 4 * 1280 + phrases
-    assert rows[("siglip-random", "mlp")]["features"] == 4 * 64 + phrases
+    words = int(done.stdout.split(" words, ")[0].rsplit(" ", 1)[-1])  # go_to's colours and shapes, a column each
+    assert words >= 2
+    assert rows[("effnet-imagenet", "ridge")]["features"] == 4 * 1280 + words
+    assert rows[("siglip-random", "mlp")]["features"] == 4 * 64 + words
     for row in rows.values():
         assert row["distance_mae_m"] >= 0 and 0 <= row["bearing_mae_deg"] <= 180 and 0 <= row["in_view_balanced_acc"] <= 1
         assert f"| {row['tower']} | " in done.stdout and f"{row['bearing_mae_deg']:.1f}" in done.stdout
@@ -55,11 +55,11 @@ def test_scores_wrap_the_bearing_and_balance_the_classes(probe):
     assert scores["in_view_balanced_acc"] == pytest.approx(0.5)
 
 
-def test_target_one_hot_has_a_column_per_instructed_phrase(probe):
+def test_target_words_has_a_column_per_word_of_the_instructed_phrases(probe):
     frames = probe.Frames(rgb=np.zeros((3, 3, 8, 8), np.uint8), distance=np.ones(3), bearing=np.zeros(3),
                           in_view=np.ones(3, bool), split=np.zeros(3, int), task=np.zeros(3, int),
-                          target=np.array(["the red cube", "", "the blue cylinder"]))
-    assert probe.target_one_hot(frames).tolist() == [[0, 0, 1], [1, 0, 0], [0, 1, 0]]  # "", blue, red
+                          target=np.array(["the red cube", "", "the blue cube"]))
+    assert probe.target_words(frames).tolist() == [[0, 1, 1], [0, 0, 0], [1, 1, 0]]  # blue, cube, red
 
 
 def test_probe_refuses_too_few_episodes(probe, capsys):
