@@ -16,11 +16,13 @@ each task's episodes, tuned on the next quarter, scored on the last quarter (hel
 - mlp: one hidden layer (ReLU), Adam, the same targets (the in-view one through a logistic loss), the
   epoch with the best tuning loss kept.
 With `--condition-on-target` each probe also reads the words of the instructed object's phrase, one column a
-word ("the blue cylinder": blue, cylinder; none for a goal point), what the LLM has from the text: a scene with distractors shows several
-objects, and only the instruction says which is the goal. The MLP can bind the phrase to a place in the
-features; ridge, linear in both, cannot (a floor for the binding). Printed (and written as JSON with `--json`): distance MAE (m), bearing MAE (deg, wrapped; over all test
-frames and over those with the target in view, the ones whose image can show it), in-view balanced
-accuracy, per tower / size / probe, beside the constant predictor (training mean / majority).
+word ("the blue cylinder": blue, cylinder; none for a goal point), what the LLM has from the text: a scene with
+distractors shows several objects, and only the instruction says which is the goal. The MLP can bind the phrase
+to a place in the features; ridge, linear in both, cannot (a floor for the binding).
+Printed (and written as JSON with `--json`): distance MAE (m), bearing MAE (deg, wrapped; over all test frames
+and over those with the target in view, the ones whose image can show it), the side (left or right) read right
+for the goals in view more than `SIDE_DEG` off the heading (what a turn needs), in-view balanced accuracy, per
+tower / size / probe, beside the constant predictor (training mean / majority).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from torch import nn
 from lerobot_mobilevla.cli import docstring_parser
 
 TOWERS = ("siglip-random", "effnet-random", "effnet-imagenet")
+SIDE_DEG = 10.0  # a goal in view at least this far off the heading has a side (left / right) to read
 RIDGE_PENALTIES = (1e-1, 1.0, 10.0, 100.0, 1e3, 1e4, 1e5)  # times the number of training frames
 
 
@@ -126,12 +129,16 @@ def targets(frames: Frames) -> np.ndarray:
 
 def scores(pred: np.ndarray, frames: Frames, mask: np.ndarray) -> dict[str, float]:
     """Predictions (N, 4) as `targets` (the last column a score, in view when > 0.5) -> the errors on `mask`."""
-    bearing_err = np.abs(np.angle(np.exp(1j * (np.arctan2(pred[mask, 1], pred[mask, 2]) - frames.bearing[mask]))))
+    predicted = np.arctan2(pred[mask, 1], pred[mask, 2])
+    bearing_err = np.abs(np.angle(np.exp(1j * (predicted - frames.bearing[mask]))))
     seen, truth = pred[mask, 3] > 0.5, frames.in_view[mask]
+    sided = truth & (np.abs(frames.bearing[mask]) > math.radians(SIDE_DEG))
     recalls = [float((seen[truth == c] == c).mean()) for c in (True, False) if (truth == c).any()]
     return {"distance_mae_m": float(np.abs(pred[mask, 0] - frames.distance[mask]).mean()),
             "bearing_mae_deg": float(np.degrees(bearing_err).mean()),
             "bearing_in_view_mae_deg": float(np.degrees(bearing_err[truth]).mean()) if truth.any() else float("nan"),
+            "side_in_view_acc": float((np.sign(predicted[sided]) == np.sign(frames.bearing[mask][sided])).mean())
+            if sided.any() else float("nan"),
             "in_view_balanced_acc": float(np.mean(recalls))}
 
 
@@ -248,11 +255,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
                              **scores(pred, frames, test)})
                 print(json.dumps(rows[-1]), flush=True)
     print("\n| tower | input px | probe | features | distance MAE (m) | bearing MAE (deg) | bearing MAE in view (deg) "
-          "| in-view balanced acc | tower ms/frame |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          f"| side in view (> {SIDE_DEG:g} deg) | in-view balanced acc | tower ms/frame |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(f"| {r['tower']} | {r['size'] or '-'} | {r['probe']} | {r['features']} | {r['distance_mae_m']:.2f} | "
-              f"{r['bearing_mae_deg']:.1f} | {r['bearing_in_view_mae_deg']:.1f} | {r['in_view_balanced_acc']:.2f} | "
+              f"{r['bearing_mae_deg']:.1f} | {r['bearing_in_view_mae_deg']:.1f} | {r['side_in_view_acc']:.2f} | "
+              f"{r['in_view_balanced_acc']:.2f} | "
               f"{r.get('ms_per_frame', 0):.1f} |")
     if args.json:
         meta = {"argv": vars(args) | {"json": str(args.json)}, "frames": counts, "cpu_count": os.cpu_count()}

@@ -37,6 +37,7 @@ def test_probe_runs_end_to_end_on_expert_frames(tmp_path):
     assert rows[("siglip-random", "mlp")]["features"] == 4 * 64 + words
     for row in rows.values():
         assert row["distance_mae_m"] >= 0 and 0 <= row["bearing_mae_deg"] <= 180 and 0 <= row["in_view_balanced_acc"] <= 1
+        assert math.isnan(row["side_in_view_acc"]) or 0 <= row["side_in_view_acc"] <= 1
         assert f"| {row['tower']} | " in done.stdout and f"{row['bearing_mae_deg']:.1f}" in done.stdout
 
 
@@ -53,6 +54,10 @@ def test_scores_wrap_the_bearing_and_balance_the_classes(probe):
     assert scores["bearing_mae_deg"] == pytest.approx(math.degrees(0.02) / 4)
     assert scores["bearing_in_view_mae_deg"] == pytest.approx(math.degrees(0.02) / 3)  # frame 3 is out of view
     assert scores["in_view_balanced_acc"] == pytest.approx(0.5)
+    # frames 0 and 2 have a side (1 at 0 deg has none, 3 is out of view); frame 0's read, across the seam, is the other side
+    assert scores["side_in_view_acc"] == pytest.approx(0.5)
+    pred[2, 1] = -pred[2, 1]  # frame 2 read on the wrong side too
+    assert probe.scores(pred, frames, np.ones(4, bool))["side_in_view_acc"] == pytest.approx(0.0)
 
 
 def test_target_words_has_a_column_per_word_of_the_instructed_phrases(probe):
