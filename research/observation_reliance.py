@@ -12,7 +12,11 @@ wz (rad/s), the action-label accuracy, and how often the sign of wz agrees with 
 |wz| > 0.2 rad/s; a last row gives the velocity error of the constant dataset-mean command. A command
 that depends on the observations is better with the real ones than with shuffled ones, and better than
 the constant; a policy that steers by the instruction alone is not. With a goal head
-(`--policy.goal_loss_weight`) and an `expert.goal` column, the head's MSE is printed too.
+(`--policy.goal_loss_weight`) and an `expert.goal` column, the head's MSE is printed too. With that column, two
+side readings of the goals in view more than 10 degrees off the heading (|bearing| 10-45 deg): how often the
+goal head's bearing, and the bearing the reasoning states ("12 degrees to my left"; "straight ahead" counts as
+no side), and the answer's turn (wz; none: no side) fall on the goal's side, beside the expert's own turns: where the
+policy's side reading is lost, in its state, its reasoning or its answer.
 """
 
 from __future__ import annotations
@@ -28,6 +32,16 @@ import torch
 from lerobot_mobilevla.cli import docstring_parser
 
 TURNING_WZ = 0.2  # rad/s: frames turning at least this fast count for the wz sign agreement
+SIDED_DEG = (10.0, 45.0)  # |goal bearing| band (deg) of the frames whose goal has a side and is in the 90-degree view
+
+
+def side_agreement(predicted_deg: np.ndarray, truth_deg: np.ndarray) -> float:
+    """Share of the frames with |truth| in `SIDED_DEG` whose prediction (deg, left +; nan: none stated) has the
+    truth's sign; nan when no frame is in the band."""
+    sided = (np.abs(truth_deg) > SIDED_DEG[0]) & (np.abs(truth_deg) < SIDED_DEG[1])
+    if not sided.any():
+        return float("nan")
+    return float((np.sign(np.nan_to_num(predicted_deg[sided])) == np.sign(truth_deg[sided])).mean())
 
 
 def command_errors(commands: np.ndarray, truth: np.ndarray) -> dict[str, float]:
@@ -89,10 +103,15 @@ def main(argv: list[str] | None = None) -> None:
     from tqdm import tqdm
 
     from lerobot_mobilevla import cot
+    from lerobot_mobilevla.envs.cot_text import stated_goal
 
     policy, pre, frames = policy_and_frames(args.policy_path, args.dataset_root, args.repo_id, args.frames, args.seed)
     n = len(frames)
     truth = torch.stack([f["action"] for f in frames]).float().numpy()
+    goal_bearing_deg = np.degrees([float(f["expert.goal"][1]) for f in frames]) if "expert.goal" in frames[0] else None
+    head_out: list[torch.Tensor] = []
+    if policy.goal_head is not None:
+        policy.goal_head.register_forward_hook(lambda _m, _i, out: head_out.append(out.detach().float()))
     real = pre(lerobot_collate_fn(frames))
     permutation = torch.randperm(n, generator=torch.Generator().manual_seed(args.seed + 1))
     shuffled = {k: (v[permutation] if k.startswith("observation.") and isinstance(v, torch.Tensor) else v) for k, v in real.items()}
@@ -107,17 +126,28 @@ def main(argv: list[str] | None = None) -> None:
             texts += policy.generate_completions(rows_of(batch, start, start + args.batch_size))
         commands = np.stack([cot.parse_completion(t, policy.config.actions, policy.config.limits).as_vector() for t in texts])
         row = command_errors(commands, truth)
+        head_out.clear()
         with torch.no_grad():
             _, logs = policy.forward(batch)
         row["ce_loss"] = logs.get("ce_loss", logs["loss"]) if policy.cot_targets is not None else float("nan")
         if "goal_loss" in logs:
             row["goal_mse"] = logs["goal_loss"]
+        if goal_bearing_deg is not None:
+            stated = np.array([(g[1] if (g := stated_goal(t)) is not None else np.nan) for t in texts])
+            row["stated_side_acc"] = side_agreement(stated, goal_bearing_deg)
+            row["turn_side_acc"] = side_agreement(commands[:, 2], goal_bearing_deg)  # the answer's wz (rad/s, left +)
+            if head_out:  # the head's [distance / 5 m, sin, cos] on the prompt state
+                head = head_out[-1].numpy()
+                row["goal_head_side_acc"] = side_agreement(np.degrees(np.arctan2(head[:, 1], head[:, 2])), goal_bearing_deg)
         figures[name] = row
     constant = np.tile(truth.mean(axis=0), (n, 1))
     figures["constant (dataset mean)"] = {k: v for k, v in command_errors(constant, truth).items() if k.endswith("_err")}
+    if goal_bearing_deg is not None:
+        figures["expert (the frames' own commands)"] = {"turn_side_acc": side_agreement(truth[:, 2], goal_bearing_deg)}
 
     print(f"\n{n} frames of {args.dataset_root}; checkpoint {args.policy_path}")
-    columns = ["ce_loss", "vx_err", "vy_err", "wz_err", "action_acc", "wz_sign_agreement", "goal_mse"]
+    columns = ["ce_loss", "vx_err", "vy_err", "wz_err", "action_acc", "wz_sign_agreement", "goal_mse", "goal_head_side_acc",
+               "stated_side_acc", "turn_side_acc"]
     print("| inputs | " + " | ".join(columns) + " |\n|---|" + "---|" * len(columns))
     for name, row in figures.items():
         print(f"| {name} | " + " | ".join("-" if c not in row else f"{row[c]:.3f}" for c in columns) + " |")

@@ -36,6 +36,24 @@ def test_observation_reliance_compares_real_shuffled_and_constant(sft_checkpoint
     expected = np.abs(actions[:, :3] - actions[:, :3].mean(axis=0)).mean(axis=0)
     constant = figures["constant (dataset mean)"]
     assert [constant["vx_err"], constant["vy_err"], constant["wz_err"]] == pytest.approx(expected.tolist(), abs=1e-5)
+    # the side rows: the expert's own turns against its goal's side, recomputed here on the frames 10-45 deg off
+    bearing = np.degrees([float(dataset[i]["expert.goal"][1]) for i in range(len(dataset))])
+    sided = (np.abs(bearing) > 10) & (np.abs(bearing) < 45)
+    expert_side = figures["expert (the frames' own commands)"]["turn_side_acc"]
+    if sided.any():
+        assert expert_side == pytest.approx(float((np.sign(actions[sided, 2]) == np.sign(bearing[sided])).mean()))
+        for name in ("real observations", "shuffled observations"):
+            assert all(0.0 <= figures[name][k] <= 1.0 for k in ("stated_side_acc", "turn_side_acc"))
+    else:
+        assert np.isnan(expert_side)
+
+
+def test_side_agreement_counts_the_frames_in_view_with_a_side():
+    side_agreement = load_script(SCRIPT, "observation_reliance").side_agreement
+    truth = np.array([20.0, -30.0, 5.0, 90.0, -15.0])  # 5 deg: no side; 90 deg: out of view
+    predicted = np.array([3.0, 12.0, -40.0, -90.0, np.nan])  # right, wrong, (ignored), (ignored), none stated
+    assert side_agreement(predicted, truth) == pytest.approx(1 / 3)
+    assert np.isnan(side_agreement(predicted, np.array([0.0, 1.0, 2.0, 60.0, -50.0])))
 
 
 def test_observation_reliance_refuses_a_directory_that_is_no_checkpoint(expert_dataset, tmp_path, capsys):
