@@ -239,6 +239,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print(f"{len(frames.distance)} frames of {len(tasks)} tasks x {args.episodes} episodes (fit / tune / test frames {counts}), "
           f"{len(set(frames.target.tolist()))} instructed phrases of {target_words(frames).shape[1]} words, "
           f"in view {frames.in_view.mean():.2f}, rendered in {time.perf_counter() - start:.0f} s; torch threads {torch.get_num_threads()}")
+    print("target in view, per task: " + ", ".join(f"{task} {frames.in_view[frames.task == t].mean():.2f}" for t, task in enumerate(tasks)))
     test = frames.split == 2
     rows = [{"tower": "constant", "size": None, "probe": "-", "features": 0, **scores(constant_prediction(frames), frames, test)}]
     for tower_name in args.towers:

@@ -7,8 +7,9 @@ For each seed: the instruction, then every `--every` control steps the distance 
 episode's goal (m) and its bearing from the heading (deg, left positive; `*` when the target is in the camera's
 view), the command executed `[vx m/s, vy m/s, wz rad/s, action_id]` and the reasoning the
 policy wrote for it; at the end the closest and the final distance, whether it called `stop`, and the
-task's success; last, one line per episode and how often a moving command turned to the goal's side (with the
-target in view and out of it: a policy that reads where the target is turns to it). The observations reach the policy as in `lerobot-eval` (LeRobot's preprocess, our env
+task's success; last, one line per episode, the share of control steps with the target in view, and how often a
+moving command turned to the goal's side (with the target in view and out of it; the expert's own turns follow
+its path, not the side alone). The observations reach the policy as in `lerobot-eval` (LeRobot's preprocess, our env
 processor, the checkpoint's own pre/post-processors). Use it to see why an evaluation fails.
 """
 
@@ -52,6 +53,7 @@ def main() -> None:
     use_points = policy.config.has_points_input
     env = env_for_policy(policy.config, "vln" if args.task == "vln" else "quard", args.task, args.image_size)
     endings, turns = [], {True: [0, 0], False: [0, 0]}  # target in view -> [turned to the goal's side, counted]
+    in_view_steps = all_steps = 0
     moving = [i for i, name in enumerate(policy.config.actions) if name in ("move", "crawl")]
     try:
         for seed in (int(s) for s in args.seeds.split(",")):
@@ -64,6 +66,7 @@ def main() -> None:
             closest, step = float("inf"), 0
             while True:
                 seen_bearing, seen_in_view = env.goal_bearing_deg(), env.target_in_view()
+                in_view_steps, all_steps = in_view_steps + int(seen_in_view), all_steps + 1
                 batch = env_observations_to_batch([obs], [episode.instruction], policy.config.depth_unit, use_points)
                 with torch.no_grad():
                     command = post(policy.select_action(pre(batch)))[0].numpy()
@@ -85,6 +88,7 @@ def main() -> None:
             ending = "success" if info["is_success"] else "failed stop" if terminated else "time-out"
             endings.append(f"seed {seed}: {ending}, {distance:.2f} m, bearing {bearing} deg, {step} steps")
         print("\nendings (bearing from the heading; * the target in view):\n  " + "\n  ".join(endings))
+        print(f"target in view in {in_view_steps}/{all_steps} control steps")
         print(f"turned to the goal's side (control steps moving, the goal > {OFF_HEADING_DEG:g} deg off the heading, "
               f"|wz| > {TURNING_WZ:g} rad/s): target in view {turns[True][0]}/{turns[True][1]}, "
               f"out of view {turns[False][0]}/{turns[False][1]}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -28,6 +29,7 @@ def test_probe_runs_end_to_end_on_expert_frames(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads(out.read_text())
     fit, tune, test = result["settings"]["frames"]
+    assert re.search(r"target in view, per task: go_to (0|1)\.\d\d", done.stdout)
     assert fit > tune > 0 and test > 0  # episode 0 fits, 1 tunes, 2 tests, for each task
     rows = {(r["tower"], r["probe"]): r for r in result["rows"]}
     assert set(rows) == {("constant", "-"), *((t, p) for t in ("siglip-random", "effnet-imagenet") for p in ("ridge", "mlp"))}

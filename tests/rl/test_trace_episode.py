@@ -33,3 +33,5 @@ def test_trace_episode_script_follows_a_checkpoint_through_an_episode(sft_checkp
     tally = re.search(r"target in view (\d+)/(\d+), out of view (\d+)/(\d+)", done.stdout)
     assert tally and int(tally[1]) <= int(tally[2]) and int(tally[3]) <= int(tally[4])
     assert int(tally[2]) + int(tally[4]) <= steps
+    in_view = re.search(r"target in view in (\d+)/(\d+) control steps", done.stdout)
+    assert in_view and int(in_view[2]) == steps and int(in_view[1]) <= steps
