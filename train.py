@@ -149,6 +149,8 @@ def stage_data(preset: dict, out: Path) -> tuple[Path, str]:
     cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", gen.get("task", "all"),
            "--episodes", str(gen["episodes"]), "--root", str(root), "--repo-id", repo_id, "--seed", str(gen.get("seed", 0)),
            "--image-size", str(gen.get("image_size", 128)), "--perturb-rate", str(gen.get("perturb_rate", 0.0))]
+    if "perturb_max_wz" in gen:
+        cmd += ["--perturb-max-wz", str(gen["perturb_max_wz"])]
     usage = run(cmd, out / "logs" / "data.log")
     mark_finished(out / "data_stage", {"root": str(root), "repo_id": repo_id, **usage})
     return root, repo_id

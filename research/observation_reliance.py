@@ -16,7 +16,8 @@ the constant; a policy that steers by the instruction alone is not. With a goal 
 side readings of the goals in view more than 10 degrees off the heading (|bearing| 10-45 deg): how often the
 goal head's bearing, and the bearing the reasoning states ("12 degrees to my left"; "straight ahead" counts as
 no side), and the answer's turn (wz; none: no side) fall on the goal's side, beside the expert's own turns: where the
-policy's side reading is lost, in its state, its reasoning or its answer.
+policy's side reading is lost, in its state, its reasoning or its answer; and the answer's turn for the goals out of
+view, 45-150 degrees off (the way back to a target the frames no longer show).
 """
 
 from __future__ import annotations
@@ -33,12 +34,13 @@ from lerobot_mobilevla.cli import docstring_parser
 
 TURNING_WZ = 0.2  # rad/s: frames turning at least this fast count for the wz sign agreement
 SIDED_DEG = (10.0, 45.0)  # |goal bearing| band (deg) of the frames whose goal has a side and is in the 90-degree view
+OUT_OF_VIEW_DEG = (45.0, 150.0)  # |goal bearing| band (deg) of the frames whose goal is out of view, to one side
 
 
-def side_agreement(predicted_deg: np.ndarray, truth_deg: np.ndarray) -> float:
-    """Share of the frames with |truth| in `SIDED_DEG` whose prediction (deg, left +; nan: none stated) has the
-    truth's sign; nan when no frame is in the band."""
-    sided = (np.abs(truth_deg) > SIDED_DEG[0]) & (np.abs(truth_deg) < SIDED_DEG[1])
+def side_agreement(predicted_deg: np.ndarray, truth_deg: np.ndarray, band: tuple[float, float] = SIDED_DEG) -> float:
+    """Share of the frames with |truth| in `band` (deg) whose prediction (deg or rad/s, left +; nan: none stated) has
+    the truth's sign; nan when no frame is in the band."""
+    sided = (np.abs(truth_deg) > band[0]) & (np.abs(truth_deg) < band[1])
     if not sided.any():
         return float("nan")
     return float((np.sign(np.nan_to_num(predicted_deg[sided])) == np.sign(truth_deg[sided])).mean())
@@ -136,6 +138,7 @@ def main(argv: list[str] | None = None) -> None:
             stated = np.array([(g[1] if (g := stated_goal(t)) is not None else np.nan) for t in texts])
             row["stated_side_acc"] = side_agreement(stated, goal_bearing_deg)
             row["turn_side_acc"] = side_agreement(commands[:, 2], goal_bearing_deg)  # the answer's wz (rad/s, left +)
+            row["turn_side_acc_out_of_view"] = side_agreement(commands[:, 2], goal_bearing_deg, OUT_OF_VIEW_DEG)
             if head_out:  # the head's [distance / 5 m, sin, cos] on the prompt state
                 head = head_out[-1].numpy()
                 row["goal_head_side_acc"] = side_agreement(np.degrees(np.arctan2(head[:, 1], head[:, 2])), goal_bearing_deg)
@@ -143,11 +146,13 @@ def main(argv: list[str] | None = None) -> None:
     constant = np.tile(truth.mean(axis=0), (n, 1))
     figures["constant (dataset mean)"] = {k: v for k, v in command_errors(constant, truth).items() if k.endswith("_err")}
     if goal_bearing_deg is not None:
-        figures["expert (the frames' own commands)"] = {"turn_side_acc": side_agreement(truth[:, 2], goal_bearing_deg)}
+        figures["expert (the frames' own commands)"] = {
+            "turn_side_acc": side_agreement(truth[:, 2], goal_bearing_deg),
+            "turn_side_acc_out_of_view": side_agreement(truth[:, 2], goal_bearing_deg, OUT_OF_VIEW_DEG)}
 
     print(f"\n{n} frames of {args.dataset_root}; checkpoint {args.policy_path}")
     columns = ["ce_loss", "vx_err", "vy_err", "wz_err", "action_acc", "wz_sign_agreement", "goal_mse", "goal_head_side_acc",
-               "stated_side_acc", "turn_side_acc"]
+               "stated_side_acc", "turn_side_acc", "turn_side_acc_out_of_view"]
     print("| inputs | " + " | ".join(columns) + " |\n|---|" + "---|" * len(columns))
     for name, row in figures.items():
         print(f"| {name} | " + " | ".join("-" if c not in row else f"{row[c]:.3f}" for c in columns) + " |")

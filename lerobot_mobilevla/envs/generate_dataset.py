@@ -167,11 +167,11 @@ class EpisodeWriter:
 def generate(
     tasks: list[str], episodes: int, root: Path, repo_id: str, seed: int, image_size: int = 128,
     num_points: int = 256, push_to_hub: bool = False, progress: bool = True, use_depth: bool = True,
-    use_points: bool = True, perturb_rate: float = 0.0,
+    use_points: bool = True, perturb_rate: float = 0.0, perturb_max_wz: float = TurnPerturbation.max_wz,
 ) -> dict:
     """Generate (or resume) the dataset (`perturb_rate` > 0: the expert's executed turn rate perturbed, its labels
     kept: `rollout.TurnPerturbation`); returns {"episodes": total, "frames": added, "success": {...}}."""
-    perturbation = TurnPerturbation(perturb_rate) if perturb_rate > 0 else None
+    perturbation = TurnPerturbation(perturb_rate, perturb_max_wz) if perturb_rate > 0 else None
     settings = {"tasks": tasks, "seed": seed, "image_size": image_size, "num_points": num_points,
                 "depth": use_depth, "points": use_points, "episodes": episodes}
     if perturbation is not None:  # only then: datasets made before the option resume as they were
@@ -216,16 +216,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--perturb-rate", type=float, default=0.0,
                         help="chance a control step starts a 0.5-1.5 s offset of up to 0.6 rad/s on the executed turn "
                              "rate, the labels staying the expert's (DART); 0: the plain expert")
+    parser.add_argument("--perturb-max-wz", type=float, default=TurnPerturbation.max_wz,
+                        help="the largest offset (rad/s) a perturbation segment puts on the executed turn rate; above "
+                             "the expert's own 1 rad/s it overpowers the expert's correction and can turn the target out of view")
     parser.add_argument("--push-to-hub", action="store_true")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         raise SystemExit(f"--episodes {args.episodes}: must be at least 1")
     if not 0.0 <= args.perturb_rate <= 1.0:
         raise SystemExit(f"--perturb-rate {args.perturb_rate}: expected a probability in [0, 1]")
+    if not args.perturb_max_wz > 0:
+        raise SystemExit(f"--perturb-max-wz {args.perturb_max_wz}: expected an offset > 0 rad/s")
     logging.basicConfig(level=logging.WARNING)
     out = generate(parse_tasks(args.task), args.episodes, args.root, args.repo_id, args.seed, args.image_size,
                    args.num_points, args.push_to_hub, use_depth=not args.no_depth, use_points=not args.no_points,
-                   perturb_rate=args.perturb_rate)
+                   perturb_rate=args.perturb_rate, perturb_max_wz=args.perturb_max_wz)
     ok = sum(s for _, s in out["success"])
     print(f"dataset {args.root}: {out['episodes']} episodes; this run added {len(out['success'])} episodes, "
           f"{out['frames']} frames, expert success {ok}/{len(out['success'])}")

@@ -53,7 +53,8 @@ def test_side_agreement_counts_the_frames_in_view_with_a_side():
     truth = np.array([20.0, -30.0, 5.0, 90.0, -15.0])  # 5 deg: no side; 90 deg: out of view
     predicted = np.array([3.0, 12.0, -40.0, -90.0, np.nan])  # right, wrong, (ignored), (ignored), none stated
     assert side_agreement(predicted, truth) == pytest.approx(1 / 3)
-    assert np.isnan(side_agreement(predicted, np.array([0.0, 1.0, 2.0, 60.0, -50.0])))
+    assert np.isnan(side_agreement(predicted, np.array([0.0, 1.0, 2.0, 160.0, 170.0])))
+    assert side_agreement(predicted, truth, band=(45.0, 150.0)) == 0.0  # frame 3 only: 90 deg left, turned right
 
 
 def test_observation_reliance_refuses_a_directory_that_is_no_checkpoint(expert_dataset, tmp_path, capsys):

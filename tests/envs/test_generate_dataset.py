@@ -107,3 +107,11 @@ def test_a_perturbed_dataset_holds_the_experts_commands_and_resumes_only_as_made
         generate(["go_to"], 2, root, "local/dart", seed=3, image_size=32, num_points=16, progress=False)
     error = refusal(main, ["--root", str(tmp_path / "x"), "--repo-id", "local/x", "--perturb-rate", "2"], capsys)
     assert "--perturb-rate 2.0: expected a probability in [0, 1]" in error
+    error = refusal(main, ["--root", str(tmp_path / "x"), "--repo-id", "local/x", "--perturb-rate", "0.1",
+                           "--perturb-max-wz", "0"], capsys)
+    assert "--perturb-max-wz 0.0: expected an offset > 0 rad/s" in error
+    strong = tmp_path / "strong"
+    main(["--task", "go_to", "--episodes", "1", "--seed", "3", "--image-size", "32", "--num-points", "16", "--root", str(strong),
+          "--repo-id", "local/strong", "--perturb-rate", "0.1", "--perturb-max-wz", "1.5"])
+    strong_meta = json.loads((strong / "meta" / "mobilevla_generator.json").read_text())
+    assert strong_meta["perturbation"] == {"rate": 0.1, "max_wz": 1.5, "min_steps": 5, "max_steps": 15}
