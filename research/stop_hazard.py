@@ -10,7 +10,8 @@ the share the expert labels stop, the share of the policy's decisions that stop,
 were a failed parse (the contract's safe stop). In closed loop a decision is held for `n_action_steps` control
 steps, so a policy that stops in a share p of its decisions where the expert walks on, over the k decisions an
 episode spends in that band, ends the episode short with chance 1 - (1 - p)^k: a rate of a few percent far from
-the goal is what failed stops 2 m short look like on expert frames. `--still-history` (a policy that reads past RGB
+the goal is what failed stops 2 m short look like on expert frames. Beyond 1.5 m the frames are also split by
+whether the goal point lies within the camera's half view (45 degrees). `--still-history` (a policy that reads past RGB
 frames) puts the current frame in every past slot: the view of a body that has stood still, as the expert does
 only at its stop, while a policy in closed loop also stands (turning in place, or holding a slow command).
 """
@@ -26,6 +27,8 @@ from observation_reliance import frame_probe_parser, policy_and_frames
 
 #: the bands' upper edges, m (the last is open): Go to's expert stops at 0.8 m, the gate tasks' past the opening
 BAND_EDGES_M = (0.5, 1.0, 1.5, 2.5, math.inf)
+#: beyond this distance (m) the frames are also split by whether the goal point is within the camera's half view
+FAR_M, HALF_VIEW_DEG = 1.5, 45.0
 
 
 def bands() -> list[tuple[float, float, str]]:
@@ -47,6 +50,15 @@ def stop_rates(distances_m: np.ndarray, expert_stop: np.ndarray, policy_stop: np
                        "policy_stop": float(policy_stop[rows_in].mean()),
                        "failed_parse_of_stops": float(failed_parse[rows_in].sum() / stops) if stops else float("nan")}
     return rows
+
+
+def far_stop_rates_by_view(distances_m: np.ndarray, bearings_rad: np.ndarray, policy_stop: np.ndarray) -> dict:
+    """The frames beyond `FAR_M`, split by |goal bearing| < `HALF_VIEW_DEG` (the goal point in view) or not ->
+    {"in view" / "out of view": {frames, policy_stop}} (`policy_stop` (N, S) bool); a side without frames is left out."""
+    far = distances_m >= FAR_M
+    in_view = np.abs(np.degrees(bearings_rad)) < HALF_VIEW_DEG
+    return {label: {"frames": int(rows.sum()), "policy_stop": float(policy_stop[rows].mean())}
+            for label, rows in (("in view", far & in_view), ("out of view", far & ~in_view)) if rows.any()}
 
 
 def still_history(rgb: torch.Tensor) -> torch.Tensor:
@@ -94,6 +106,7 @@ def main(argv: list[str] | None = None) -> None:
                 policy_stop[start + i, s] = parsed.action == "stop"
                 failed_parse[start + i, s] = not parsed.ok
     rows = stop_rates(distances, expert_stop, policy_stop, failed_parse)
+    by_view = far_stop_rates_by_view(distances, np.array([float(f["expert.goal"][1]) for f in frames]), policy_stop)
 
     print(f"\n{len(frames)} frames of {args.dataset_root}{' (history stilled)' if args.still_history else ''}, "
           f"{samples} decision(s) each at T {args.temperature:g}; checkpoint {args.policy_path}")
@@ -101,9 +114,13 @@ def main(argv: list[str] | None = None) -> None:
     for label, row in rows.items():
         print(f"| {label} | {row['frames']} | {row['expert_stop']:.3f} | {row['policy_stop']:.3f} | "
               f"{row['failed_parse_of_stops']:.2f} |")
+    print(f"\nbeyond {FAR_M:g} m, by the goal point's bearing (in view: |bearing| < {HALF_VIEW_DEG:g} deg):")
+    for label, row in by_view.items():
+        print(f"| {label} | {row['frames']} | policy stops {row['policy_stop']:.3f} |")
     if args.json is not None:
         args.json.write_text(json.dumps({"frames": len(frames), "samples": samples, "temperature": args.temperature,
-                                         "still_history": args.still_history, "bands": rows}, indent=2))
+                                         "still_history": args.still_history, "bands": rows, "far_by_view": by_view},
+                                        indent=2))
 
 
 if __name__ == "__main__":

@@ -63,3 +63,13 @@ def test_still_history_puts_the_newest_frame_in_every_past_slot():
     assert all(torch.equal(still[:, t], rgb[:, -1]) for t in range(3)) and not torch.equal(rgb[:, 0], rgb[:, -1])
     with pytest.raises(SystemExit, match="reads one RGB frame"):
         hazard.still_history(rgb[:, -1])
+
+
+def test_far_stop_rates_split_the_far_frames_by_the_goal_bearing():
+    hazard = load_script(SCRIPT, "stop_hazard")
+    distances = np.array([0.5, 2.0, 3.0, 4.0])
+    bearings = np.radians([80.0, 10.0, -60.0, -30.0])  # the near frame is left out; 2 far in view, 1 out
+    stops = np.array([[True], [False], [True], [True]])
+    rows = hazard.far_stop_rates_by_view(distances, bearings, stops)
+    assert rows == {"in view": {"frames": 2, "policy_stop": 0.5}, "out of view": {"frames": 1, "policy_stop": 1.0}}
+    assert hazard.far_stop_rates_by_view(distances[:1], bearings[:1], stops[:1]) == {}
