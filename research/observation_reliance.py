@@ -31,10 +31,13 @@ import numpy as np
 import torch
 
 from lerobot_mobilevla.cli import docstring_parser
+from lerobot_mobilevla.envs.camera import CameraSpec
 
 TURNING_WZ = 0.2  # rad/s: frames turning at least this fast count for the wz sign agreement
-SIDED_DEG = (10.0, 45.0)  # |goal bearing| band (deg) of the frames whose goal has a side and is in the 90-degree view
-OUT_OF_VIEW_DEG = (45.0, 150.0)  # |goal bearing| band (deg) of the frames whose goal is out of view, to one side
+#: half the horizontal view of our generator's camera (square frames: the vertical `fovy_deg`), deg
+HALF_VIEW_DEG = CameraSpec().fovy_deg / 2
+SIDED_DEG = (10.0, HALF_VIEW_DEG)  # |goal bearing| band (deg) of the frames whose goal has a side and is in view
+OUT_OF_VIEW_DEG = (HALF_VIEW_DEG, 150.0)  # |goal bearing| band (deg) of the frames whose goal is out of view, to one side
 
 
 def side_agreement(predicted_deg: np.ndarray, truth_deg: np.ndarray, band: tuple[float, float] = SIDED_DEG) -> float:

@@ -23,12 +23,12 @@ import math
 
 import numpy as np
 import torch
-from observation_reliance import frame_probe_parser, policy_and_frames
+from observation_reliance import HALF_VIEW_DEG, frame_probe_parser, policy_and_frames
 
 #: the bands' upper edges, m (the last is open): Go to's expert stops at 0.8 m, the gate tasks' past the opening
 BAND_EDGES_M = (0.5, 1.0, 1.5, 2.5, math.inf)
 #: beyond this distance (m) the frames are also split by whether the goal point is within the camera's half view
-FAR_M, HALF_VIEW_DEG = 1.5, 45.0
+FAR_M = 1.5
 
 
 def bands() -> list[tuple[float, float, str]]:
@@ -86,7 +86,8 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--dataset-root={args.dataset_root}: no expert.goal column (our sim generator writes it)")
     actions = policy.config.actions
     stop_id = list(actions).index("stop")
-    distances = np.array([float(f["expert.goal"][0]) for f in frames])
+    goals = np.stack([np.asarray(f["expert.goal"], dtype=np.float64) for f in frames])  # (N, 2) [m, rad]
+    distances = goals[:, 0]
     expert_stop = np.array([int(round(float(f["action"][3]))) == stop_id for f in frames])
     greedy = args.temperature == 0
     samples = 1 if greedy else args.samples
@@ -106,7 +107,7 @@ def main(argv: list[str] | None = None) -> None:
                 policy_stop[start + i, s] = parsed.action == "stop"
                 failed_parse[start + i, s] = not parsed.ok
     rows = stop_rates(distances, expert_stop, policy_stop, failed_parse)
-    by_view = far_stop_rates_by_view(distances, np.array([float(f["expert.goal"][1]) for f in frames]), policy_stop)
+    by_view = far_stop_rates_by_view(distances, goals[:, 1], policy_stop)
 
     print(f"\n{len(frames)} frames of {args.dataset_root}{' (history stilled)' if args.still_history else ''}, "
           f"{samples} decision(s) each at T {args.temperature:g}; checkpoint {args.policy_path}")
