@@ -47,6 +47,12 @@ def wait_for(predicate, timeout_s: float, what: str, proc: subprocess.Popen) -> 
     raise AssertionError(f"{what}: not within {timeout_s} s")
 
 
+def ctrl_c_reaches_it() -> None:
+    """Popen's preexec_fn: SIGINT back to its default. A test run started in the background of a shell without job
+    control (`nohup make test &`) hands its children SIGINT ignored, and Python then installs no KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def stop_or_dump(proc: subprocess.Popen | None) -> bool:
     """Ctrl-C `proc` and wait `STOP_S`; True when it exited (or never ran). One that overstays gets SIGABRT, on
     which Python's faulthandler (`PYTHONFAULTHANDLER=1`) writes every thread's stack to its stderr, then SIGKILL."""
@@ -72,7 +78,7 @@ def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
     server_log, client_log = (tmp_path / "server.log").open("w+"), (tmp_path / "client.log").open("w+")
     server = subprocess.Popen([sys.executable, "-m", "lerobot_mobilevla.deploy.policy_server", "--host=127.0.0.1",
                                f"--port={port}", "--fps=10"], stdout=server_log, stderr=subprocess.STDOUT, env=env,
-                              cwd=tmp_path)  # LeRobot's async logger writes ./logs/
+                              cwd=tmp_path, preexec_fn=ctrl_c_reaches_it)  # LeRobot's async logger writes ./logs/
     client = None
     try:
         wait_for(lambda: "PolicyServer started" in Path(server_log.name).read_text(), 240, "server start", server)
@@ -84,7 +90,7 @@ def test_lerobot_policy_server_and_robot_client_drive_the_sim_robot(tmp_path):
              f"--pretrained_name_or_path={held_checkpoint(tmp_path, HOLD)}", "--policy_device=cpu",
              f"--actions_per_chunk={HOLD}", "--chunk_size_threshold=0.5", "--aggregate_fn_name=latest_only",
              "--fps=10"],
-            stdout=client_log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path)
+            stdout=client_log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path, preexec_fn=ctrl_c_reaches_it)
         wait_for(lambda: commands_log.is_file() and len(commands_log.read_text().splitlines()) >= 3 * HOLD, 240,
                  "15 commands at the robot", client)
     finally:
