@@ -72,15 +72,15 @@ def test_one_video_file_per_episode_and_every_depth_frame_decodes(tmp_path):
 
 def test_cli_reproducible_by_seed(tmp_path):
     cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", "crawl", "--episodes", "1",
-           "--repo-id", "local/cli", "--seed", "2", "--image-size", "32", "--num-points", "16", "--no-depth",
-           "--root", str(tmp_path / "cli")]
+           "--repo-id", "local/cli", "--seed", "2", "--image-size", "32", "--no-depth", "--no-points",
+           "--root", str(tmp_path / "cli")]  # the RGB-only form LeRobot's image policies (ACT) take
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "expert success 1/1" in run.stdout
     generate(["crawl"], 1, tmp_path / "api", "local/cli", seed=2, image_size=32, num_points=16, progress=False,
-             use_depth=False)
+             use_depth=False, use_points=False)
     a, b = LeRobotDataset("local/cli", root=tmp_path / "cli"), LeRobotDataset("local/cli", root=tmp_path / "api")
-    assert "observation.images.depth" not in a.meta.features
+    assert {k for k in a.meta.features if k.startswith("observation.")} == {"observation.images.rgb", "observation.state"}
     np.testing.assert_array_equal(np.stack([a[i]["action"] for i in range(a.num_frames)]),
                                   np.stack([b[i]["action"] for i in range(b.num_frames)]))
 

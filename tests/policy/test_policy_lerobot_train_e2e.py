@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import re
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -29,12 +30,19 @@ def logged_losses(log: str) -> list[float]:
     return [float(x) for x in re.findall(r"step:\d+ .*?loss:([0-9.]+)", log)]
 
 
-def test_lerobot_train_help_lists_policy_and_options(tmp_path):
-    done = run_cli([str(BIN / "lerobot-train"), "--policy.type=mobilevla_r1", "--help"], tmp_path, timeout=180)
-    assert done.returncode == 0, done.stderr[-3000:]
+def test_lerobot_train_help_lists_policy_and_options(capsys, monkeypatch):
+    """`lerobot-train`'s own entry point (plugin discovery included), run in this process: a subprocess would pay
+    its imports again to print the help; the trainings below run it in subprocesses."""
+    from lerobot.scripts.lerobot_train import main
+
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", "--policy.type=mobilevla_r1", "--help"])
+    with pytest.raises(SystemExit) as done:
+        main()
+    assert done.value.code in (0, None)
+    out = capsys.readouterr().out
     for option in ("--policy.preset", "--policy.recipe", "--policy.n_action_steps", "--policy.lora_r", "--policy.depth_unit"):
-        assert option in done.stdout, option
-    assert "mobilevla_r1" in done.stdout
+        assert option in out, option
+    assert "mobilevla_r1" in out
 
 
 def _reload_and_act(checkpoint: Path, dataset: Path) -> tuple[torch.Tensor, list[str]]:
