@@ -20,7 +20,6 @@ from lerobot_mobilevla.envs import MobileVLAEnv
 
 ROOT = Path(__file__).resolve().parents[1]
 POOL_EVAL = ROOT / "scripts" / "pool_eval.py"
-BIN = Path(sys.executable).parent
 
 
 def load_eval_script():
@@ -226,19 +225,18 @@ def run(cmd: list[str], tmp_path: Path, timeout: int = 300) -> subprocess.Comple
 
 
 @pytest.mark.e2e
-def test_eval_py_end_to_end_on_a_tiny_checkpoint(tmp_path):
+def test_eval_py_end_to_end_on_the_shipped_checkpoint(tmp_path, monkeypatch):
+    """The shipped checkpoint (trained through lerobot-train; the train.py pipeline test trains its own) evaluated by
+    eval.py in a subprocess, against the seeds of a training set made here by the generator's own function."""
+    from lerobot_mobilevla.envs.generate_dataset import generate
+
     data = tmp_path / "data"
-    run([sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", "go_to", "--episodes", "1",
-         "--image-size", "64", "--root", str(data), "--repo-id", "local/eval_tiny"], tmp_path)
-    run([str(BIN / "lerobot-train"), "--policy.type=mobilevla_r1", "--policy.device=cpu", "--policy.push_to_hub=false",
-         "--dataset.repo_id=local/eval_tiny", f"--dataset.root={data}", f"--output_dir={tmp_path / 'train'}", "--steps=2",
-         "--batch_size=2", "--log_freq=1", "--save_freq=2", "--num_workers=0", "--wandb.enable=false"], tmp_path)
-    ckpt = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    generate(["go_to"], 1, data, "local/eval_tiny", seed=0, image_size=64, num_points=16, progress=False)
+    ckpt = ROOT / "checkpoints" / "tiny_scenes_stop_sft"
     out = tmp_path / "eval"
-    cmd = [sys.executable, str(ROOT / "eval.py"), f"--policy=sft={ckpt}", "--out", str(out), "--episodes", "1",
-           "--tasks", "go_to,vln", "--vln-episodes", "2", "--batch-size", "2", "--episode-length", "5", "--videos", "1",
-           "--train-dataset", str(data)]
-    first = run(cmd, tmp_path)
+    args = [f"--policy=sft={ckpt}", "--out", str(out), "--episodes", "1", "--tasks", "go_to,vln", "--vln-episodes", "2",
+            "--batch-size", "2", "--episode-length", "5", "--videos", "1", "--train-dataset", str(data)]
+    first = run([sys.executable, str(ROOT / "eval.py"), *args], tmp_path)
     assert "eval runs" in first.stderr  # the progress bar over runs
     runs = out / "runs"
     info = json.loads((runs / "sft" / "go_to" / "eval_info.json").read_text())
@@ -262,10 +260,11 @@ def test_eval_py_end_to_end_on_a_tiny_checkpoint(tmp_path):
     assert "not QUARD / R2R-CE numbers" in md
     assert "| sft | - |" in md and "| expert | - |" in md
     assert (out / "results.csv").is_file() and (out / "quard_success.png").stat().st_size > 1000
-    # resumable: a second call with the same settings runs nothing again
+    # resumable: a second call with the same settings (its main, in this process) runs nothing again
     stamp = (runs / "sft" / "go_to" / "eval_info.json").stat().st_mtime_ns
     time.sleep(0.01)
-    run(cmd, tmp_path)
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hf_lerobot"))
+    load_eval_script().main(args)
     assert (runs / "sft" / "go_to" / "eval_info.json").stat().st_mtime_ns == stamp
 
 
