@@ -281,7 +281,7 @@ def test_ablation_switches_follow_the_reward_names():
 def test_format_reward_rises_on_a_little_sft_trained_checkpoint(sft_checkpoint, expert_dataset, tmp_path):
     out = tmp_path / "grpo"
     config = {"num_generations": 8, "samples_per_step": 4, "max_completion_length": 40, "learning_rate": 2e-3,
-              "max_steps": 40, "log_every": 0, "progress": False}
+              "max_steps": 25, "log_every": 0, "progress": False}
     done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config, offline={"rewards": ["format"]}), tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     before = format_rate(sft_checkpoint, expert_dataset, fresh_adapter=True)  # zero-initialised adapter = SFT
