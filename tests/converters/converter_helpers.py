@@ -1,4 +1,4 @@
-"""Helpers for the converter tests: fixture paths and running the real CLI in a subprocess."""
+"""Helpers for the converter tests: fixture paths, and the real CLI run in this process or in a subprocess."""
 
 from __future__ import annotations
 
@@ -10,6 +10,21 @@ from pathlib import Path
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "converters"
 R2R_FIXTURE = FIXTURES / "r2r_vlnce_v1-3_preprocessed"
 QUARD_REAL_FRAME = FIXTURES / "quard" / "go_avoid_green_cube_000000_image_000.png"
+
+
+def convert(*args: str) -> subprocess.CompletedProcess:
+    """``python -m dataset_converters ... --no-progress``'s own `main`, run in this process (a subprocess pays about
+    7 s of imports a call): its exit code and what it printed, as a completed process. The Hub push and the teacher
+    tests, which set the environment, and the kill test run the real subprocess (`run_cli`)."""
+    import contextlib
+    import io
+
+    from dataset_converters.__main__ import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([*args, "--no-progress"])
+    return subprocess.CompletedProcess(["dataset_converters", *args], code, out.getvalue(), err.getvalue())
 
 
 def run_cli(*args: str, timeout: float = 240, env: dict | None = None) -> subprocess.CompletedProcess:

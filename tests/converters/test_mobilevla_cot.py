@@ -9,7 +9,7 @@ import numpy as np
 import PIL.Image
 import pyarrow.parquet as pq
 import pytest
-from converter_helpers import run_cli
+from converter_helpers import convert
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from dataset_converters import mobilevla_cot
@@ -50,7 +50,7 @@ def test_nav_jsonl_windows_paths_navila_answers_and_a_malformed_line(tmp_path):
         "\n".join(json.dumps(x) for x in lines[2:]) + "\n"
     (src / "MobileVLA-CoT-Nav.jsonl").write_text(text)
 
-    proc = run_cli("mobilevla-cot", "--src", str(src / "MobileVLA-CoT-Nav.jsonl"), "--root", str(tmp_path / "ds"),
+    proc = convert("mobilevla-cot", "--src", str(src / "MobileVLA-CoT-Nav.jsonl"), "--root", str(tmp_path / "ds"),
                    "--repo-id", "t/nav")
     assert proc.returncode == 2 and "MobileVLA-CoT-Nav.jsonl:3: malformed JSON line" in proc.stderr
 

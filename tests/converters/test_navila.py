@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import PIL.Image
-from converter_helpers import run_cli
+from converter_helpers import convert
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_mobilevla import cot
@@ -30,7 +30,7 @@ def test_navila_folder_converts_with_parsed_answers_and_skip_bad(tmp_path):
         {"video_id": "R2R_14", "q": q, "frames": ["R2R/train/12/frame_1.jpg"]},
     ]
     (src / "annotations.json").write_text(json.dumps(records))
-    proc = run_cli("navila", "--src", str(src), "--root", str(tmp_path / "ds"), "--repo-id", "t/navila", "--skip-bad")
+    proc = convert("navila", "--src", str(src), "--root", str(tmp_path / "ds"), "--repo-id", "t/navila", "--skip-bad")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "skipped items: 2" in proc.stdout
     assert "annotations.json (record 4): missing field 'a'" in proc.stdout

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import PIL.Image
 import pytest
-from converter_helpers import QUARD_REAL_FRAME, make_quard_episode, make_quard_tree, run_cli
+from converter_helpers import QUARD_REAL_FRAME, convert, make_quard_episode, make_quard_tree
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from dataset_converters import quard
@@ -20,7 +20,7 @@ def test_two_episodes_downsampled_with_depth_labels_and_full_command(tmp_path):
     src = make_quard_tree(tmp_path / "src", [("go_avoid_green_cube", "go to the green cube and avoid the obstacle", 10),
                                              ("crawl_bar", "crawl under the bar slowly", 10)])
     root = tmp_path / "ds"
-    proc = run_cli("quard", "--src", str(src), "--root", str(root), "--repo-id", "t/quard", "--fps", "25")
+    proc = convert("quard", "--src", str(src), "--root", str(root), "--repo-id", "t/quard", "--fps", "25")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "episodes: 2" in proc.stdout and "50 Hz -> 25 Hz" in proc.stdout
 
@@ -115,7 +115,7 @@ def test_bad_items_name_the_file_and_skip_bad_converts_the_rest(tmp_path):
         with pytest.raises(SourceError) as err:
             list(item.load().frames)
         assert f"{item.path}/{DAMAGES[name]}" in str(err.value)
-    proc = run_cli("quard", "--src", str(src), "--root", str(tmp_path / "a"), "--repo-id", "t/a", "--fps", "50",
+    proc = convert("quard", "--src", str(src), "--root", str(tmp_path / "a"), "--repo-id", "t/a", "--fps", "50",
                    "--skip-bad")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert f"skipped items: {len(names)}" in proc.stdout
@@ -131,7 +131,7 @@ def test_bad_item_stops_the_run_without_skip_bad(tmp_path):
     _damage(bad, "evil_pickle")
     np.save(bad / "command" / "003.npy", np.load(bad / "command" / "000.npy", allow_pickle=True).item())
     (bad / "image" / "002.png").unlink()
-    proc = run_cli("quard", "--src", str(src), "--root", str(tmp_path / "a"), "--repo-id", "t/a", "--fps", "50")
+    proc = convert("quard", "--src", str(src), "--root", str(tmp_path / "a"), "--repo-id", "t/a", "--fps", "50")
     assert proc.returncode == 2
     assert f"error: {bad / 'image' / '002.png'}: missing frame (file not found)" in proc.stderr
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import PIL.Image
 import pytest
-from converter_helpers import R2R_FIXTURE, run_cli
+from converter_helpers import R2R_FIXTURE, convert
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from dataset_converters import vlnce
@@ -35,7 +35,7 @@ def test_habitat_turns_and_forward_steps():
 
 def test_all_20_real_episodes_convert_and_replay(tmp_path):
     root = tmp_path / "r2r"
-    proc = run_cli("r2r-ce", "--src", str(R2R_FIXTURE), "--root", str(root), "--repo-id", "test/r2r",
+    proc = convert("r2r-ce", "--src", str(R2R_FIXTURE), "--root", str(root), "--repo-id", "test/r2r",
                    "--commit-every", "8")
     assert proc.returncode == 0, proc.stderr[-3000:]
     episodes, gt = _gt(R2R_FIXTURE / "val_unseen")
@@ -110,7 +110,7 @@ def test_truncated_gzip_names_the_file_and_skip_bad_converts_the_rest(tmp_path, 
     with pytest.raises(SourceError, match=r"val_seen_gt.json.gz: truncated or corrupt gzip"):
         writer.run(conversion.items, progress_bar=False)
 
-    proc = run_cli("r2r-ce", "--src", str(r2r_copy), "--root", str(tmp_path / "b"), "--repo-id", "t/b", "--skip-bad")
+    proc = convert("r2r-ce", "--src", str(r2r_copy), "--root", str(tmp_path / "b"), "--repo-id", "t/b", "--skip-bad")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "skipped items: 1" in proc.stdout and "val_seen_gt.json.gz" in proc.stdout
     assert LeRobotDataset("t/b", root=tmp_path / "b").num_episodes == 20
