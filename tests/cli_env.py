@@ -1,10 +1,12 @@
 """The environment every test gives the real CLIs it runs in a subprocess: offline Hub, a private LeRobot
 home under the test's tmp dir, EGL rendering, no W&B, and a thread count (2 cores are shared);
 `load_script`, which imports one of the repo's scripts (eval.py, train.py, scripts/*.py) as a module; and
-`refusal`, a CLI's refusal checked in this process (a subprocess pays about 7 s of imports to print one line)."""
+`refusal`, a CLI's refusal checked in this process (a subprocess pays about 7 s of imports to print one line), and
+`run_main`, a CLI's main run in this process as a completed process."""
 
 import importlib.util
 import os
+import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -37,6 +39,35 @@ def refusal(main: Callable[[list[str]], object], args: list[str], capsys: pytest
     code = stopped.value.code
     assert code not in (0, None), f"{args}: expected a refusal, got exit {code!r}"
     return (code if isinstance(code, str) else "") + capsys.readouterr().err
+
+
+def run_main(main: Callable[[list[str]], object], args: list[str], name: str, threads: int = 1) -> subprocess.CompletedProcess:
+    """A CLI's `main(args)` run in this process (a subprocess pays about 7 s of imports a call), as the completed
+    process `python -m name ARGS` would give: the exit code (`main`'s int return or SystemExit's; 1 and the traceback
+    on stderr for an exception) and what it printed; with `threads` torch threads, as `cli_env` gives a subprocess
+    (a test run without xdist would otherwise train on every core, beside whatever else runs)."""
+    import contextlib
+    import io
+    import traceback
+
+    import torch
+
+    out, err, before = io.StringIO(), io.StringIO(), torch.get_num_threads()
+    torch.set_num_threads(threads)
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            returned = main(args)
+            code = returned if isinstance(returned, int) else 0
+        except SystemExit as stopped:
+            code = stopped.code if isinstance(stopped.code, int) else (0 if stopped.code is None else 1)
+            if isinstance(stopped.code, str):
+                print(stopped.code, file=sys.stderr)
+        except Exception:  # noqa: BLE001 - reported as the subprocess would: exit 1 and the traceback
+            code = 1
+            traceback.print_exc()
+        finally:
+            torch.set_num_threads(before)
+    return subprocess.CompletedProcess([name, *args], code, out.getvalue(), err.getvalue())
 
 
 def accelerate_launch(num_processes: int = 2) -> list[str]:

@@ -13,18 +13,13 @@ QUARD_REAL_FRAME = FIXTURES / "quard" / "go_avoid_green_cube_000000_image_000.pn
 
 
 def convert(*args: str) -> subprocess.CompletedProcess:
-    """``python -m dataset_converters ... --no-progress``'s own `main`, run in this process (a subprocess pays about
-    7 s of imports a call): its exit code and what it printed, as a completed process. The Hub push and the teacher
-    tests, which set the environment, and the kill test run the real subprocess (`run_cli`)."""
-    import contextlib
-    import io
+    """``python -m dataset_converters ... --no-progress``'s own `main`, run in this process (`cli_env.run_main`). The
+    Hub push and the teacher tests, which set the environment, and the kill test run the real subprocess (`run_cli`)."""
+    from cli_env import run_main
 
     from dataset_converters.__main__ import main
 
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main([*args, "--no-progress"])
-    return subprocess.CompletedProcess(["dataset_converters", *args], code, out.getvalue(), err.getvalue())
+    return run_main(main, [*args, "--no-progress"], "dataset_converters")
 
 
 def run_cli(*args: str, timeout: float = 240, env: dict | None = None) -> subprocess.CompletedProcess:

@@ -7,12 +7,11 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-from cli_env import cli_env
+from cli_env import run_main
 
 REPO_ID = "local/grpo_stage"
 IMAGE_SIZE = 32
@@ -69,11 +68,12 @@ def train_sft(dataset_root: Path, out: Path, steps: int, lr: float = 3e-3, batch
     return out
 
 
-def run_stage_cli(args: list[str], tmp_path: Path, timeout: int = 240) -> subprocess.CompletedProcess:
-    """`python -m lerobot_mobilevla.rl.stage ARGS` in a subprocess, offline."""
-    env = cli_env(tmp_path)
-    return subprocess.run([sys.executable, "-m", "lerobot_mobilevla.rl.stage", *args], capture_output=True, text=True,
-                          timeout=timeout, env=env)
+def run_stage_cli(args: list[str]) -> subprocess.CompletedProcess:
+    """`python -m lerobot_mobilevla.rl.stage ARGS`'s main, offline, in this process (`cli_env.run_main`); the paper
+    preset's test and the two-process ones run the module in subprocesses."""
+    from lerobot_mobilevla.rl.stage import main
+
+    return run_main(main, args, "lerobot_mobilevla.rl.stage")
 
 
 def stage_args(checkpoint: Path, out: Path, config: dict, dataset: Path | None = None) -> list[str]:
@@ -97,7 +97,7 @@ def run_world_mode(checkpoint: Path, config: dict, tmp_path: Path) -> tuple[Path
     """The stage CLI in the episodes mode on `checkpoint` (`config`: StageConfig fields), into `tmp_path / "episodes"`.
     -> (its output dir, its grpo_log.jsonl records); fails the test with the CLI's stderr when it fails."""
     out = tmp_path / "episodes"
-    done = run_stage_cli(stage_args(checkpoint, out, {"mode": "episodes", **config}), tmp_path)
+    done = run_stage_cli(stage_args(checkpoint, out, {"mode": "episodes", **config}))
     assert done.returncode == 0, done.stderr[-4000:]
     return out, [json.loads(line) for line in (out / "grpo_log.jsonl").read_text().splitlines()]
 

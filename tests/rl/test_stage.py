@@ -59,7 +59,7 @@ def ablation_run(sft_checkpoint, expert_dataset, tmp_path_factory):
     """3 GRPO steps through the CLI with the action reward switched off. -> the output dir."""
     tmp = tmp_path_factory.mktemp("grpo_run")
     done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, tmp / "grpo", {**GRPO_SMALL, "max_steps": 3},
-                                    offline={"rewards": ["movement", "format"]}), tmp)
+                                    offline={"rewards": ["movement", "format"]}))
     assert done.returncode == 0, done.stderr[-4000:]
     return tmp / "grpo"
 
@@ -203,11 +203,11 @@ def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is
                                                                                                    capsys, monkeypatch):
     out = tmp_path / "grpo"
     config = {**GRPO_SMALL, "max_steps": 2, "save_steps": 1}
-    assert run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path).returncode == 0
+    assert run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config)).returncode == 0
     # pretend the run died after saving step 1 (the log holds a half-finished step 2 as well)
     progress = json.loads((out / "grpo_progress.json").read_text())
     (out / "grpo_progress.json").write_text(json.dumps({**progress, "step": 1}))
-    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config), tmp_path)
+    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config))
     assert done.returncode == 0, done.stderr[-3000:]
     assert "resuming GRPO after step 1" in done.stdout
     assert [r["step"] for r in log_records(out)] == [1, 2, 2]
@@ -217,7 +217,7 @@ def test_interrupted_run_resumes_after_its_last_saved_step_and_a_finished_one_is
     stage_main(stage_args(sft_checkpoint, expert_dataset, out, config))  # returns before loading the policy
     assert "already finished" in capsys.readouterr().out
     # a finished run given more steps continues after its last one
-    longer = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, {**config, "max_steps": 3}), tmp_path)
+    longer = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, {**config, "max_steps": 3}))
     assert longer.returncode == 0 and "resuming GRPO after step 2" in longer.stdout, longer.stderr[-3000:]
     assert [r["step"] for r in log_records(out)] == [1, 2, 2, 3]
     # another config in the same directory is refused, naming the file
@@ -282,7 +282,7 @@ def test_format_reward_rises_on_a_little_sft_trained_checkpoint(sft_checkpoint, 
     out = tmp_path / "grpo"
     config = {"num_generations": 8, "samples_per_step": 4, "max_completion_length": 40, "learning_rate": 2e-3,
               "max_steps": 25, "log_every": 0, "progress": False}
-    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config, offline={"rewards": ["format"]}), tmp_path)
+    done = run_stage_cli(stage_args(sft_checkpoint, expert_dataset, out, config, offline={"rewards": ["format"]}))
     assert done.returncode == 0, done.stderr[-3000:]
     before = format_rate(sft_checkpoint, expert_dataset, fresh_adapter=True)  # zero-initialised adapter = SFT
     after = format_rate(out / "pretrained_model", expert_dataset, fresh_adapter=False)
@@ -306,7 +306,7 @@ def test_a_policy_with_past_frames_gets_the_datasets_history_offline(expert_data
     assert not torch.equal(frames[1, 0], frames[1, 1])  # frame 5 sees frame 2
     assert batch.prompts[0].count("<image>") == 2 * policy.model.config.tokens_per_image
     out = tmp_path / "grpo"
-    done = run_stage_cli(stage_args(checkpoint, expert_dataset, out, {**GRPO_SMALL, "max_steps": 1}), tmp_path)
+    done = run_stage_cli(stage_args(checkpoint, expert_dataset, out, {**GRPO_SMALL, "max_steps": 1}))
     assert done.returncode == 0, done.stderr[-3000:]
     saved = json.loads((out / "pretrained_model" / "config.json").read_text())
     assert (saved["num_frames"], saved["frame_stride"]) == (2, 3)
@@ -318,7 +318,7 @@ def test_rounds_average_same_init_runs_and_the_next_round_starts_from_the_averag
     out = tmp_path / "soup"
     args = stage_args(sft_checkpoint, expert_dataset, out, {**GRPO_SMALL, "max_steps": 1, "seed": 3},
                       rounds=2, runs_per_round=[2], run_seed_step=10, round_seed_step=100)
-    done = run_stage_cli(args, tmp_path, timeout=600)
+    done = run_stage_cli(args)
     assert done.returncode == 0, done.stderr[-4000:]
     record = json.loads((out / "rounds.json").read_text())
     first, second = record["rounds"]
