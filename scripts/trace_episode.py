@@ -27,7 +27,7 @@ from lerobot_mobilevla.cli import docstring_parser
 OFF_HEADING_DEG, TURNING_WZ = 10.0, 0.05
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     p = docstring_parser(__doc__)
     p.add_argument("--policy-path", type=Path, required=True, help="a mobilevla_r1 pretrained_model directory")
     p.add_argument("--task", default="go_to", help="a QUARD task, or 'vln'")
@@ -37,7 +37,7 @@ def main() -> None:
     p.add_argument("--image-size", type=int, default=None, help="env image size (default: the checkpoint's RGB size)")
     p.add_argument("--temperature", type=float, default=0.0,
                    help="sample at this temperature as eval.py's T 0.7 runs do (seeded by the episode seed); 0: the checkpoint's decoding")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot_mobilevla.rl.policy_bridge import load_checkpoint
     from lerobot_mobilevla.rl.rollouts import env_for_policy, env_observations_to_batch

@@ -5,13 +5,11 @@ from __future__ import annotations
 import json
 import math
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_env import cli_env, load_script, refusal
+from cli_env import load_script, refusal, run_main
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "perception_probe.py"
 
@@ -21,11 +19,11 @@ def probe():
     return load_script(SCRIPT, "perception_probe")
 
 
-def test_probe_runs_end_to_end_on_expert_frames(tmp_path):
+def test_probe_runs_end_to_end_on_expert_frames(probe, tmp_path):
     out = tmp_path / "probe.json"
-    done = subprocess.run([sys.executable, str(SCRIPT), "--tasks=go_to", "--episodes=3", "--frame-stride=8",
-                           "--sizes", "64", "--towers", "siglip-random", "effnet-imagenet", "--mlp-epochs=2", "--condition-on-target", f"--json={out}"],
-                          capture_output=True, text=True, timeout=300, env=cli_env(tmp_path))
+    done = run_main(probe.main, ["--tasks=go_to", "--episodes=3", "--frame-stride=8", "--sizes", "64", "--towers",
+                                 "siglip-random", "effnet-imagenet", "--mlp-epochs=2", "--condition-on-target", f"--json={out}"],
+                    "scripts/perception_probe.py")
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads(out.read_text())
     fit, tune, test = result["settings"]["frames"]

@@ -3,12 +3,10 @@ back in the merged dataset, its point cloud, action, task, CoT rows and camera f
 
 import hashlib
 import json
-import subprocess
-import sys
 
 import pytest
 import torch
-from cli_env import refusal
+from cli_env import refusal, run_main
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_mobilevla.data.cot_targets import CoTTargets
@@ -27,8 +25,8 @@ def sources(tmp_path_factory):
 def test_the_merged_dataset_holds_every_source_frame_in_order(sources, tmp_path):
     a_root, b_root = sources
     out_root = tmp_path / "merged"
-    run = subprocess.run([sys.executable, "-m", "lerobot_mobilevla.data.merge", "--root", str(a_root), "--root", str(b_root),
-                          "--out-root", str(out_root), "--repo-id", "local/merged"], capture_output=True, text=True)
+    run = run_main(merge_main, ["--root", str(a_root), "--root", str(b_root), "--out-root", str(out_root), "--repo-id",
+                                "local/merged"], "lerobot_mobilevla.data.merge")
     assert run.returncode == 0, run.stderr[-3000:]
     a, b = LeRobotDataset("local/a", root=a_root), LeRobotDataset("local/b", root=b_root)
     merged = LeRobotDataset("local/merged", root=out_root)

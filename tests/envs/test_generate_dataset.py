@@ -1,8 +1,6 @@
 """The expert dataset generator: real LeRobotDataset files, depth info and intrinsics, CoT rows, resume."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -71,10 +69,13 @@ def test_one_video_file_per_episode_and_every_depth_frame_decodes(tmp_path):
 
 
 def test_cli_reproducible_by_seed(tmp_path):
-    cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", "crawl", "--episodes", "1",
-           "--repo-id", "local/cli", "--seed", "2", "--image-size", "32", "--no-depth", "--no-points",
-           "--root", str(tmp_path / "cli")]  # the RGB-only form LeRobot's image policies (ACT) take
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    from cli_env import run_main
+
+    from lerobot_mobilevla.envs.generate_dataset import main
+
+    args = ["--task", "crawl", "--episodes", "1", "--repo-id", "local/cli", "--seed", "2", "--image-size", "32", "--no-depth",
+            "--no-points", "--root", str(tmp_path / "cli")]  # the RGB-only form LeRobot's image policies (ACT) take
+    run = run_main(main, args, "lerobot_mobilevla.envs.generate_dataset")  # train.py's data stage runs it as -m
     assert run.returncode == 0, run.stderr[-2000:]
     assert "expert success 1/1" in run.stdout
     generate(["crawl"], 1, tmp_path / "api", "local/cli", seed=2, image_size=32, num_points=16, progress=False,

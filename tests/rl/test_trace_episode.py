@@ -4,19 +4,16 @@ distance and bearing to the goal, sampled as eval.py's T 0.7 runs are."""
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from cli_env import cli_env
+from cli_env import load_script, run_main
 
 
 def test_trace_episode_script_follows_a_checkpoint_through_an_episode(sft_checkpoint, tmp_path):
-    script = Path(__file__).resolve().parents[2] / "scripts" / "trace_episode.py"
-    done = subprocess.run([sys.executable, str(script), f"--policy-path={sft_checkpoint}", "--task=go_to", "--seeds=10000",
-                           "--every=20", "--n-action-steps=10", "--temperature=0.7"], capture_output=True, text=True, timeout=240,
-                          env=cli_env(tmp_path))
+    trace = load_script(Path(__file__).resolve().parents[2] / "scripts" / "trace_episode.py", "trace_episode")
+    done = run_main(trace.main, [f"--policy-path={sft_checkpoint}", "--task=go_to", "--seeds=10000", "--every=20",
+                                 "--n-action-steps=10", "--temperature=0.7"], "scripts/trace_episode.py")
     assert done.returncode == 0, done.stderr[-3000:]
     assert "seed 10000: 'go to the" in done.stdout
     distances = [float(d) for d in re.findall(r"d=\s*([0-9.]+) m", done.stdout)]

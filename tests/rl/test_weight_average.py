@@ -1,18 +1,17 @@
 """Weight averaging of GRPO checkpoints (`lerobot_mobilevla.rl.weight_average`): real LoRA checkpoints of a tiny
 SFT model trained on MuJoCo expert frames, the soup's weights against W_0 + scaling * B @ A computed from the
-files themselves, its loss against its sources', the CLI in a subprocess, and its refusals."""
+files themselves, its loss against its sources', the CLI's main, and its refusals."""
 
 from __future__ import annotations
 
 import json
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-from cli_env import cli_env, refusal
+from cli_env import refusal, run_main
 from grpo_stage_helpers import REPO_ID, train_sft, write_expert_dataset
 from safetensors.torch import load_file
 
@@ -40,10 +39,11 @@ def checkpoints(tmp_path_factory):
     return data, sft, runs
 
 
-def run_cli(args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "lerobot_mobilevla.rl.weight_average", *args], check=False,
-                          capture_output=True,
-                          text=True, timeout=120, env=cli_env(tmp_path))
+def run_cli(args: list[str]) -> subprocess.CompletedProcess:
+    """`python -m lerobot_mobilevla.rl.weight_average ARGS`'s main, in this process (`cli_env.run_main`)."""
+    from lerobot_mobilevla.rl.weight_average import main
+
+    return run_main(main, args, "lerobot_mobilevla.rl.weight_average")
 
 
 def merged_from_files(checkpoint: Path, prefix: str) -> torch.Tensor:
@@ -110,7 +110,7 @@ def test_a_checkpoint_saved_before_a_config_field_was_added_averages_with_the_fi
 
 def test_cli_soup_of_a_checkpoint_with_itself_keeps_its_loss_and_reloads(checkpoints, tmp_path):
     data, _, (first, _) = checkpoints
-    done = run_cli(["--checkpoint", str(first), "--checkpoint", str(first), "--out", str(tmp_path / "soup")], tmp_path)
+    done = run_cli(["--checkpoint", str(first), "--checkpoint", str(first), "--out", str(tmp_path / "soup")])
     assert done.returncode == 0, done.stderr[-3000:]
     assert "averaged 2 checkpoints" in done.stdout
     assert batch_loss(tmp_path / "soup", data) == pytest.approx(batch_loss(first, data), rel=1e-4)
