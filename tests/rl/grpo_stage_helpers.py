@@ -5,8 +5,10 @@ SFT checkpoint trained on it in process (LeRobot's factories, the policy's own f
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -111,30 +113,30 @@ def reward_parts(records: list[dict], enabled: tuple[str, ...]) -> list[list[flo
     return parts
 
 
-def _shared_dir(tmp_path_factory, name: str) -> tuple[Path, bool]:
-    """A per-session folder shared by the test modules that import these fixtures (imported fixtures are
-    per module). -> (path, whether it is already complete)."""
-    path = tmp_path_factory.getbasetemp() / "grpo_stage_shared" / name
-    ready = (path / ".complete").is_file()
-    if not ready:
-        shutil.rmtree(path, ignore_errors=True)  # a half-built one from a failed fixture
-    return path, ready
+def _shared(tmp_path_factory, name: str, build: Callable[[Path], object]) -> Path:
+    """A folder made once by `build(path)` for the whole run: imported fixtures are per module, and the two xdist
+    workers share it too (their common base folder, under a file lock: the one that comes second waits for it)."""
+    from filelock import FileLock
+
+    base = tmp_path_factory.getbasetemp()
+    if "PYTEST_XDIST_WORKER" in os.environ:
+        base = base.parent  # each worker's own base lies in the run's
+    path = base / "grpo_stage_shared" / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(f"{path}.lock"):
+        if not (path / ".complete").is_file():
+            shutil.rmtree(path, ignore_errors=True)  # a half-built one from a failed fixture
+            build(path)
+            (path / ".complete").touch()
+    return path
 
 
 @pytest.fixture(scope="session")
 def expert_dataset(tmp_path_factory) -> Path:
-    root, ready = _shared_dir(tmp_path_factory, "ds")
-    if not ready:
-        write_expert_dataset(root)
-        (root / ".complete").touch()
-    return root
+    return _shared(tmp_path_factory, "ds", write_expert_dataset)
 
 
 @pytest.fixture(scope="session")
 def sft_checkpoint(expert_dataset, tmp_path_factory) -> Path:
     """SFT a little (60 steps): sampled completions are well formed about half the time."""
-    out, ready = _shared_dir(tmp_path_factory, "sft")
-    if not ready:
-        train_sft(expert_dataset, out, steps=60)
-        (out / ".complete").touch()
-    return out
+    return _shared(tmp_path_factory, "sft", lambda out: train_sft(expert_dataset, out, steps=60))
