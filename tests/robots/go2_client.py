@@ -16,7 +16,8 @@ from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 from lerobot_mobilevla.robots import UnitreeGo2, UnitreeGo2Config
 from lerobot_mobilevla.robots.sim_robot import vector_to_action
 
-WATCHDOG_S = 0.3
+WATCHDOG_S = 1.0  # a loaded 2-core CI run stalled this loop past 0.3 s between two commands: the watchdog's
+# StopMove (rightly) came between the Hellos, and the test's sequence was not the one it checks
 ID = DEFAULT_ACTIONS.index
 
 

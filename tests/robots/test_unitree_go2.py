@@ -29,7 +29,7 @@ from lerobot_mobilevla.robots.unitree_go2_standin import StandInGo2
 CLIENT = Path(__file__).with_name("go2_client.py")
 DOMAIN = 100 + os.getpid() % 100  # this run's own domain: parallel runs on one machine do not cross-talk
 MOVE, STOP, HELLO = 1008, 1003, 1016
-WATCHDOG_S = 0.3  # go2_client.WATCHDOG_S
+WATCHDOG_S = 1.0  # go2_client.WATCHDOG_S
 ID = DEFAULT_ACTIONS.index
 pytestmark = pytest.mark.e2e  # subprocess clients (each pays the imports): started first in make test
 
