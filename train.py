@@ -141,16 +141,19 @@ def sft_checkpoint_dir(preset: dict, out: Path) -> Path:
     return out / "sft" / preset["sft"]["phases"][-1]["name"] / "checkpoints" / "last" / "pretrained_model"
 
 
+#: the `data.generate` keys besides `episodes`, each passed as the generator's flag of the same name
+GENERATE_KEYS = ("task", "seed", "image_size", "perturb_rate", "perturb_max_wz")
+
+
 def stage_data(preset: dict, out: Path) -> tuple[Path, str]:
     root, repo_id = data_location(preset, out)
     if "root" in preset["data"] or finished(root.parent / "data_stage"):
         return root, repo_id
     gen = preset["data"]["generate"]
-    cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--task", gen.get("task", "all"),
-           "--episodes", str(gen["episodes"]), "--root", str(root), "--repo-id", repo_id, "--seed", str(gen.get("seed", 0)),
-           "--image-size", str(gen.get("image_size", 128)), "--perturb-rate", str(gen.get("perturb_rate", 0.0))]
-    if "perturb_max_wz" in gen:
-        cmd += ["--perturb-max-wz", str(gen["perturb_max_wz"])]
+    cmd = [sys.executable, "-m", "lerobot_mobilevla.envs.generate_dataset", "--episodes", str(gen["episodes"]),
+           "--root", str(root), "--repo-id", repo_id]
+    # the keys a preset sets, each its generator flag; the generator's own defaults for the rest (one home)
+    cmd += [arg for key in GENERATE_KEYS if key in gen for arg in (f"--{key.replace('_', '-')}", str(gen[key]))]
     usage = run(cmd, out / "logs" / "data.log")
     mark_finished(out / "data_stage", {"root": str(root), "repo_id": repo_id, **usage})
     return root, repo_id

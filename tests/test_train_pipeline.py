@@ -19,7 +19,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 MICRO_PRESET = {
     "name": "micro",
-    "data": {"generate": {"task": "go_to,crawl", "episodes": 1, "seed": 0, "image_size": 32}},
+    # the perturbation keys reach the generator as its flags (its meta records them)
+    "data": {"generate": {"task": "go_to,crawl", "episodes": 1, "seed": 0, "image_size": 32, "perturb_rate": 0.05,
+                          "perturb_max_wz": 1.2}},
     # the goal loss on: its targets reach the policy through lerobot-train by frame index
     "policy": {"type": "mobilevla_r1", "preset": "tiny", "device": "cpu", "goal_loss_weight": 0.5},
     "sft": {"batch_size": 2, "log_freq": 1, "save_freq": 1, "phases": [
@@ -67,6 +69,9 @@ def test_train_py_runs_both_stages_and_eval_then_resumes_without_retraining_and_
     rgb, data = (json.loads((out / name / "meta" / "info.json").read_text()) for name in ("data_rgb", "data"))
     assert {k for k in rgb["features"] if k.startswith("observation.")} == {"observation.images.rgb", "observation.state"}
     assert rgb["total_frames"] == data["total_frames"]  # ACT's copy: the same frames without depth and points
+    generator = json.loads((out / "data" / "meta" / "mobilevla_generator.json").read_text())
+    assert (generator["tasks"], generator["image_size"]) == (["go_to", "crawl"], 32)
+    assert generator["perturbation"] == {"rate": 0.05, "max_wz": 1.2, "min_steps": 5, "max_steps": 15}
     step = json.loads((out / "sft" / "step" / "stage" / "stage_done.json").read_text())
     assert step["recipe"] == "mobilevla_cot_step" and step["steps"] == 2
     for stage in ("sft/step/stage", "grpo/stage", "eval_stage"):  # each stage's own peak memory (a torch process)
