@@ -16,7 +16,7 @@ the constant; a policy that steers by the instruction alone is not. With a goal 
 side readings of the goals in view more than 10 degrees off the heading (|bearing| 10-45 deg): how often the
 goal head's bearing, and the bearing the reasoning states ("12 degrees to my left"; "straight ahead" counts as
 no side), and the answer's turn (wz; none: no side) fall on the goal's side, beside the expert's own turns: where the
-policy's side reading is lost, in its state, its reasoning or its answer; and the answer's turn for the goals out of
+policy's side reading is lost, in its state, its reasoning or its answer; and the same three for the goals out of
 view, 45-150 degrees off (the way back to a target the frames no longer show).
 """
 
@@ -140,11 +140,14 @@ def main(argv: list[str] | None = None) -> None:
         if goal_bearing_deg is not None:
             stated = np.array([(g[1] if (g := stated_goal(t)) is not None else np.nan) for t in texts])
             row["stated_side_acc"] = side_agreement(stated, goal_bearing_deg)
+            row["stated_side_acc_out_of_view"] = side_agreement(stated, goal_bearing_deg, OUT_OF_VIEW_DEG)
             row["turn_side_acc"] = side_agreement(commands[:, 2], goal_bearing_deg)  # the answer's wz (rad/s, left +)
             row["turn_side_acc_out_of_view"] = side_agreement(commands[:, 2], goal_bearing_deg, OUT_OF_VIEW_DEG)
             if head_out:  # the head's [distance / 5 m, sin, cos] on the prompt state
                 head = head_out[-1].numpy()
-                row["goal_head_side_acc"] = side_agreement(np.degrees(np.arctan2(head[:, 1], head[:, 2])), goal_bearing_deg)
+                head_deg = np.degrees(np.arctan2(head[:, 1], head[:, 2]))
+                row["goal_head_side_acc"] = side_agreement(head_deg, goal_bearing_deg)
+                row["goal_head_side_acc_out_of_view"] = side_agreement(head_deg, goal_bearing_deg, OUT_OF_VIEW_DEG)
         figures[name] = row
     constant = np.tile(truth.mean(axis=0), (n, 1))
     figures["constant (dataset mean)"] = {k: v for k, v in command_errors(constant, truth).items() if k.endswith("_err")}
@@ -155,7 +158,8 @@ def main(argv: list[str] | None = None) -> None:
 
     print(f"\n{n} frames of {args.dataset_root}; checkpoint {args.policy_path}")
     columns = ["ce_loss", "vx_err", "vy_err", "wz_err", "action_acc", "wz_sign_agreement", "goal_mse", "goal_head_side_acc",
-               "stated_side_acc", "turn_side_acc", "turn_side_acc_out_of_view"]
+               "stated_side_acc", "turn_side_acc", "goal_head_side_acc_out_of_view", "stated_side_acc_out_of_view",
+               "turn_side_acc_out_of_view"]
     print("| inputs | " + " | ".join(columns) + " |\n|---|" + "---|" * len(columns))
     for name, row in figures.items():
         print(f"| {name} | " + " | ".join("-" if c not in row else f"{row[c]:.3f}" for c in columns) + " |")

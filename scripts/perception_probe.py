@@ -1,15 +1,21 @@
 """Can an RGB tower see what the task needs? Linear and small-MLP probes on its frozen features of expert frames.
 
     python scripts/perception_probe.py [--tasks all] [--episodes 12] [--frame-stride 2] [--sizes 64 96 128] \\
-        [--towers siglip-random effnet-random effnet-imagenet] [--tokens-per-image 4] [--condition-on-target] [--json out.json]
+        [--towers siglip-random effnet-random effnet-imagenet] [--policy-path CKPT] [--tokens-per-image 4] \\
+        [--condition-on-target] [--perturb-rate 0.03 --perturb-max-wz 1.5] [--history-frames 1 3] [--history-strides 10] [--json out.json]
 
 Renders the scripted expert's episodes of our MuJoCo world (QUARD tasks, `--render-size` pixels; episode
-seeds 0 .. episodes-1 per task, every `--frame-stride`-th frame) and labels each frame with the goal's
+seeds 0 .. episodes-1 per task, every `--frame-stride`-th frame; with `--perturb-rate` the executed turn rate
+perturbed as the dataset generator's option does, so that targets leave the view and the expert turns back) and
+labels each frame with the goal's
 distance (m) and bearing (rad, left +) from the body and whether the instructed object (its landmark, the
 goal point where it has none) lies in the camera's field of view (`MobileVLAEnv.target_in_view`). Each
 tower (`build_rgb_tower` of the tiny network with `vision_tower_type`, `image_size` and, for SigLIP, its
 `vision.image_size` set; random init seeded with `--seed`) encodes the frames resized to each `--sizes`
-side into the `tokens_per_image` tokens the LLM would see, flattened. Probes, fitted on the first half of
+side into the `tokens_per_image` tokens the LLM would see, flattened; `--policy-path` adds a checkpoint's own
+(trained) RGB tower at its own size and tokens ("policy"). With `--history-frames k` a frame's features are those
+of it and of its k-1 predecessors a `--history-strides` stride of steps apart (clamped to the episode's first frame,
+as LeRobot pads), concatenated: what the policy's frame memory shows. Probes, fitted on the first half of
 each task's episodes, tuned on the next quarter, scored on the last quarter (held-out episodes):
 - ridge: ridge regression of [distance, sin bearing, cos bearing, in view (0/1)] (solved in the dual),
   its penalty picked per target on the tuning episodes;
@@ -21,8 +27,9 @@ distractors shows several objects, and only the instruction says which is the go
 to a place in the features; ridge, linear in both, cannot (a floor for the binding).
 Printed (and written as JSON with `--json`): distance MAE (m), bearing MAE (deg, wrapped; over all test frames
 and over those with the target in view, the ones whose image can show it), the side (left or right) read right
-for the goals in view more than `SIDE_DEG` off the heading (what a turn needs), in-view balanced accuracy, per
-tower / size / probe, beside the constant predictor (training mean / majority).
+for the goals in view more than `SIDE_DEG` off the heading (what a turn needs), the side read right for the
+targets out of view but less than `BEHIND_DEG` off (the way back: only the history can show it), in-view balanced
+accuracy, per tower / size / memory / probe, beside the constant predictor (training mean / majority).
 """
 
 from __future__ import annotations
@@ -42,15 +49,21 @@ from lerobot_mobilevla.cli import docstring_parser
 
 TOWERS = ("siglip-random", "effnet-random", "effnet-imagenet")
 SIDE_DEG = 10.0  # a goal in view at least this far off the heading has a side (left / right) to read
+BEHIND_DEG = 150.0  # a target out of view less than this far off the heading has a side to turn back to
 RIDGE_PENALTIES = (1e-1, 1.0, 10.0, 100.0, 1e3, 1e4, 1e5)  # times the number of training frames
 
 
 @dataclass
 class Frames:
     """Expert frames: rgb (N, 3, S, S) uint8, distance (N,) m, bearing (N,) rad, in_view (N,) bool,
-    split (N,) 0 = fit, 1 = tune, 2 = test, task (N,) task index, target (N,) the instructed object's phrase."""
+    split (N,) 0 = fit, 1 = tune, 2 = test, task (N,) task index, target (N,) the instructed object's phrase,
+    index (N,) each frame's index into `rgb` (which holds every rendered frame, M of them), first (N,) the index of
+    its episode's first frame there, rgb_in_view (M,) bool the target in view in each rendered frame."""
 
     rgb: np.ndarray
+    index: np.ndarray
+    first: np.ndarray
+    rgb_in_view: np.ndarray
     distance: np.ndarray
     bearing: np.ndarray
     in_view: np.ndarray
@@ -64,31 +77,44 @@ def episode_split(k: int, episodes: int) -> int:
     return 0 if k < max(1, episodes // 2) else 1 if k < max(2, (3 * episodes) // 4) else 2
 
 
-def expert_frames(tasks: list[str], episodes: int, frame_stride: int, render_size: int) -> Frames:
-    """Every `frame_stride`-th frame the expert acts on, with its labels, for seeds 0 .. episodes-1 of each task."""
+def expert_frames(tasks: list[str], episodes: int, frame_stride: int, render_size: int, perturbation=None) -> Frames:
+    """Every `frame_stride`-th frame the expert acts on, with its labels (every frame's RGB kept, for the memory),
+    for seeds 0 .. episodes-1 of each task; `perturbation`: a `TurnPerturbation` of the executed turn rate (the
+    labels stay the expert's)."""
     from lerobot_mobilevla.envs.expert import ScriptedExpert
     from lerobot_mobilevla.envs.gym_env import MobileVLAEnv
+    from lerobot_mobilevla.envs.rollout import turn_perturber
 
     if episodes < 3:
         raise SystemExit(f"--episodes {episodes}: needs at least 3 per task (fit, tune and test episodes)")
-    rows: dict[str, list] = {name: [] for name in Frames.__dataclass_fields__}
+    rgb: list[np.ndarray] = []
+    seen: list[bool] = []
+    rows: dict[str, list] = {name: [] for name in Frames.__dataclass_fields__ if name not in ("rgb", "rgb_in_view")}
     for t, task in enumerate(tasks):
         env = MobileVLAEnv(suite="vln" if task == "vln" else "quard", task=task, image_size=render_size)
         for k in range(episodes):
             obs, _ = env.reset(seed=k)
-            expert = ScriptedExpert(env.episode, env.world)
+            expert, execute, first = ScriptedExpert(env.episode, env.world), turn_perturber(perturbation, k), len(rgb)
             for step in range(10**6):
+                rgb.append(obs["pixels"]["rgb"].transpose(2, 0, 1))
+                seen.append(env.target_in_view())
                 if step % frame_stride == 0:
-                    for name, value in (("rgb", obs["pixels"]["rgb"].transpose(2, 0, 1)), ("distance", env.goal_distance()),
-                                        ("bearing", math.radians(env.goal_bearing_deg())), ("in_view", env.target_in_view()),
+                    for name, value in (("index", len(rgb) - 1), ("first", first), ("distance", env.goal_distance()),
+                                        ("bearing", math.radians(env.goal_bearing_deg())), ("in_view", seen[-1]),
                                         ("split", episode_split(k, episodes)), ("task", t),
                                         ("target", env.episode.target_phrase)):
                         rows[name].append(value)
-                obs, _, terminated, truncated, _ = env.step(expert.act())
+                obs, _, terminated, truncated, _ = env.step(execute(expert.act()))
                 if terminated or truncated:
                     break
         env.close()
-    return Frames(**{name: np.asarray(values) for name, values in rows.items()})
+    return Frames(rgb=np.stack(rgb), rgb_in_view=np.asarray(seen), **{name: np.asarray(values) for name, values in rows.items()})
+
+
+def memory_indices(frames: Frames, count: int, stride: int) -> np.ndarray:
+    """(N, count) indices into `frames.rgb` of each frame's memory: itself, then `count - 1` older frames `stride`
+    steps apart, clamped to its episode's first frame (LeRobot's padding)."""
+    return np.maximum(frames.first[:, None], frames.index[:, None] - stride * np.arange(count))
 
 
 def build_tower(name: str, size: int, tokens_per_image: int, seed: int) -> nn.Module:
@@ -107,9 +133,20 @@ def build_tower(name: str, size: int, tokens_per_image: int, seed: int) -> nn.Mo
     return build_rgb_tower(MobileVLAModelConfig.from_dict(merge_network_overrides(tiny().to_dict(), overrides))).eval()
 
 
+def policy_tower(policy_path: Path) -> tuple[nn.Module, int]:
+    """The RGB tower of the mobilevla_r1 checkpoint at `policy_path`, in eval mode, and its input side (px)."""
+    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint
+
+    try:
+        policy, _, _ = load_checkpoint(policy_path)
+    except FileNotFoundError as exc:
+        raise SystemExit(f"--policy-path: {exc}") from exc
+    return policy.model.vision_tower.eval(), policy.model.config.image_size
+
+
 @torch.no_grad()
 def tower_features(tower: nn.Module, rgb: np.ndarray, batch: int = 64) -> np.ndarray:
-    """(N, 3, S, S) uint8 -> (N, tokens_per_image * C) float32: one frame each, the tokens flattened."""
+    """(N, 3, S, S) uint8 -> (N, tokens_per_image * C) float32: one frame each (the tower resizes it), the tokens flattened."""
     out = [tower(torch.from_numpy(rgb[i:i + batch]).float().div(255).unsqueeze(1)).flatten(1) for i in range(0, len(rgb), batch)]
     return torch.cat(out).numpy()
 
@@ -133,12 +170,15 @@ def scores(pred: np.ndarray, frames: Frames, mask: np.ndarray) -> dict[str, floa
     bearing_err = np.abs(np.angle(np.exp(1j * (predicted - frames.bearing[mask]))))
     seen, truth = pred[mask, 3] > 0.5, frames.in_view[mask]
     sided = truth & (np.abs(frames.bearing[mask]) > math.radians(SIDE_DEG))
+    behind = ~truth & (np.abs(frames.bearing[mask]) < math.radians(BEHIND_DEG))
     recalls = [float((seen[truth == c] == c).mean()) for c in (True, False) if (truth == c).any()]
     return {"distance_mae_m": float(np.abs(pred[mask, 0] - frames.distance[mask]).mean()),
             "bearing_mae_deg": float(np.degrees(bearing_err).mean()),
             "bearing_in_view_mae_deg": float(np.degrees(bearing_err[truth]).mean()) if truth.any() else float("nan"),
             "side_in_view_acc": float((np.sign(predicted[sided]) == np.sign(frames.bearing[mask][sided])).mean())
             if sided.any() else float("nan"),
+            "side_out_of_view_acc": float((np.sign(predicted[behind]) == np.sign(frames.bearing[mask][behind])).mean())
+            if behind.any() else float("nan"),
             "in_view_balanced_acc": float(np.mean(recalls))}
 
 
@@ -215,6 +255,7 @@ def mlp_prediction(x: np.ndarray, frames: Frames, hidden: int, epochs: int, seed
 def main(argv: list[str] | None = None) -> list[dict]:
     from lerobot_mobilevla.envs.generate_dataset import parse_tasks
     from lerobot_mobilevla.envs.quard import QUARD_TASKS
+    from lerobot_mobilevla.envs.rollout import TurnPerturbation
 
     parser = docstring_parser(__doc__)
     parser.add_argument("--tasks", default="all", help=f"all (the QUARD tasks: {', '.join(QUARD_TASKS)}), or a comma list (vln too)")
@@ -222,8 +263,16 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--frame-stride", type=int, default=2, help="keep every n-th expert frame")
     parser.add_argument("--render-size", type=int, default=128, help="rendered frame side (px); each tower resizes it")
     parser.add_argument("--sizes", type=int, nargs="+", default=[64, 96, 128], help="tower input sides (px)")
-    parser.add_argument("--towers", nargs="+", default=list(TOWERS), help=f"some of {', '.join(TOWERS)}")
+    parser.add_argument("--towers", nargs="*", default=list(TOWERS), help=f"some of {', '.join(TOWERS)}")
+    parser.add_argument("--policy-path", type=Path, default=None,
+                        help="also probe this mobilevla_r1 checkpoint's RGB tower (at its own input size and tokens)")
     parser.add_argument("--tokens-per-image", type=int, default=4, help="tokens per frame the LLM would see (the tiny preset: 4)")
+    parser.add_argument("--history-frames", type=int, nargs="+", default=[1],
+                        help="memory frames a probe reads (itself and older ones), one row set each")
+    parser.add_argument("--history-strides", type=int, nargs="+", default=[10],
+                        help="control steps between memory frames (the policy's frame_stride: 10), one row set each")
+    parser.add_argument("--perturb-rate", type=float, default=0.0, help="the generator's turn-rate perturbation of the expert (0: none)")
+    parser.add_argument("--perturb-max-wz", type=float, default=TurnPerturbation.max_wz, help="its largest offset (rad/s)")
     parser.add_argument("--mlp-hidden", type=int, default=128)
     parser.add_argument("--mlp-epochs", type=int, default=60)
     parser.add_argument("--seed", type=int, default=0, help="seed of the random-init towers and of the MLP")
@@ -232,39 +281,60 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--json", type=Path, default=None, help="write the rows here")
     args = parser.parse_args(argv)
     tasks = list(QUARD_TASKS) if args.tasks == "all" else parse_tasks(args.tasks)
+    if min(args.history_frames) < 1 or min(args.history_strides) < 1:
+        raise SystemExit(f"--history-frames {args.history_frames} --history-strides {args.history_strides}: expected >= 1")
+    try:
+        perturbation = TurnPerturbation(args.perturb_rate, args.perturb_max_wz) if args.perturb_rate > 0 else None
+    except ValueError as exc:
+        raise SystemExit(f"--perturb-rate / --perturb-max-wz: {exc}") from exc
+    towers = [(name, size, lambda name=name, size=size: build_tower(name, size, args.tokens_per_image, args.seed))
+              for name in args.towers for size in args.sizes]
+    if args.policy_path is not None:
+        tower, size = policy_tower(args.policy_path)
+        towers.append(("policy", size, lambda: tower))
 
     start = time.perf_counter()
-    frames = expert_frames(tasks, args.episodes, args.frame_stride, args.render_size)
+    frames = expert_frames(tasks, args.episodes, args.frame_stride, args.render_size, perturbation)
+    memories = [(count, stride) for count in args.history_frames for stride in (args.history_strides if count > 1 else [0])]
     counts = [int((frames.split == s).sum()) for s in range(3)]
+    behind = ~frames.in_view & (np.abs(frames.bearing) < math.radians(BEHIND_DEG))
+    remembered = ", ".join(f"{frames.rgb_in_view[memory_indices(frames, c, st)[behind, 1:]].any(1).mean():.2f} ({c} x {st})"
+                           for c, st in memories if c > 1) or "-"  # the target in an older memory frame
     print(f"{len(frames.distance)} frames of {len(tasks)} tasks x {args.episodes} episodes (fit / tune / test frames {counts}), "
           f"{len(set(frames.target.tolist()))} instructed phrases of {target_words(frames).shape[1]} words, "
-          f"in view {frames.in_view.mean():.2f}, rendered in {time.perf_counter() - start:.0f} s; torch threads {torch.get_num_threads()}")
+          f"in view {frames.in_view.mean():.2f}, out of view with a side {behind.mean():.2f} "
+          f"({int(behind[frames.split == 2].sum())} test frames; the target in an older memory frame for {remembered} "
+          f"of them), rendered in {time.perf_counter() - start:.0f} s; torch threads {torch.get_num_threads()}")
     print("target in view, per task: " + ", ".join(f"{task} {frames.in_view[frames.task == t].mean():.2f}" for t, task in enumerate(tasks)))
     test = frames.split == 2
-    rows = [{"tower": "constant", "size": None, "probe": "-", "features": 0, **scores(constant_prediction(frames), frames, test)}]
-    for tower_name in args.towers:
-        for size in args.sizes:
-            tower = build_tower(tower_name, size, args.tokens_per_image, args.seed)
-            began = time.perf_counter()
-            x = tower_features(tower, frames.rgb)
-            ms = 1000 * (time.perf_counter() - began) / len(x)
+    rows = [{"tower": "constant", "size": None, "history": 0, "stride": 0, "probe": "-", "features": 0,
+             **scores(constant_prediction(frames), frames, test)}]
+    for tower_name, size, make_tower in towers:
+        began = time.perf_counter()
+        per_frame = tower_features(make_tower(), frames.rgb)
+        ms = 1000 * (time.perf_counter() - began) / len(per_frame)
+        for history, stride in memories:
+            x = per_frame[memory_indices(frames, history, stride)].reshape(len(frames.index), -1)
             if args.condition_on_target:
                 x = np.hstack([x, target_words(frames)])
             for probe in ("ridge", "mlp"):
                 pred = ridge_prediction(x, frames) if probe == "ridge" else mlp_prediction(x, frames, args.mlp_hidden, args.mlp_epochs, args.seed)
-                rows.append({"tower": tower_name, "size": size, "probe": probe, "features": x.shape[1], "ms_per_frame": ms,
-                             **scores(pred, frames, test)})
+                rows.append({"tower": tower_name, "size": size, "history": history, "stride": stride, "probe": probe,
+                             "features": x.shape[1],
+                             "ms_per_frame": ms, **scores(pred, frames, test)})
                 print(json.dumps(rows[-1]), flush=True)
-    print("\n| tower | input px | probe | features | distance MAE (m) | bearing MAE (deg) | bearing MAE in view (deg) "
-          f"| side in view (> {SIDE_DEG:g} deg) | in-view balanced acc | tower ms/frame |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("\n| tower | input px | memory frames x stride | probe | features | distance MAE (m) | bearing MAE (deg) | bearing MAE in view (deg) "
+          f"| side in view (> {SIDE_DEG:g} deg) | side out of view (< {BEHIND_DEG:g} deg) | in-view balanced acc | tower ms/frame |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
-        print(f"| {r['tower']} | {r['size'] or '-'} | {r['probe']} | {r['features']} | {r['distance_mae_m']:.2f} | "
+        memory = f"{r['history']} x {r['stride']}" if r["stride"] else str(r["history"] or "-")
+        print(f"| {r['tower']} | {r['size'] or '-'} | {memory} | {r['probe']} | {r['features']} | {r['distance_mae_m']:.2f} | "
               f"{r['bearing_mae_deg']:.1f} | {r['bearing_in_view_mae_deg']:.1f} | {r['side_in_view_acc']:.2f} | "
-              f"{r['in_view_balanced_acc']:.2f} | "
+              f"{r['side_out_of_view_acc']:.2f} | {r['in_view_balanced_acc']:.2f} | "
               f"{r.get('ms_per_frame', 0):.1f} |")
     if args.json:
-        meta = {"argv": vars(args) | {"json": str(args.json)}, "frames": counts, "cpu_count": os.cpu_count()}
+        meta = {"argv": vars(args) | {"json": str(args.json), "policy_path": str(args.policy_path)}, "frames": counts,
+                "cpu_count": os.cpu_count()}
         args.json.write_text(json.dumps({"settings": meta, "rows": rows}, indent=2))
     return rows
 

@@ -8,7 +8,7 @@ takes by itself (the states a policy's own errors lead to), with the expert's la
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,6 +82,15 @@ class _Perturber:
         return out
 
 
+def turn_perturber(perturbation: TurnPerturbation | None, seed: int) -> Callable[[np.ndarray], np.ndarray]:
+    """The episode of `seed`'s map from the expert's label (4,) to the command the env executes: its turn-rate
+    segments (drawn from the episode's own stream, `PERTURBATION_STREAM`), or the label itself (the same object)
+    without a perturbation or at rate 0."""
+    if perturbation is None or perturbation.rate == 0:
+        return lambda label: label
+    return _Perturber(perturbation, np.random.default_rng([seed, PERTURBATION_STREAM])).executed
+
+
 def expert_rollout(env: MobileVLAEnv, seed: int, with_snapshots: bool = False,
                    perturbation: TurnPerturbation | None = None) -> Iterator[StepRecord]:
     """Reset `env` with `seed` and let the expert act until the episode ends (`with_snapshots`: each record
@@ -90,14 +99,12 @@ def expert_rollout(env: MobileVLAEnv, seed: int, with_snapshots: bool = False,
     obs, _ = env.reset(seed=seed)
     assert env.episode is not None
     expert = ScriptedExpert(env.episode, env.world)
-    perturber = None
-    if perturbation is not None and perturbation.rate > 0:
-        perturber = _Perturber(perturbation, np.random.default_rng([seed, PERTURBATION_STREAM]))
+    execute = turn_perturber(perturbation, seed)
     while True:
         snapshot = env.snapshot() if with_snapshots else None
         action = expert.act()
         facts = expert.facts()
-        executed = action if perturber is None else perturber.executed(action)
+        executed = execute(action)
         next_obs, _, terminated, truncated, info = env.step(executed)
         yield StepRecord(obs, action, facts, terminated, truncated, info, snapshot,
                          None if executed is action else executed)

@@ -46,6 +46,9 @@ def test_observation_reliance_compares_real_shuffled_and_constant(sft_checkpoint
             assert all(0.0 <= figures[name][k] <= 1.0 for k in ("stated_side_acc", "turn_side_acc"))
     else:
         assert np.isnan(expert_side)
+    for name in ("real observations", "shuffled observations"):  # out of view: nan where no frame is 45-150 deg off
+        for key in ("stated_side_acc_out_of_view", "turn_side_acc_out_of_view"):
+            assert np.isnan(figures[name][key]) or 0.0 <= figures[name][key] <= 1.0, key
 
 
 def test_side_agreement_counts_the_frames_in_view_with_a_side():
