@@ -70,15 +70,11 @@ def policy_and_frames(policy_path: Path, dataset_root: Path, repo_id: str, count
 
     from lerobot_mobilevla.data.cot_targets import CoTTargets
     from lerobot_mobilevla.data.frame_column import FrameColumn
-    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint
+    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint_for_cli
 
-    try:
-        policy, pre, _ = load_checkpoint(policy_path)
-    except FileNotFoundError as exc:
-        raise SystemExit(f"--policy-path: {exc}") from exc
+    policy, pre, _ = load_checkpoint_for_cli(policy_path)
     if not (dataset_root / "meta" / "info.json").is_file():
         raise SystemExit(f"--dataset-root={dataset_root}: not a LeRobotDataset (no meta/info.json)")
-    policy.eval()
     meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
     dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
     policy.cot_targets = CoTTargets.from_dataset_meta(meta, policy.config.recipe)

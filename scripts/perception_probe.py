@@ -135,13 +135,10 @@ def build_tower(name: str, size: int, tokens_per_image: int, seed: int) -> nn.Mo
 
 def policy_tower(policy_path: Path) -> tuple[nn.Module, int]:
     """The RGB tower of the mobilevla_r1 checkpoint at `policy_path`, in eval mode, and its input side (px)."""
-    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint
+    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint_for_cli
 
-    try:
-        policy, _, _ = load_checkpoint(policy_path)
-    except FileNotFoundError as exc:
-        raise SystemExit(f"--policy-path: {exc}") from exc
-    return policy.model.vision_tower.eval(), policy.model.config.image_size
+    policy, _, _ = load_checkpoint_for_cli(policy_path)
+    return policy.model.vision_tower, policy.model.config.image_size
 
 
 @torch.no_grad()

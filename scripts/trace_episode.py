@@ -39,14 +39,10 @@ def main(argv: list[str] | None = None) -> None:
                    help="sample at this temperature as eval.py's T 0.7 runs do (seeded by the episode seed); 0: the checkpoint's decoding")
     args = p.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint
+    from lerobot_mobilevla.rl.policy_bridge import load_checkpoint_for_cli
     from lerobot_mobilevla.rl.rollouts import env_for_policy, env_observations_to_batch
 
-    try:
-        policy, pre, post = load_checkpoint(args.policy_path)
-    except FileNotFoundError as exc:
-        raise SystemExit(f"--policy-path: {exc}") from exc
-    policy.eval()
+    policy, pre, post = load_checkpoint_for_cli(args.policy_path)
     policy.config.n_action_steps = args.n_action_steps
     if args.temperature > 0:
         policy.config.do_sample, policy.config.temperature = True, args.temperature

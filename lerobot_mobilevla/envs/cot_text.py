@@ -66,8 +66,15 @@ def _motion(action: np.ndarray) -> str:
     return f"so I {verb} " + (", ".join(parts) if parts else "in place and hold still")
 
 
+def goal_sentence(phrasing: int, distance_m: float, bearing_deg: float) -> str:
+    """The step CoT's sentence of the goal point's geometry in its phrasing 0 or 1 (`_STATED_GOAL` reads each)."""
+    if phrasing == 0:
+        return f"The goal point is {distance_m:.1f} m away, {_side(bearing_deg)}."
+    return f"My goal lies {_side(bearing_deg)}, {distance_m:.1f} m from me."
+
+
 _SIDE = r"(straight ahead|(\d+(?:\.\d+)?) degrees to my (left|right))"
-_STATED_GOAL = (
+_STATED_GOAL = (  # goal_sentence's phrasings 0 and 1
     re.compile(r"The goal point is (\d+(?:\.\d+)?) m away, " + _SIDE),
     re.compile(r"My goal lies " + _SIDE + r", (\d+(?:\.\d+)?) m from me"),
 )
@@ -92,16 +99,26 @@ def stated_goal(text: object) -> tuple[float, float] | None:
     return None
 
 
+def restated_goal_prefix(text: object, distance_m: float, bearing_deg: float) -> str | None:
+    """`text` (a completion) up to the end of its first goal sentence, that sentence restated with `distance_m`
+    and `bearing_deg` (left positive) in its own phrasing; None where the text has no goal sentence. Reads
+    untrusted model output: never raises."""
+    if not isinstance(text, str):
+        return None
+    found = [(m.start(), k, m) for k, pattern in enumerate(_STATED_GOAL) if (m := pattern.search(text)) is not None]
+    if not found:
+        return None
+    start, phrasing, match = min(found, key=lambda f: f[0])
+    return text[:start] + goal_sentence(phrasing, distance_m, bearing_deg)
+
+
 def step_completion(episode: Episode, facts: dict, action: np.ndarray, rng: np.random.Generator) -> str:
     """The step-level CoT for one frame."""
     target = episode.target_phrase or "the goal"
     stage = str(rng.choice(_STAGE_WORDS.get(facts["phase"], ("working on",))))
     sentences = [
         f"I am {stage} {target}.",
-        str(rng.choice([
-            f"The goal point is {facts['goal_distance']:.1f} m away, {_side(facts['goal_bearing_deg'])}.",
-            f"My goal lies {_side(facts['goal_bearing_deg'])}, {facts['goal_distance']:.1f} m from me.",
-        ])),
+        str(rng.choice([goal_sentence(k, facts["goal_distance"], facts["goal_bearing_deg"]) for k in (0, 1)])),
     ]
     if facts.get("room"):
         sentences.append(f"I am in the {facts['room']}.")

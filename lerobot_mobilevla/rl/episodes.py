@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -169,8 +169,11 @@ class EpisodeWorld:
         batch = env_observations_to_batch(observations, instructions, self.policy.config.depth_unit, self.use_points, past_rgb)
         return observation_prompt_batch(self.policy, self.preprocessor(batch), columns)
 
-    def run_episodes(self, model: Any, tokenizer: Any, starts: list[EpisodeStart], cfg: GRPOConfig) -> list[SampledEpisode]:
-        """N sampled episodes per start, all in lockstep -> B*N episodes, start b's copies at b*N .. b*N+N-1."""
+    def run_episodes(self, model: Any, tokenizer: Any, starts: list[EpisodeStart], cfg: GRPOConfig,
+                     sample: Callable[[PromptBatch, list[Any]], Groups] | None = None) -> list[SampledEpisode]:
+        """N sampled episodes per start, all in lockstep -> B*N episodes, start b's copies at b*N .. b*N+N-1.
+        `sample`: a decision's completions from the running episodes' batch and their envs (one row each); None:
+        `generate_groups` at the GRPO settings."""
         config, s, n = self.policy.config, self.settings, cfg.num_generations
         envs = self.step_envs(starts, n)
         episodes = [SampledEpisode(start, "") for start in starts for _ in range(n)]
@@ -188,7 +191,10 @@ class EpisodeWorld:
             pasts = [frames[k].past() for k in running]
             batch = self.observation_batch([observations[k] for k in running], [episodes[k].instruction for k in running],
                                            pasts, {})
-            groups = generate_groups(model, tokenizer, batch, cfg, num_generations=1)
+            if sample is None:
+                groups = generate_groups(model, tokenizer, batch, cfg, num_generations=1)
+            else:
+                groups = sample(batch, [envs[k] for k in running])
             still = []
             for row, k in enumerate(running):
                 ids = groups.completion_ids[row][groups.completion_mask[row].bool()].cpu()

@@ -59,6 +59,17 @@ def load_checkpoint(policy_path: str | Path, device: str | None = None) -> tuple
     return policy, preprocessor, postprocessor
 
 
+def load_checkpoint_for_cli(policy_path: str | Path, flag: str = "--policy-path") -> tuple[Any, Any, Any]:
+    """`load_checkpoint` for a command line: a path that is no checkpoint refused with a SystemExit naming `flag`;
+    the policy in eval mode."""
+    try:
+        policy, preprocessor, postprocessor = load_checkpoint(policy_path)
+    except FileNotFoundError as exc:
+        raise SystemExit(f"{flag}: {exc}") from exc
+    policy.eval()
+    return policy, preprocessor, postprocessor
+
+
 def merge_adapter(policy: Any) -> None:
     """Fold a LoRA adapter on `policy.model.llm` into its base weights (peft's `merge_and_unload`), in place;
     the config then says `use_lora=False` and `checkpoint_weights="full"` (the base no longer equals the

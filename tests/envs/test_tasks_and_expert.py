@@ -154,7 +154,7 @@ def test_target_in_view_follows_the_camera_field_of_view():
 
 
 def test_stated_goal_reads_back_what_the_step_cot_writes_and_never_raises():
-    from lerobot_mobilevla.envs.cot_text import stated_goal
+    from lerobot_mobilevla.envs.cot_text import restated_goal_prefix, stated_goal
 
     env = MobileVLAEnv(task="go_to", image_size=32)
     records = list(expert_rollout(env, 3))
@@ -175,6 +175,13 @@ def test_stated_goal_reads_back_what_the_step_cot_writes_and_never_raises():
     assert stated_goal("My goal lies straight ahead, 0.4 m from me.") == (0.4, 0.0)
     for junk in (None, 3, "", "The goal point is far away.", "The goal point is nan m away, straight ahead"):
         assert stated_goal(junk) is None
+        assert restated_goal_prefix(junk, 1.0, 10.0) is None
+    for row, rec in zip(steps, records, strict=True):  # restated with the truth: the writer's own text, cut there
+        prefix = restated_goal_prefix(row["content"], rec.facts["goal_distance"], rec.facts["goal_bearing_deg"])
+        assert row["content"].startswith(prefix) and prefix.endswith((" m from me.", "to my left.", "to my right.", "straight ahead.")) and "<answer>" not in prefix
+    restated = restated_goal_prefix("<think>I am x. My goal lies 10 degrees to my left, 3.4 m from me. So I move.", 0.7, -144.4)
+    assert restated == "<think>I am x. My goal lies 144 degrees to my right, 0.7 m from me."
+    assert stated_goal(restated) == (0.7, -144.0)
 
 
 @pytest.mark.parametrize("task", ["go_to", "go_through", "crawl"])
