@@ -3,8 +3,9 @@
 # workers (one per core; a test file stays on one worker, so its module fixtures are built once).
 VENV := .venv
 PY := $(VENV)/bin/python
-# uv installs the same pinned set as pip would (the same versions, from the same registry) in seconds, not minutes
-UV := $(VENV)/bin/uv pip install -q --python $(PY) -c constraints.txt
+# uv installs the same pinned set as pip would (the same versions, from the same registry) in seconds, not minutes;
+# --compile-bytecode as pip does: with PYTHONDONTWRITEBYTECODE set, every process would compile each import again
+UV := $(VENV)/bin/uv pip install -q --compile-bytecode --python $(PY) -c constraints.txt
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
