@@ -39,6 +39,18 @@ from lerobot_mobilevla.cli import docstring_parser
 MODES = ("own", "true-goal", "goal-head")
 
 
+def padded(rows: list[list[int]], pad: int, left: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Token id rows -> (ids, mask) (B, max(1, longest)) long, padded with `pad` on the left or the right."""
+    width = max(1, max(map(len, rows)))
+    ids = torch.full((len(rows), width), pad, dtype=torch.long)
+    mask = torch.zeros((len(rows), width), dtype=torch.long)
+    for r, row in enumerate(rows):
+        cols = slice(width - len(row), width) if left else slice(0, len(row))
+        ids[r, cols] = torch.tensor(row, dtype=torch.long)
+        mask[r, cols] = 1
+    return ids, mask
+
+
 def env_truth(envs: list, _groups) -> list[tuple[float, float]]:
     """The true-goal mode's goal: each env's goal distance (m) and bearing (deg, left +) now."""
     return [(env.goal_distance(), env.goal_bearing_deg()) for env in envs]
@@ -83,12 +95,7 @@ def restated_goal_sampler(policy, cfg, goal):
             return first
         prefix_ids = [tokenizer(prefixes[i], add_special_tokens=False)["input_ids"] for i in rows]
         prompts = [first.prompt_ids[i][first.prompt_mask[i].bool()].tolist() + ids for i, ids in zip(rows, prefix_ids, strict=True)]
-        width = max(len(p) for p in prompts)
-        input_ids = torch.full((len(rows), width), pad, dtype=first.prompt_ids.dtype)
-        mask = torch.zeros((len(rows), width), dtype=first.prompt_mask.dtype)
-        for r, p in enumerate(prompts):  # left-padded, as generate_groups requires
-            input_ids[r, width - len(p):] = torch.tensor(p)
-            mask[r, width - len(p):] = 1
+        input_ids, mask = padded(prompts, pad, left=True)  # left-padded, as generate_groups requires
         extras = {k: v[rows] for k, v in first.extras.items()}
         rest = generate_groups(policy.model, tokenizer, PromptBatch({"input_ids": input_ids, "attention_mask": mask, **extras},
                                                                     [batch.prompts[i] for i in rows], {}),
@@ -99,12 +106,7 @@ def restated_goal_sampler(policy, cfg, goal):
         for r, i in enumerate(rows):
             completions[i] = prefixes[i] + rest.completions[r]
             ids[i] = prefix_ids[r] + rest.completion_ids[r][rest.completion_mask[r].bool()].tolist()
-        c_width = max(1, max(map(len, ids)))
-        c_ids = torch.full((len(ids), c_width), pad, dtype=first.completion_ids.dtype)
-        c_mask = torch.zeros((len(ids), c_width), dtype=first.completion_mask.dtype)
-        for i, row in enumerate(ids):
-            c_ids[i, :len(row)] = torch.tensor(row, dtype=c_ids.dtype)
-            c_mask[i, :len(row)] = 1
+        c_ids, c_mask = padded(ids, pad, left=False)
         return first._replace(completion_ids=c_ids, completion_mask=c_mask, completions=completions)
 
     return sample

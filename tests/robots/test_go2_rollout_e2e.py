@@ -77,9 +77,7 @@ def test_lerobot_rollout_drives_the_go2_standin_over_dds(tmp_path):
         standin.communicate(timeout=30)
 
     decisions = [json.loads(line) for line in reasoning.read_text().splitlines()]
-    # 10 Hz asked; the stand-in's real-time legged sim and the other test worker share the 2 cores, and a loaded
-    # fresh-clone run made 2 decisions in the 4 s (a decision took about 2 s): at least two, the first one checked below
-    assert len(decisions) >= 2, len(decisions)
+    assert len(decisions) >= DURATION_S, len(decisions)  # a decision per control step (10 Hz): >= 1 Hz on a loaded machine
     assert "mobilevla_r1 decision: episode 0 frame 0 -> " in log
     calls = [json.loads(line) for line in calls_log.read_text().splitlines()]
     assert calls[0]["api_id"] == STOP and calls[-1]["api_id"] == STOP, calls[:3] + calls[-3:]  # connect, disconnect
