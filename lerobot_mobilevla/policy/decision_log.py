@@ -6,10 +6,11 @@ Every decision of `MobileVLAR1Policy` is published three ways:
 - a rerun `TextLog` at `REASONING_ENTITY` when a rerun recording is active in the process (what
   `lerobot-rollout --display_data=true` starts), beside LeRobot's own camera and action views;
 - one JSON line appended to `path` (`--policy.reasoning_log`) when set:
-  `{"episode", "frame", "decision", "task", "text", "action", "command", "parsed_ok"}`, where `episode` counts
+  `{"episode", "frame", "decision", "task", "text", "action", "command", "parsed_ok", "time"}`, where `episode` counts
   the episodes of this process that made a decision (from 0; `policy.reset()` starts the next) and `frame` is
   the control step in it (null where the policy is asked for chunks without control steps, as by LeRobot's
-  async server; `decision` counts them), so that the lines of episode k sit beside the k-th episode a
+  async server; `decision` counts them) and `time` is when the decision was made (Unix seconds, to the ms: the
+  gaps between lines are the decision rate), so that the lines of episode k sit beside the k-th episode a
   `lerobot-rollout --strategy.type=episodic` session records (point the path into the dataset's `meta/`).
 """
 
@@ -19,6 +20,7 @@ import json
 import logging
 import os
 import sys
+import time
 from collections.abc import Sequence
 
 from lerobot_mobilevla import cot
@@ -57,6 +59,7 @@ class DecisionLog:
     def publish(self, texts: Sequence[str], parsed: Sequence[cot.ParsedCommand], tasks: Sequence[str]) -> None:
         """Publish the decisions of one batch (text, parse and instruction of each sample)."""
         frame = self.frame if self.frame >= 0 else None  # None: decisions without control steps (async server)
+        now = round(time.time(), 3)
         records = []
         for i, (text, command, task) in enumerate(zip(texts, parsed, tasks, strict=True)):
             vector = [round(float(v), 4) for v in command.as_vector()]
@@ -66,7 +69,7 @@ class DecisionLog:
                         command.action, vector[:3], " ".join(text.split()))
             records.append({"episode": self.episode, "frame": frame, "decision": self.decisions, "sample": i,
                             "task": task, "text": text, "action": command.action, "command": vector,
-                            "parsed_ok": bool(command.ok)})
+                            "parsed_ok": bool(command.ok), "time": now})
         self.decisions += 1
         rr = _active_rerun()
         if rr is not None:

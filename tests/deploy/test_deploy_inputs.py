@@ -115,6 +115,7 @@ def test_each_decision_is_a_log_line_a_rerun_textlog_and_a_jsonl_line(deployed, 
     records = [json.loads(line) for line in (tmp_path / "meta" / "reasoning.jsonl").read_text().splitlines()]
     assert [(r["episode"], r["frame"], r["decision"]) for r in records] == [(0, 0, 0), (1, 0, 0)]
     assert all(r["task"] == TASK and "<answer>" in r["text"] and len(r["command"]) == 4 for r in records)
+    assert 0 <= records[1]["time"] - records[0]["time"] < 600  # when each was decided (Unix s)
     lines = [m for m in caplog.messages if m.startswith("mobilevla_r1 decision:")]
     assert len(lines) == 2 and lines[1].startswith("mobilevla_r1 decision: episode 1 frame 0 -> ")
     texts = []
