@@ -133,7 +133,8 @@ def step_completion(episode: Episode, facts: dict, action: np.ndarray, rng: np.r
         sentences.append("The ball is still on my back.")
     if facts["crawling"]:
         sentences.append("The bar is low, so I keep my body lowered.")
-    sentences.append(_motion(action).capitalize() + ".")
+    motion = _motion(action)
+    sentences.append(motion[0].upper() + motion[1:] + ".")  # "So I move ...", not str.capitalize's "So i move ..."
     vx, vy, wz = (float(v) for v in action[:3])
     return format_completion(" ".join(sentences), vx, vy, wz, DEFAULT_ACTIONS[int(action[3])])
 

@@ -185,7 +185,7 @@ def test_stated_goal_reads_back_what_the_step_cot_writes_and_never_raises():
     for row, plain, rec in zip((r for r in first.finish(True, len(records)) if r["style"] == "cot_step"), steps, records, strict=True):
         stage, goal = plain["content"].removeprefix("<think>").split("</think>")[0].split(". ")[:2]
         assert row["content"].startswith(f"<think>{goal}. {stage}. ")  # the same words, the two sentences swapped
-        assert stated_goal(row["content"]) == stated_goal(plain["content"])
+        assert stated_goal(row["content"]) == stated_goal(plain["content"]) and " So I " in row["content"]
         assert verify_completion(row["content"], gt_velocity=rec.action[:3], gt_action=int(rec.action[3]))[0]
         assert restated_goal_prefix(row["content"], 1.0, 0.0) in ("<think>The goal point is 1.0 m away, straight ahead.",
                                                                    "<think>My goal lies straight ahead, 1.0 m from me.")
