@@ -112,18 +112,15 @@ def restated_goal_prefix(text: object, distance_m: float, bearing_deg: float) ->
     return text[:start] + goal_sentence(phrasing, distance_m, bearing_deg)
 
 
-def step_completion(episode: Episode, facts: dict, action: np.ndarray, rng: np.random.Generator,
-                    geometry_first: bool = False) -> str:
-    """The step-level CoT for one frame: the stage sentence, then the goal sentence (`geometry_first`: the goal
-    sentence first, so the stage and the command are written after the geometry; the same words either way)."""
+def step_completion(episode: Episode, facts: dict, action: np.ndarray, rng: np.random.Generator) -> str:
+    """The step-level CoT for one frame: the stage sentence, then the goal sentence (the other order, measured
+    worse: docs/EXPERIMENTS.md question 8)."""
     target = episode.target_phrase or "the goal"
     stage = str(rng.choice(_STAGE_WORDS.get(facts["phase"], ("working on",))))
     sentences = [
         f"I am {stage} {target}.",
         str(rng.choice([goal_sentence(k, facts["goal_distance"], facts["goal_bearing_deg"]) for k in (0, 1)])),
     ]
-    if geometry_first:
-        sentences.reverse()
     if facts.get("room"):
         sentences.append(f"I am in the {facts['room']}.")
     if facts["nearest_obstacle"] is not None and facts["nearest_obstacle_distance"] < 2.0:
@@ -177,7 +174,6 @@ class CoTRecorder:
     episode: Episode
     fps: int
     rng: np.random.Generator
-    geometry_first: bool = False  # the step rows' order: `step_completion`
     rows: list[dict] = field(default_factory=list)
     _first_action: np.ndarray | None = None
     _last_stage: int = 0
@@ -189,7 +185,7 @@ class CoTRecorder:
         ts = frame_index / self.fps
         if self._first_action is None:
             self._first_action = action.copy()
-        self.rows.append({"style": "cot_step", "timestamp": ts, "content": step_completion(self.episode, facts, action, self.rng, self.geometry_first)})
+        self.rows.append({"style": "cot_step", "timestamp": ts, "content": step_completion(self.episode, facts, action, self.rng)})
         if facts["stage_index"] != self._last_stage:
             milestone = _MILESTONES.get(facts.get("previous_phase") or "", "I finished a part of the task")
             self.rows.append({"style": "cot_nav", "timestamp": ts, "content": nav_completion(self.episode, milestone, action, self.rng)})

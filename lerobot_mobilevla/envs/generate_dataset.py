@@ -168,18 +168,14 @@ def generate(
     tasks: list[str], episodes: int, root: Path, repo_id: str, seed: int, image_size: int = 128,
     num_points: int = 256, push_to_hub: bool = False, progress: bool = True, use_depth: bool = True,
     use_points: bool = True, perturb_rate: float = 0.0, perturb_max_wz: float = TurnPerturbation.max_wz,
-    cot_geometry_first: bool = False,
 ) -> dict:
     """Generate (or resume) the dataset (`perturb_rate` > 0: the expert's executed turn rate perturbed, its labels
-    kept: `rollout.TurnPerturbation`; `cot_geometry_first`: the step CoT states the goal before the stage,
-    `cot_text.step_completion`); returns {"episodes": total, "frames": added, "success": {...}}."""
+    kept: `rollout.TurnPerturbation`); returns {"episodes": total, "frames": added, "success": {...}}."""
     perturbation = TurnPerturbation(perturb_rate, perturb_max_wz) if perturb_rate > 0 else None
     settings = {"tasks": tasks, "seed": seed, "image_size": image_size, "num_points": num_points,
                 "depth": use_depth, "points": use_points, "episodes": episodes}
     if perturbation is not None:  # only then: datasets made before the option resume as they were
         settings["perturbation"] = asdict(perturbation)
-    if cot_geometry_first:  # likewise
-        settings["cot_order"] = "geometry-first"
     envs = {t: MobileVLAEnv(suite="vln" if t == "vln" else "quard", task=t,
                             image_size=image_size, num_points=num_points) for t in tasks}
     writer = EpisodeWriter(root, repo_id, settings, next(iter(envs.values())), use_depth, use_points)
@@ -192,7 +188,7 @@ def generate(
         cot_rng = np.random.default_rng([ep_seed, ALL_TASKS.index(task), 7])
         records = list(expert_rollout(env, ep_seed, perturbation=perturbation))
         assert env.episode is not None
-        recorder = CoTRecorder(env.episode, writer.fps, cot_rng, cot_geometry_first)
+        recorder = CoTRecorder(env.episode, writer.fps, cot_rng)
         for n, rec in enumerate(records):
             recorder.add_step(n, rec.facts, rec.action)
         success = bool(records[-1].info["is_success"])
@@ -223,8 +219,6 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--perturb-max-wz", type=float, default=TurnPerturbation.max_wz,
                         help="the largest offset (rad/s) a perturbation segment puts on the executed turn rate; above "
                              "the expert's own 1 rad/s it overpowers the expert's correction and can turn the target out of view")
-    parser.add_argument("--cot-geometry-first", action="store_true",
-                        help="the step CoT states the goal's distance and bearing before the stage sentence")
     parser.add_argument("--push-to-hub", action="store_true")
     args = parser.parse_args(argv)
     if args.episodes < 1:
@@ -236,8 +230,7 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.WARNING)
     out = generate(parse_tasks(args.task), args.episodes, args.root, args.repo_id, args.seed, args.image_size,
                    args.num_points, args.push_to_hub, use_depth=not args.no_depth, use_points=not args.no_points,
-                   perturb_rate=args.perturb_rate, perturb_max_wz=args.perturb_max_wz,
-                   cot_geometry_first=args.cot_geometry_first)
+                   perturb_rate=args.perturb_rate, perturb_max_wz=args.perturb_max_wz)
     ok = sum(s for _, s in out["success"])
     print(f"dataset {args.root}: {out['episodes']} episodes; this run added {len(out['success'])} episodes, "
           f"{out['frames']} frames, expert success {ok}/{len(out['success'])}")

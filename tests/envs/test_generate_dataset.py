@@ -113,9 +113,6 @@ def test_a_perturbed_dataset_holds_the_experts_commands_and_resumes_only_as_made
     assert "--perturb-max-wz 0.0: expected an offset > 0 rad/s" in error
     strong = tmp_path / "strong"
     main(["--task", "go_to", "--episodes", "1", "--seed", "3", "--image-size", "32", "--num-points", "16", "--root", str(strong),
-          "--repo-id", "local/strong", "--perturb-rate", "0.1", "--perturb-max-wz", "1.5", "--cot-geometry-first"])
+          "--repo-id", "local/strong", "--perturb-rate", "0.1", "--perturb-max-wz", "1.5"])
     strong_meta = json.loads((strong / "meta" / "mobilevla_generator.json").read_text())
     assert strong_meta["perturbation"] == {"rate": 0.1, "max_wz": 1.5, "min_steps": 5, "max_steps": 15}
-    assert strong_meta["cot_order"] == "geometry-first" and "cot_order" not in meta
-    steps = [r for r in json.loads((strong / "meta" / "mobilevla_cot" / "episode_000000.json").read_text()) if r["style"] == "cot_step"]
-    assert steps and all(r["content"].startswith(("<think>The goal point is", "<think>My goal lies")) for r in steps)

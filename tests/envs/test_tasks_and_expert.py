@@ -167,7 +167,7 @@ def test_stated_goal_reads_back_what_the_step_cot_writes_and_never_raises():
     for row, rec in zip(steps, records, strict=True):
         distance, bearing = stated_goal(row["content"])
         phrasings.add(row["content"].split("</think>")[0].split(". ")[1][:8])
-        assert distance == pytest.approx(rec.facts["goal_distance"], abs=0.05 + 1e-9)
+        assert distance == pytest.approx(rec.facts["goal_distance"], abs=0.05 + 1e-9) and " So I " in row["content"]
         true_bearing = rec.facts["goal_bearing_deg"]
         assert bearing == (0.0 if abs(true_bearing) < 5 else pytest.approx(true_bearing, abs=0.5 + 1e-9))
     assert len(phrasings) == 2  # both of the writer's sentences were read
@@ -179,16 +179,6 @@ def test_stated_goal_reads_back_what_the_step_cot_writes_and_never_raises():
     for row, rec in zip(steps, records, strict=True):  # restated with the truth: the writer's own text, cut there
         prefix = restated_goal_prefix(row["content"], rec.facts["goal_distance"], rec.facts["goal_bearing_deg"])
         assert row["content"].startswith(prefix) and prefix.endswith((" m from me.", "to my left.", "to my right.", "straight ahead.")) and "<answer>" not in prefix
-    first = CoTRecorder(env.episode, 10, np.random.default_rng(0), geometry_first=True)  # the goal before the stage
-    for i, r in enumerate(records):
-        first.add_step(i, r.facts, r.action)
-    for row, plain, rec in zip((r for r in first.finish(True, len(records)) if r["style"] == "cot_step"), steps, records, strict=True):
-        stage, goal = plain["content"].removeprefix("<think>").split("</think>")[0].split(". ")[:2]
-        assert row["content"].startswith(f"<think>{goal}. {stage}. ")  # the same words, the two sentences swapped
-        assert stated_goal(row["content"]) == stated_goal(plain["content"]) and " So I " in row["content"]
-        assert verify_completion(row["content"], gt_velocity=rec.action[:3], gt_action=int(rec.action[3]))[0]
-        assert restated_goal_prefix(row["content"], 1.0, 0.0) in ("<think>The goal point is 1.0 m away, straight ahead.",
-                                                                   "<think>My goal lies straight ahead, 1.0 m from me.")
     restated = restated_goal_prefix("<think>I am x. My goal lies 10 degrees to my left, 3.4 m from me. So I move.", 0.7, -144.4)
     assert restated == "<think>I am x. My goal lies 144 degrees to my right, 0.7 m from me."
     assert stated_goal(restated) == (0.7, -144.0)
