@@ -1,8 +1,10 @@
-"""Would the policy succeed if its reasoning stated the true goal? Closed-loop success with the goal sentence of
-its own reasoning replaced by the truth, beside its success as it is.
+"""Would the policy succeed if its reasoning stated the true goal, or if its failed stops were vetoed? Closed-loop
+success with the goal sentence of its own reasoning replaced by the truth, or its stops short of success sampled
+again, beside its success as it is.
 
     python research/oracle_reasoning.py --policy-path checkpoints/tiny_scenes_stop_sft [--tasks all] [--starts 25] \\
-        [--copies 2] [--seed 10000] [--temperature 0.7] [--hold-steps 5] [--modes own true-goal] [--json out.json]
+        [--copies 2] [--seed 10000] [--temperature 0.7] [--hold-steps 5] [--modes own true-goal true-stop] \\
+        [--veto-tries 4] [--json out.json]
 
 Runs `--starts` episodes a task (world seeds `--seed` + i, i = 0 .. starts-1 over the tasks in turn) `--copies` times
 each, all in lockstep (`rl.episodes.EpisodeWorld.run_episodes`, as the episodes mode of GRPO samples them: one
@@ -16,6 +18,9 @@ each `--modes` mode:
 - goal-head: the same, the sentence restated from the policy's own goal head (`--policy.goal_loss_weight`: its
   reading of the LLM state at the prompt's last token, [distance / 5 m, sin, cos] of the bearing) instead of the
   truth: no privileged input, so a way of deciding the deployed policy could use.
+- true-stop: a completion whose answer stops (an unparsable one included: the harness stops on it) where the env's
+  own check says a stop would fail (`success_if_stopped`) is sampled again, up to `--veto-tries` times (the last
+  draw stands): the most a perfect veto of failed stops gives this policy, its steering as it is.
 If true-goal succeeds far more than own, what the policy gets wrong is what it sees (the goal's distance and
 bearing, the perception issue 44 is about); if not, it is what it does with it. Printed per mode and task:
 success, stops that failed, time-outs, unparsable answers, and the median goal distance of the failed stops
@@ -36,7 +41,7 @@ import torch
 
 from lerobot_mobilevla.cli import docstring_parser
 
-MODES = ("own", "true-goal", "goal-head")
+MODES = ("own", "true-goal", "goal-head", "true-stop")
 
 
 def padded(rows: list[list[int]], pad: int, left: bool) -> tuple[torch.Tensor, torch.Tensor]:
@@ -112,6 +117,44 @@ def restated_goal_sampler(policy, cfg, goal):
     return sample
 
 
+def failing_stops(completions: list[str], envs: list, config) -> list[int]:
+    """The rows whose answer stops (by the harness's parse: an unparsable answer stops too) where a stop would
+    fail (`env.success_if_stopped()` False); `config`: the policy's (its actions and limits)."""
+    from lerobot_mobilevla import cot
+
+    stop = config.actions.index("stop")
+    return [i for i, text in enumerate(completions)
+            if int(cot.parse_completion(text, config.actions, config.limits).as_vector()[3]) == stop
+            and not envs[i].success_if_stopped()]
+
+
+def stop_veto_sampler(policy, cfg, tries: int):
+    """The true-stop mode's `sample(batch, envs)`: the policy's completions, each of `failing_stops` sampled again
+    for its row alone, up to `tries` times (the last draw stands)."""
+    from lerobot_mobilevla.rl.grpo import PromptBatch, generate_groups, pad_token_id
+
+    tokenizer = policy.tokenizer
+
+    def sample(batch: PromptBatch, envs: list):
+        first = generate_groups(policy.model, tokenizer, batch, cfg, num_generations=1)
+        completions = list(first.completions)
+        ids = [first.completion_ids[i][first.completion_mask[i].bool()].tolist() for i in range(len(completions))]
+        for _ in range(tries):
+            rows = failing_stops(completions, envs, policy.config)
+            if not rows:
+                break
+            again = generate_groups(policy.model, tokenizer, PromptBatch({k: v[rows] for k, v in batch.model_inputs.items()},
+                                                                         [batch.prompts[i] for i in rows], {}),
+                                    cfg, num_generations=1)
+            for r, i in enumerate(rows):
+                completions[i] = again.completions[r]
+                ids[i] = again.completion_ids[r][again.completion_mask[r].bool()].tolist()
+        c_ids, c_mask = padded(ids, pad_token_id(tokenizer), left=False)
+        return first._replace(completion_ids=c_ids, completion_mask=c_mask, completions=completions)
+
+    return sample
+
+
 def summarise(episodes: list) -> dict:
     """Sampled episodes -> success rate, failed stops, time-outs, unparsable stops and the failed stops' median
     goal distance (m)."""
@@ -140,12 +183,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--hold-steps", type=int, default=5, help="control steps a decision is held (n_action_steps)")
     parser.add_argument("--round", type=int, default=12, help="starts run in lockstep at once")
     parser.add_argument("--modes", nargs="+", default=list(MODES), help=f"some of {', '.join(MODES)}")
+    parser.add_argument("--veto-tries", type=int, default=4, help="true-stop: draws again for a stop short of success")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args(argv)
     if unknown := set(args.modes) - set(MODES):
         raise SystemExit(f"--modes: unknown {sorted(unknown)}; expected some of {', '.join(MODES)}")
-    if args.starts < 1 or args.copies < 2 or args.round < 1 or args.hold_steps < 1:
-        raise SystemExit("--starts, --round and --hold-steps must be at least 1, --copies at least 2")
+    if args.starts < 1 or args.copies < 2 or args.round < 1 or args.hold_steps < 1 or args.veto_tries < 1:
+        raise SystemExit("--starts, --round, --hold-steps and --veto-tries must be at least 1, --copies at least 2")
     policy, pre, _ = load_checkpoint_for_cli(args.policy_path)
     try:
         settings = EpisodesConfig(task=args.tasks, hold_steps=args.hold_steps, max_decisions=10**4)
@@ -161,6 +205,8 @@ def main(argv: list[str] | None = None) -> dict:
         torch.manual_seed(args.seed)  # the same sampling stream for every mode
         goal = {"true-goal": env_truth, "goal-head": goal_head_reading(policy) if mode == "goal-head" else None}.get(mode)
         sample = restated_goal_sampler(policy, cfg, goal) if goal is not None else None
+        if mode == "true-stop":
+            sample = stop_veto_sampler(policy, cfg, args.veto_tries)
         began, episodes = time.perf_counter(), []
         for r in range(0, len(starts), args.round):
             episodes += world.run_episodes(policy.model, policy.tokenizer, starts[r:r + args.round], cfg, sample=sample)

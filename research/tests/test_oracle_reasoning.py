@@ -1,5 +1,6 @@
-"""research/oracle_reasoning.py on the shipped checkpoint in the real MuJoCo world: both modes run and report what
-their JSON holds, and the true-goal mode's completions state the env's true goal before the policy goes on."""
+"""research/oracle_reasoning.py on the shipped checkpoint in the real MuJoCo world: every mode runs and reports what
+its JSON holds, the true-goal mode's completions state the env's true goal before the policy goes on, and the
+true-stop mode draws again exactly the stops that would fail."""
 
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ def test_both_modes_run_in_closed_loop_and_report_their_json(oracle, tmp_path):
                                   f"--json={out}"], "research/oracle_reasoning.py")
     assert done.returncode == 0, done.stderr[-3000:]
     figures = json.loads(out.read_text())["figures"]
-    assert set(figures) == {"own", "true-goal", "goal-head"}
+    assert set(figures) == {"own", "true-goal", "goal-head", "true-stop"}
     for mode, rows in figures.items():
         row = rows["all"]
         assert row["episodes"] == 2 and 0.0 <= row["success"] <= 1.0 and row["success"] == rows["go_to"]["success"]
@@ -73,3 +74,20 @@ def test_restated_completions_state_the_modes_goal_then_the_policys_own_answer(o
 
 def test_refuses_an_unknown_mode(oracle, capsys):
     assert "unknown ['oracle']" in refusal(oracle.main, [f"--policy-path={CHECKPOINT}", "--modes", "oracle"], capsys)
+
+
+def test_the_stops_vetoed_are_those_that_would_fail(oracle):
+    from lerobot_mobilevla.cot import format_completion
+    from lerobot_mobilevla.envs import MobileVLAEnv, expert_rollout
+    from lerobot_mobilevla.policy.configuration_mobilevla_r1 import MobileVLAR1Config
+
+    config = MobileVLAR1Config()
+    start, reached = MobileVLAEnv(task="go_to", image_size=32), MobileVLAEnv(task="go_to", image_size=32)
+    start.reset(seed=10000)
+    records = list(expert_rollout(reached, 10000))  # ends with the expert's successful stop, the body at the goal
+    assert records[-1].info["is_success"] and reached.success_if_stopped() and not start.success_if_stopped()
+    stop, move = format_completion("", 0, 0, 0, "stop"), format_completion("", 0.5, 0, 0, "move")
+    completions = [stop, move, "no answer at all", stop, move]
+    assert oracle.failing_stops(completions, [start, start, start, reached, reached], config) == [0, 2]
+    start.close()
+    reached.close()
