@@ -77,7 +77,7 @@ def test_lerobot_rollout_drives_the_go2_standin_over_dds(tmp_path):
         standin.communicate(timeout=30)
 
     decisions = [json.loads(line) for line in reasoning.read_text().splitlines()]
-    gaps = [round(b["time"] - a["time"], 2) for a, b in zip(decisions, decisions[1:])]  # s between decisions
+    gaps = [round(b["time"] - a["time"], 2) for a, b in zip(decisions, decisions[1:], strict=False)]  # s between decisions
     assert len(decisions) >= DURATION_S, (len(decisions), gaps)  # a decision per control step (10 Hz): >= 1 Hz on a loaded machine
     assert "mobilevla_r1 decision: episode 0 frame 0 -> " in log
     calls = [json.loads(line) for line in calls_log.read_text().splitlines()]
