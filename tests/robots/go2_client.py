@@ -5,7 +5,8 @@
                                            # until killed (SIGTERM); the test starts it early (imports take s)
     python go2_client.py DOMAIN connect    # connect only (no Go2 on DOMAIN: the error)
 
-Prints JSON lines: {"mark": name, "t": time.time()} at the points the test times against.
+Prints JSON lines: {"mark": name, "t": time.time()} at the points the test times against, and {"sent": vector, "t": ...}
+after each command.
 """
 
 import json
@@ -26,8 +27,10 @@ def mark(name: str) -> None:
 
 
 def send(robot: UnitreeGo2, vector, times: int = 3, period_s: float = 0.1) -> None:
+    """`vector` sent `times` times, `period_s` apart, each send printed as {"sent": vector, "t": time.time()}."""
     for _ in range(times):
         robot.send_action(vector_to_action(vector))
+        print(json.dumps({"sent": [float(v) for v in vector], "t": time.time()}), flush=True)
         time.sleep(period_s)
 
 

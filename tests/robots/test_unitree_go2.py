@@ -20,7 +20,7 @@ import pytest
 from lerobot.robots.utils import make_robot_from_config
 from lerobot.utils.feature_utils import hw_to_dataset_features
 
-from lerobot_mobilevla.cot import DEFAULT_ACTIONS
+from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits, action_label, safe_command
 from lerobot_mobilevla.envs.world import STATE_NAMES
 from lerobot_mobilevla.robots import UnitreeGo2, UnitreeGo2Config
 from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES, vector_to_action
@@ -71,6 +71,30 @@ def collapsed(calls: list[dict]) -> list[tuple[int, dict]]:
     return out
 
 
+def expected_api_sequences(stdout: str) -> list[list[int]]:
+    """The api ids (consecutive repeats merged) the stand-in may receive for the client's printed sends: connect's
+    StopMove; each send's call after the limits (a move: Move, the allowed gesture: Hello, else StopMove); the
+    watchdog's StopMove after the last. Where the client's loop stalled past the watchdog between two sends (a
+    loaded machine), the watchdog may have stopped the Go2 there (then the next command starts again) or, its own
+    thread as late, not: both sequences are listed; everywhere else the one sequence."""
+    cfg = UnitreeGo2Config(allowed_gestures=["hello"])
+    limits = VelocityLimits(cfg.max_vx, cfg.max_vy, cfg.max_wz)
+    sends = [json.loads(line) for line in stdout.splitlines() if line.startswith('{"sent"')]
+    sequences: list[list[tuple[int, tuple]]] = [[(STOP, ())]]
+    for i, sent in enumerate(sends):
+        command = safe_command(np.array(sent["sent"]), DEFAULT_ACTIONS, limits)
+        label = action_label(command[3], DEFAULT_ACTIONS)
+        call = (MOVE, tuple(np.round(command[:3], 4))) if label == "move" else (HELLO if label == "hello" else STOP, ())
+        if i and sent["t"] - sends[i - 1]["t"] > WATCHDOG_S - 0.02:
+            sequences += [[*seq, (STOP, ())] for seq in sequences]
+        sequences = [[*seq, call] for seq in sequences]
+    merged = []
+    for seq in sequences:
+        full = [*seq, (STOP, ())]
+        merged.append([api for k, (api, params) in enumerate(full) if k == 0 or (api, params) != full[k - 1]])
+    return merged
+
+
 def test_command_sequence_limits_and_watchdog_over_dds(standin, parked_client):
     no_go2 = client("connect", domain=DOMAIN + 30)  # meanwhile: a domain with no Go2 on it
     proc = client("sequence")
@@ -79,7 +103,9 @@ def test_command_sequence_limits_and_watchdog_over_dds(standin, parked_client):
     t = marks(out)
     calls = standin.calls_since(t["connected"] - 5.0)
     seq = collapsed(calls)
-    assert [api for api, _ in seq] == [STOP, MOVE, MOVE, HELLO, STOP, MOVE, STOP], seq
+    expected = expected_api_sequences(out)
+    assert [STOP, MOVE, MOVE, HELLO, STOP, MOVE, STOP] in expected  # the client's sequence, without a stall
+    assert [api for api, _ in seq] in expected, (seq, expected)
     moves = [p for api, p in seq if api == MOVE]
     assert moves[0] == pytest.approx({"x": 0.3, "y": 0.0, "z": 0.0})
     assert moves[1] == pytest.approx({"x": 0.5, "y": -0.3, "z": 0.8})  # clamped by the default limits
