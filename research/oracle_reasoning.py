@@ -203,10 +203,10 @@ def main(argv: list[str] | None = None) -> dict:
     figures: dict[str, dict] = {}
     for mode in args.modes:
         torch.manual_seed(args.seed)  # the same sampling stream for every mode
-        goal = {"true-goal": env_truth, "goal-head": goal_head_reading(policy) if mode == "goal-head" else None}.get(mode)
-        sample = restated_goal_sampler(policy, cfg, goal) if goal is not None else None
-        if mode == "true-stop":
-            sample = stop_veto_sampler(policy, cfg, args.veto_tries)
+        sample = {"own": lambda: None,  # run_episodes' own sampling
+                  "true-goal": lambda: restated_goal_sampler(policy, cfg, env_truth),
+                  "goal-head": lambda: restated_goal_sampler(policy, cfg, goal_head_reading(policy)),
+                  "true-stop": lambda: stop_veto_sampler(policy, cfg, args.veto_tries)}[mode]()
         began, episodes = time.perf_counter(), []
         for r in range(0, len(starts), args.round):
             episodes += world.run_episodes(policy.model, policy.tokenizer, starts[r:r + args.round], cfg, sample=sample)

@@ -22,7 +22,7 @@ def oracle():
     return load_script(SCRIPT, "oracle_reasoning")
 
 
-def test_both_modes_run_in_closed_loop_and_report_their_json(oracle, tmp_path):
+def test_every_mode_runs_in_closed_loop_and_reports_its_json(oracle, tmp_path):
     out = tmp_path / "oracle.json"
     done = run_main(oracle.main, [f"--policy-path={CHECKPOINT}", "--tasks=go_to", "--starts=1", "--copies=2",
                                   f"--json={out}"], "research/oracle_reasoning.py")

@@ -20,16 +20,16 @@ from pathlib import Path
 
 import pytest
 from cli_env import cli_env
+from go2_sport import MOVE, STOP, sport_call
 from rgb_checkpoint import rgb_only_checkpoint
 
-from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits, action_label, safe_command
+from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 from lerobot_mobilevla.robots import UnitreeGo2Config
 
 pytest.importorskip("unitree_sdk2py", reason="the [go2] extra (unitree-sdk2py-dimos) is not installed")
 
 BIN = Path(sys.executable).parent
 DOMAIN = 1 + os.getpid() % 99  # 1..99: apart from test_unitree_go2.py's 100..229 (its domains and its no-Go2 domain)
-MOVE, STOP = 1008, 1003
 DURATION_S = 4
 FITTED = [0.8, 0.4, 1.2, float(DEFAULT_ACTIONS.index("move"))]  # within the policy's limits, not the robot's
 pytestmark = pytest.mark.e2e
@@ -37,14 +37,8 @@ pytestmark = pytest.mark.e2e
 
 def expected_moves(decisions: list[dict]) -> list[dict]:
     """The `Move` JSON each logged decision makes after the robot's default limits (non-moves: none)."""
-    cfg = UnitreeGo2Config()
-    limits = VelocityLimits(cfg.max_vx, cfg.max_vy, cfg.max_wz)
-    moves = []
-    for d in decisions:
-        command = safe_command(d["command"], DEFAULT_ACTIONS, limits)
-        if action_label(command[3], DEFAULT_ACTIONS) == "move":
-            moves.append({"x": float(command[0]), "y": float(command[1]), "z": float(command[2])})
-    return moves
+    calls = (sport_call(d["command"], UnitreeGo2Config()) for d in decisions)
+    return [parameter for api, parameter in calls if api == MOVE]
 
 
 def test_lerobot_rollout_drives_the_go2_standin_over_dds(tmp_path):

@@ -17,10 +17,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from go2_sport import GESTURE_API_IDS, MOVE, STOP, sport_call
 from lerobot.robots.utils import make_robot_from_config
 from lerobot.utils.feature_utils import hw_to_dataset_features
 
-from lerobot_mobilevla.cot import DEFAULT_ACTIONS, VelocityLimits, action_label, safe_command
+from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 from lerobot_mobilevla.envs.world import STATE_NAMES
 from lerobot_mobilevla.robots import UnitreeGo2, UnitreeGo2Config
 from lerobot_mobilevla.robots.sim_robot import ACTION_NAMES, vector_to_action
@@ -28,7 +29,7 @@ from lerobot_mobilevla.robots.unitree_go2_standin import StandInGo2
 
 CLIENT = Path(__file__).with_name("go2_client.py")
 DOMAIN = 100 + os.getpid() % 100  # this run's own domain: parallel runs on one machine do not cross-talk
-MOVE, STOP, HELLO = 1008, 1003, 1016
+HELLO = GESTURE_API_IDS["hello"]
 WATCHDOG_S = 1.0  # go2_client.WATCHDOG_S
 ID = DEFAULT_ACTIONS.index
 pytestmark = pytest.mark.e2e  # subprocess clients (each pays the imports): started first in make test
@@ -72,27 +73,20 @@ def collapsed(calls: list[dict]) -> list[tuple[int, dict]]:
 
 
 def expected_api_sequences(stdout: str) -> list[list[int]]:
-    """The api ids (consecutive repeats merged) the stand-in may receive for the client's printed sends: connect's
-    StopMove; each send's call after the limits (a move: Move, the allowed gesture: Hello, else StopMove); the
-    watchdog's StopMove after the last. Where the client's loop stalled past the watchdog between two sends (a
-    loaded machine), the watchdog may have stopped the Go2 there (then the next command starts again) or, its own
-    thread as late, not: both sequences are listed; everywhere else the one sequence."""
+    """The api ids (`collapsed`) the stand-in may receive for the client's printed sends: connect's StopMove, each
+    send's `sport_call`, the watchdog's StopMove after the last. Where the client's loop stalled past the watchdog
+    between two sends (a loaded machine), the watchdog may have stopped the Go2 there (then the next command starts
+    again) or, its own thread as late, not: both sequences are listed; everywhere else the one sequence."""
     cfg = UnitreeGo2Config(allowed_gestures=["hello"])
-    limits = VelocityLimits(cfg.max_vx, cfg.max_vy, cfg.max_wz)
+    stop = {"api_id": STOP, "parameter": {}}
     sends = [json.loads(line) for line in stdout.splitlines() if line.startswith('{"sent"')]
-    sequences: list[list[tuple[int, tuple]]] = [[(STOP, ())]]
+    sequences = [[stop]]
     for i, sent in enumerate(sends):
-        command = safe_command(np.array(sent["sent"]), DEFAULT_ACTIONS, limits)
-        label = action_label(command[3], DEFAULT_ACTIONS)
-        call = (MOVE, tuple(np.round(command[:3], 4))) if label == "move" else (HELLO if label == "hello" else STOP, ())
+        api, parameter = sport_call(sent["sent"], cfg)
         if i and sent["t"] - sends[i - 1]["t"] > WATCHDOG_S - 0.02:
-            sequences += [[*seq, (STOP, ())] for seq in sequences]
-        sequences = [[*seq, call] for seq in sequences]
-    merged = []
-    for seq in sequences:
-        full = [*seq, (STOP, ())]
-        merged.append([api for k, (api, params) in enumerate(full) if k == 0 or (api, params) != full[k - 1]])
-    return merged
+            sequences += [[*seq, stop] for seq in sequences]
+        sequences = [[*seq, {"api_id": api, "parameter": parameter}] for seq in sequences]
+    return [[api for api, _ in collapsed([*seq, stop])] for seq in sequences]
 
 
 def test_command_sequence_limits_and_watchdog_over_dds(standin, parked_client):
