@@ -4,7 +4,7 @@ the MuJoCo legged Go2, its egocentric render served as the front camera's JPEG) 
 subprocesses. The checkpoint is a tiny RGB-only one (the shipped ones need depth, which the front camera does not
 give) fitted in a few seconds to answer one move beyond the robot's limits (an untrained one only stops): it walks
 the same way whatever it sees, so "toward a goal" is a fixed heading here. Checked: rollout runs for its duration
-and exits 0; each decision is logged; the sport calls the stand-in received are those the decisions make after
+and exits 0; every control step made a decision, logged (their rate: benchmarks/bench_go2_rollout.py); the sport calls the stand-in received are those the decisions make after
 the robot's limits (`Move` api 1008 JSON = the clamped command, else `StopMove` 1003), starting and ending with
 `StopMove`; the legged sim body walked."""
 
@@ -71,8 +71,10 @@ def test_lerobot_rollout_drives_the_go2_standin_over_dds(tmp_path):
         standin.communicate(timeout=30)
 
     decisions = [json.loads(line) for line in reasoning.read_text().splitlines()]
-    gaps = [round(b["time"] - a["time"], 2) for a, b in zip(decisions, decisions[1:], strict=False)]  # s between decisions
-    assert len(decisions) >= DURATION_S, (len(decisions), gaps)  # a decision per control step (10 Hz): >= 1 Hz on a loaded machine
+    # a decision at every control step of the run (frame k, decision k), more than one of them; how many the run
+    # holds depends on the CPU share the loaded machine gives it: the rate is benchmarks/bench_go2_rollout.py's
+    steps = [(d["episode"], d["frame"], d["decision"]) for d in decisions]
+    assert len(steps) >= 2 and steps == [(0, k, k) for k in range(len(steps))], steps
     assert "mobilevla_r1 decision: episode 0 frame 0 -> " in log
     calls = [json.loads(line) for line in calls_log.read_text().splitlines()]
     assert calls[0]["api_id"] == STOP and calls[-1]["api_id"] == STOP, calls[:3] + calls[-3:]  # connect, disconnect
