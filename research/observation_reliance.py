@@ -7,7 +7,8 @@ Picks `--frames` random frames of the dataset (held-out episodes: generate some 
 policy's greedy decision on each (the command parsed from its own reasoning, as in `lerobot-eval`) and
 compares it with the frame's `action`, first with the frames' own observations, then with the
 observations (RGB, depth, points, state) permuted across the frames, the instructions kept. Printed per
-row: the target-text cross-entropy (when the dataset has CoT rows), the mean |error| of vx, vy (m/s) and
+row: the share of decisions in the CoT contract's exact format and the share that parse at all (a new preset's
+first check), the target-text cross-entropy (when the dataset has CoT rows), the mean |error| of vx, vy (m/s) and
 wz (rad/s), the action-label accuracy, and how often the sign of wz agrees with the dataset's where
 |wz| > 0.2 rad/s; a last row gives the velocity error of the constant dataset-mean command. A command
 that depends on the observations is better with the real ones than with shuffled ones, and better than
@@ -125,8 +126,11 @@ def main(argv: list[str] | None = None) -> None:
         texts = []
         for start in tqdm(range(0, n, args.batch_size), desc=name, unit="batch"):
             texts += policy.generate_completions(rows_of(batch, start, start + args.batch_size))
-        commands = np.stack([cot.parse_completion(t, policy.config.actions, policy.config.limits).as_vector() for t in texts])
+        parsed = [cot.parse_completion(t, policy.config.actions, policy.config.limits) for t in texts]
+        commands = np.stack([p.as_vector() for p in parsed])
         row = command_errors(commands, truth)
+        row["exact_format"] = float(np.mean([p.exact_format for p in parsed]))  # the CoT contract's template, exactly
+        row["parsed_ok"] = float(np.mean([p.ok for p in parsed]))  # a command read at all (else the safe stop)
         head_out.clear()
         with torch.no_grad():
             _, logs = policy.forward(batch)
@@ -153,7 +157,7 @@ def main(argv: list[str] | None = None) -> None:
             "turn_side_acc_out_of_view": side_agreement(truth[:, 2], goal_bearing_deg, OUT_OF_VIEW_DEG)}
 
     print(f"\n{n} frames of {args.dataset_root}; checkpoint {args.policy_path}")
-    columns = ["ce_loss", "vx_err", "vy_err", "wz_err", "action_acc", "wz_sign_agreement", "goal_mse", "goal_head_side_acc",
+    columns = ["exact_format", "parsed_ok", "ce_loss", "vx_err", "vy_err", "wz_err", "action_acc", "wz_sign_agreement", "goal_mse", "goal_head_side_acc",
                "stated_side_acc", "turn_side_acc", "goal_head_side_acc_out_of_view", "stated_side_acc_out_of_view",
                "turn_side_acc_out_of_view"]
     print("| inputs | " + " | ".join(columns) + " |\n|---|" + "---|" * len(columns))

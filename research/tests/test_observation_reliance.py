@@ -31,6 +31,7 @@ def test_observation_reliance_compares_real_shuffled_and_constant(sft_checkpoint
     for name in ("real observations", "shuffled observations"):
         row = figures[name]
         assert 0.0 <= row["action_acc"] <= 1.0 and all(np.isfinite(row[k]) for k in ("vx_err", "vy_err", "wz_err"))
+        assert 0.0 <= row["exact_format"] <= row["parsed_ok"] <= 1.0  # the exact template always parses
         assert f"| {name} | " in done.stdout and f"{row['wz_err']:.3f}" in done.stdout
     actions = np.stack([dataset[i]["action"].numpy() for i in range(len(dataset))])
     expected = np.abs(actions[:, :3] - actions[:, :3].mean(axis=0)).mean(axis=0)
