@@ -4,9 +4,9 @@ the MuJoCo legged Go2, its egocentric render served as the front camera's JPEG) 
 subprocesses. The checkpoint is a tiny RGB-only one (the shipped ones need depth, which the front camera does not
 give) fitted in a few seconds to answer one move beyond the robot's limits (an untrained one only stops): it walks
 the same way whatever it sees, so "toward a goal" is a fixed heading here. Checked: rollout runs for its duration
-and exits 0; every control step made a decision, logged (their rate: benchmarks/bench_go2_rollout.py); the sport calls the stand-in received are those the decisions make after
-the robot's limits (`Move` api 1008 JSON = the clamped command, else `StopMove` 1003), starting and ending with
-`StopMove`; the legged sim body walked."""
+and exits 0; every control step made a decision, logged (their rate: benchmarks/bench_go2_rollout.py); the sport
+calls the stand-in received are those the decisions make after the robot's limits (`Move` api 1008 JSON = the
+clamped command, else `StopMove` 1003), starting and ending with `StopMove`; the legged sim body walked."""
 
 from __future__ import annotations
 
