@@ -29,12 +29,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
+from go2_rollout import FITTED, rollout_command, start_standin, wait_ready  # noqa: E402
 from rgb_checkpoint import rgb_only_checkpoint  # noqa: E402
 
 from lerobot_mobilevla.cli import docstring_parser  # noqa: E402
-from lerobot_mobilevla.cot import DEFAULT_ACTIONS  # noqa: E402
 
-FITTED = [0.8, 0.4, 1.2, float(DEFAULT_ACTIONS.index("move"))]  # the test's command
 HEIGHT, WIDTH = 48, 64
 DOMAIN = 230  # apart from the tests' domains (1..99, 100..229)
 
@@ -61,23 +60,17 @@ def over_dds(checkpoint: Path, seconds: float, fps: int, beside: int, tmp: Path)
     env.pop("DISPLAY", None)
     reasoning = tmp / f"reasoning_{beside}.jsonl"
     busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(beside)]
-    standin = subprocess.Popen([sys.executable, "-m", "lerobot_mobilevla.robots.unitree_go2_standin", "--domain",
-                                str(DOMAIN), "--interface", "lo", "--legged"], stdout=subprocess.PIPE, text=True, env=env)
+    standin = start_standin(DOMAIN, env)
     try:
-        for line in standin.stdout:
-            if line.startswith("stand-in Go2 ready"):
-                break
-        done = subprocess.run(
-            [str(Path(sys.executable).parent / "lerobot-rollout"), "--strategy.type=base", f"--policy.path={checkpoint}",
-             f"--policy.reasoning_log={reasoning}", "--robot.type=unitree_go2", f"--robot.domain_id={DOMAIN}",
-             "--robot.network_interface=lo", "--robot.front_camera=true", f"--robot.front_camera_width={WIDTH}",
-             f"--robot.front_camera_height={HEIGHT}", f"--robot.calibration_dir={tmp / 'calib'}",
-             "--task=go to the red chair", f"--fps={fps}", f"--duration={seconds}", "--play_sounds=false"],
-            capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=600)
+        wait_ready(standin)
+        done = subprocess.run(rollout_command(checkpoint, reasoning, DOMAIN, tmp / "calib", WIDTH, HEIGHT, fps, seconds),
+                              capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=600)
         if done.returncode != 0:
             raise RuntimeError(done.stderr[-3000:])
     finally:
-        for proc in [standin, *busy]:
+        standin.terminate()
+        standin.communicate(timeout=30)
+        for proc in busy:
             proc.terminate()
             proc.wait(timeout=30)
     times = [json.loads(line)["time"] for line in reasoning.read_text().splitlines()]

@@ -14,24 +14,20 @@ import json
 import math
 import os
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
 from cli_env import cli_env
+from go2_rollout import FITTED, rollout_command, start_standin, wait_ready
 from go2_sport import MOVE, STOP, sport_call
 from rgb_checkpoint import rgb_only_checkpoint
 
-from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 from lerobot_mobilevla.robots import UnitreeGo2Config
 
 pytest.importorskip("unitree_sdk2py", reason="the [go2] extra (unitree-sdk2py-dimos) is not installed")
 
-BIN = Path(sys.executable).parent
 DOMAIN = 1 + os.getpid() % 99  # 1..99: apart from test_unitree_go2.py's 100..229 (its domains and its no-Go2 domain)
 DURATION_S = 4
-FITTED = [0.8, 0.4, 1.2, float(DEFAULT_ACTIONS.index("move"))]  # within the policy's limits, not the robot's
 pytestmark = pytest.mark.e2e
 
 
@@ -45,24 +41,14 @@ def test_lerobot_rollout_drives_the_go2_standin_over_dds(tmp_path):
     env = cli_env(tmp_path)
     env.pop("DISPLAY", None)
     calls_log, reasoning = tmp_path / "calls.jsonl", tmp_path / "reasoning.jsonl"
-    standin = subprocess.Popen([sys.executable, "-m", "lerobot_mobilevla.robots.unitree_go2_standin", "--domain",
-                                str(DOMAIN), "--interface", "lo", "--legged", "--log", str(calls_log)],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    standin = start_standin(DOMAIN, env, log=calls_log)
     try:
         checkpoint = rgb_only_checkpoint(tmp_path / "rgb_only", height=48, width=64, fit=FITTED)  # meanwhile the stand-in starts
-        for line in standin.stdout:
-            if line.startswith("stand-in Go2 ready"):
-                break
-        else:
-            raise AssertionError(standin.communicate(timeout=30)[1][-3000:])
+        wait_ready(standin)
         started = time.monotonic()
-        done = subprocess.run(
-            [str(BIN / "lerobot-rollout"), "--strategy.type=base", f"--policy.path={checkpoint}",
-             f"--policy.reasoning_log={reasoning}", "--robot.type=unitree_go2", f"--robot.domain_id={DOMAIN}",
-             "--robot.network_interface=lo", "--robot.front_camera=true", "--robot.front_camera_width=64",
-             "--robot.front_camera_height=48", f"--robot.calibration_dir={tmp_path / 'calib'}",
-             "--task=go to the red chair", "--fps=10", f"--duration={DURATION_S}", "--play_sounds=false"],
-            capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=300)
+        done = subprocess.run(rollout_command(checkpoint, reasoning, DOMAIN, tmp_path / "calib", width=64, height=48, fps=10,
+                                              seconds=DURATION_S),
+                              capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=300)
         log = done.stdout + done.stderr
         assert done.returncode == 0, log[-4000:]
         assert time.monotonic() - started >= DURATION_S and f"Duration limit reached ({DURATION_S}s)" in log
