@@ -60,9 +60,9 @@ def over_dds(checkpoint: Path, seconds: float, fps: int, beside: int, tmp: Path)
     env.pop("DISPLAY", None)
     reasoning = tmp / f"reasoning_{beside}.jsonl"
     busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(beside)]
-    standin = start_standin(DOMAIN, env)
+    standin = start_standin(DOMAIN, env, tmp / f"standin_{beside}.err")
     try:
-        wait_ready(standin)
+        wait_ready(standin, tmp / f"standin_{beside}.err")
         done = subprocess.run(rollout_command(checkpoint, reasoning, DOMAIN, tmp / "calib", WIDTH, HEIGHT, fps, seconds),
                               capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=600)
         if done.returncode != 0:

@@ -12,20 +12,23 @@ from lerobot_mobilevla.cot import DEFAULT_ACTIONS
 FITTED = [0.8, 0.4, 1.2, float(DEFAULT_ACTIONS.index("move"))]  # one move within the policy's limits, not the robot's
 
 
-def start_standin(domain: int, env: dict, log: Path | None = None) -> subprocess.Popen:
+def start_standin(domain: int, env: dict, stderr: Path, log: Path | None = None) -> subprocess.Popen:
     """`python -m lerobot_mobilevla.robots.unitree_go2_standin --legged` on DDS `domain` (its sport calls to `log`),
-    started, not yet ready: `wait_ready` it."""
+    started, not yet ready: `wait_ready` it. Its stderr goes to the file `stderr` (a pipe nobody reads while the
+    rollout runs could fill and stall it)."""
     command = [sys.executable, "-m", "lerobot_mobilevla.robots.unitree_go2_standin", "--domain", str(domain),
                "--interface", "lo", "--legged"] + (["--log", str(log)] if log is not None else [])
-    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    with stderr.open("w") as err:
+        return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=err, text=True, env=env)
 
 
-def wait_ready(standin: subprocess.Popen) -> None:
-    """Block until the stand-in prints its ready line; RuntimeError with its stderr when it exits first."""
+def wait_ready(standin: subprocess.Popen, stderr: Path) -> None:
+    """Block until the stand-in prints its ready line; RuntimeError with the tail of its `stderr` file when it exits first."""
     for line in standin.stdout:
         if line.startswith("stand-in Go2 ready"):
             return
-    raise RuntimeError(f"the stand-in Go2 exited before it was ready:\n{standin.communicate(timeout=30)[1][-3000:]}")
+    standin.wait(timeout=30)
+    raise RuntimeError(f"the stand-in Go2 exited before it was ready:\n{stderr.read_text()[-3000:]}")
 
 
 def rollout_command(checkpoint: Path, reasoning: Path, domain: int, calibration_dir: Path, width: int, height: int,

@@ -41,10 +41,10 @@ def test_lerobot_rollout_drives_the_go2_standin_over_dds(tmp_path):
     env = cli_env(tmp_path)
     env.pop("DISPLAY", None)
     calls_log, reasoning = tmp_path / "calls.jsonl", tmp_path / "reasoning.jsonl"
-    standin = start_standin(DOMAIN, env, log=calls_log)
+    standin = start_standin(DOMAIN, env, tmp_path / "standin.err", log=calls_log)
     try:
         checkpoint = rgb_only_checkpoint(tmp_path / "rgb_only", height=48, width=64, fit=FITTED)  # meanwhile the stand-in starts
-        wait_ready(standin)
+        wait_ready(standin, tmp_path / "standin.err")
         started = time.monotonic()
         done = subprocess.run(rollout_command(checkpoint, reasoning, DOMAIN, tmp_path / "calib", width=64, height=48, fps=10,
                                               seconds=DURATION_S),
